@@ -131,10 +131,6 @@ def suite(threads: int, repeats: int | None, quick: bool, device: str,
     each module's run(threads, repeats, quick) -> rows; bench_frames and bench_kernels also take
     the device, bench_kernels the options in `kernels` (dtypes, ops, l2, graphs, isolate).
     `only`: these modules instead of the device's default list."""
-    import importlib.util
-    bench_dir = Path(__file__).resolve().parents[1] / "bench"
-    if not bench_dir.is_dir():
-        raise FileNotFoundError(f"--suite needs the source checkout's bench/ folder ({bench_dir})")
     cpu = torch.device(device).type == "cpu"
     names = list(only) if only else list(SUITE if cpu else SUITE_CUDA)
     for name in names:
@@ -151,13 +147,30 @@ def suite(threads: int, repeats: int | None, quick: bool, device: str,
             continue
         else:
             kwargs, n = {}, repeats or (50 if quick else 100)
-        spec = importlib.util.spec_from_file_location(name, bench_dir / f"{name}.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod  # registered first, as a normal import would (dataclasses need it)
-        spec.loader.exec_module(mod)
+        mod = load_bench(name, "--suite")
         print(f"running {name} ({n or 'default'} repeats)...", flush=True)
         rows += mod.run(threads, n, quick, **kwargs)
     return rows
+
+
+def load_bench(name: str, what: str = "this") -> object:
+    """The module bench/<name>.py of the source checkout (bench/ is not installed with the package)."""
+    import importlib.util
+    bench_dir = Path(__file__).resolve().parents[1] / "bench"
+    if not bench_dir.is_dir():
+        raise FileNotFoundError(f"{what} needs the source checkout's bench/ folder ({bench_dir})")
+    spec = importlib.util.spec_from_file_location(name, bench_dir / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod  # registered first, as a normal import would (dataclasses need it)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def e2e_main(argv: list[str]) -> int:
+    """`priormotion-rt bench --e2e ...`: bench/bench_e2e.py (raw points -> outputs, issue 6) with
+    these arguments. Not in SUITE: its full CPU run (2 models x batch 1, 8 x 5 implementations,
+    torch.compile included) takes well over the few minutes of `bench --suite --quick`."""
+    return load_bench("bench_e2e", "bench --e2e").main(list(argv))
 
 
 def print_rows(rows: list[dict]) -> None:

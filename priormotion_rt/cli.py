@@ -133,6 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="every op and frame benchmark of bench/ against its baselines (source "
                          "checkout; minutes on 2 cores, torch.compile included); on CUDA the ops "
                          "run through bench/bench_kernels.py")
+    sp.add_argument("--e2e", action="store_true",
+                    help="end-to-end frames, raw points -> outputs, against eager and torch.compile "
+                         "(bench/bench_e2e.py, source checkout): the other arguments go to it "
+                         "(see bench --e2e --help)")
     sp.add_argument("--only", help="--suite: these bench/ modules, comma list (e.g. bench_kernels)")
     sp.add_argument("--markdown", help="--suite: write the tables here ('auto': "
                                        "bench/results/<gpu>.md) with GPU, driver, torch, CUDA, git")
@@ -164,6 +168,13 @@ def main(argv: list[str] | None = None) -> int:
         import importlib
         module, func, _ = FORWARDED[argv[0]]
         return getattr(importlib.import_module(module), func)(argv[1:])
+    if argv and argv[0] == "bench" and "--e2e" in argv[1:]:  # its own parser: see bench_e2e.py
+        from priormotion_rt.benchmark import e2e_main
+        try:
+            return e2e_main([a for a in argv[1:] if a != "--e2e"])
+        except FileNotFoundError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
