@@ -251,11 +251,18 @@ def build(spec: Impl, name: str, models: Models, samples, device: torch.device,
     extra: dict = {}
     if spec.kind == "ours":
         rt = pm.Runtime(models.get(name), device=device, precision=spec.dtype)
+        if device.type == "cuda" and hasattr(rt, "cuda_graph"):
+            extra["cuda_graph"] = bool(rt.cuda_graph)
         if len(samples) == 1:
             sweeps = samples[0]
-            return (lambda: rt.predict(sweeps)), extra
-        if hasattr(rt, "predict_many"):
-            return (lambda: rt.predict_many(samples)), extra
+            fn = lambda: rt.predict(sweeps)  # noqa: E731
+        elif hasattr(rt, "predict_many"):
+            fn = lambda: rt.predict_many(samples)  # noqa: E731
+        else:
+            fn = None
+        if fn is not None:
+            fn.runtime = rt  # for the CUDA stage pass (run_group)
+            return fn, extra
         extra["note"] = "Runtime has no predict_many: voxelize per sample + predict_bev"
 
         def many():  # the same stages, timed as predict_many would (voxelize then the rest)
@@ -268,6 +275,7 @@ def build(spec: Impl, name: str, models: Models, samples, device: torch.device,
             pred = rt.predict_bev(bev)
             pred.timings_ms = {"voxelize": vox, **pred.timings_ms}
             return pred
+        many.runtime = rt
         return many, extra
     model = reference_model(models, name, spec.dtype, device)
     ref = reference_fn(model, name)
@@ -405,6 +413,21 @@ class Guard:
         return out
 
 
+def stage_pass(fn, rt, n: int, device: torch.device) -> list[dict]:
+    """timings_ms of n frames (after 2 warm-ups) with rt.profile on (restored after)."""
+    old, rt.profile = rt.profile, True
+    try:
+        for _ in range(2):
+            fn()
+        out = []
+        for _ in range(n):
+            torch.cuda.synchronize(device)
+            out.append(dict(fn().timings_ms))
+        return out
+    finally:
+        rt.profile = old
+
+
 def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, device: torch.device,
               frames: int, warmup: int, compile_timeout: float | None, verbose: bool = True) -> list[dict]:
     """All implementations of one (model, batch): rows (frame + ours' stage rows)."""
@@ -433,7 +456,7 @@ def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, 
                 r["correctness_error"] = _err(e)
         rows.append(r)
         if not error and stages:
-            rows.extend(_stage_rows(base, stages, batch))
+            rows.extend(_stage_rows({k: v for k, v in base.items() if k != "graph_log"}, stages, batch))
         if verbose:
             print(f"  {spec.impl:27s} {spec.dtype:5s} b{batch}: "
                   + (f"ERROR {error}" if error else f"median {r['median_ms']:.3f} ms")
@@ -468,6 +491,17 @@ def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, 
                 finally:
                     gc.enable()
                 peak = torch.cuda.max_memory_allocated(device) / 2**20
+                rt = getattr(fn, "runtime", None)
+                if rt is not None and hasattr(rt, "profile"):
+                    # Runtime(profile=False) does not synchronise between stages, so the timed
+                    # frames' timings_ms are host times; the stage rows come from a separate pass
+                    # with profile on (a synchronise after each stage), not from the timed frames.
+                    stages = stage_pass(fn, rt, min(frames, 50), device)
+                    extra["stage_timing"] = "profile pass (synchronised per stage)"
+                elif rt is not None:
+                    extra["stage_timing"] = "timed frames (Runtime synchronises per stage)"
+                if rt is not None and getattr(rt, "graph_log", None):
+                    extra["graph_log"] = list(rt.graph_log)[-5:]
                 finish(spec, ms, stages, extra, peak, last)
             except (Exception, CompileTimeout) as e:  # noqa: BLE001
                 if verbose and not isinstance(e, CompileTimeout):

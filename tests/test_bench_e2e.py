@@ -104,3 +104,58 @@ def test_fail_soft_and_report(tmp_path, capsys, monkeypatch):
     assert E2E.main(["--report", str(path)]) == 0
     out = capsys.readouterr().out
     assert "git=abc" in out and "ERROR: RuntimeError: no kernel" in out
+
+
+def test_cuda_branch_control_flow(monkeypatch):
+    """The CUDA branch of run_group on the CPU, torch.cuda's calls stubbed: warm-up and timed frame
+    counts, peak memory read once per impl, the profile pass of a Runtime with `profile`, and an
+    impl that raises in the middle (the others still run)."""
+    calls = {"sync": 0, "reset": 0, "frames": {}}
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda *a: calls.__setitem__("sync", calls["sync"] + 1))
+    monkeypatch.setattr(torch.cuda, "reset_peak_memory_stats",
+                        lambda *a: calls.__setitem__("reset", calls["reset"] + 1))
+    monkeypatch.setattr(torch.cuda, "max_memory_allocated", lambda *a: 3 * 2**20)
+    monkeypatch.setattr(torch.cuda, "empty_cache", lambda: None)
+    ref = (torch.zeros(1, 20, 2, 4, 4), torch.zeros(1, 4, 4, dtype=torch.bool), torch.zeros(1, 20, 2, 4, 4),
+           torch.zeros(1, 5, 4, 4), torch.zeros(1, 2, 4, 4))  # displacement, keep, increments, logits
+    monkeypatch.setattr(E2E, "reference_outputs", lambda *a: ref)
+
+    class Pred:
+        def __init__(self, profile):
+            self.displacement, self.keep_mask, self.increments = ref[0], ref[1], ref[2]
+            self.category_logits, self.state_logits = ref[3], ref[4]
+            self.timings_ms = {"voxelize": 1.0, "model": 5.0 if profile else 0.1, "postprocess": 1.0}
+
+    class RT:
+        profile, cuda_graph, graph_log = False, True, ["captured (1, 5, 4, 4, 13)"]
+
+    def fake_build(spec, *a, **k):
+        n = calls["frames"].setdefault(spec.impl, [0])
+        if spec.impl == "torch_eager_fp16":
+            def bad():
+                n[0] += 1
+                if n[0] > 3:
+                    raise RuntimeError("CUDA error: an illegal memory access")
+                return ref
+            return bad, {}
+        rt = RT()
+
+        def fn():
+            n[0] += 1
+            return Pred(rt.profile) if spec.kind == "ours" else ref
+        fn.runtime = rt if spec.kind == "ours" else None
+        return fn, {}
+    monkeypatch.setattr(E2E, "build", fake_build)
+    specs = [E2E.Impl("ours_fp16", "fp16", "ours"), E2E.Impl("torch_eager_fp16", "fp16", "eager"),
+             E2E.Impl("torch_eager_fp32", "fp32", "eager")]
+    rows = E2E.run_group("motionnet", 1, specs, None, [[]], torch.device("cuda"), 7, 10, None, False)
+    frames = {r["impl"]: r for r in rows if "stage" not in r}
+    assert frames["ours_fp16"]["frames"] == 7 and frames["ours_fp16"]["peak_mem_mb"] == 3.0
+    assert calls["frames"]["ours_fp16"][0] == 10 + 7 + 2 + 7  # warm-up, timed, profile warm-up + pass
+    stages = {r["stage"]: r for r in rows if "stage" in r}
+    assert stages["model"]["median_ms"] == 5.0 and stages["model"]["frames"] == 7  # the profile pass
+    assert frames["ours_fp16"]["graph_log"] == ["captured (1, 5, 4, 4, 13)"]
+    assert "profile" in frames["ours_fp16"]["stage_timing"]
+    assert frames["torch_eager_fp16"]["error"].startswith("RuntimeError: CUDA error")
+    assert frames["torch_eager_fp32"]["frames"] == 7 and frames["torch_eager_fp32"]["keep_mismatch"] == 0
+    assert calls["reset"] == 3  # reset_peak_memory_stats once per impl
