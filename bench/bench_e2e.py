@@ -28,7 +28,9 @@ of the points, kernel launches) that events would not see. CPU: the implementati
 shared. GC is off inside the timed frames. Compilation (first call) is timed separately
 ("compile_s"), bounded by --compile-timeout (a SIGALRM; on expiry the impl becomes an error row),
 and excluded. TF32 is off for every implementation (fp32 means fp32) unless an implementation's
-own setup turns it on; the row's "tf32" says what was in force while it was timed (CUDA).
+own setup turns it on (--eager-tf32: the fp32 baselines with PyTorch's default, cuDNN convolutions
+in TF32); the row's "tf32" says what was in force while it was timed. cuDNN benchmark mode is on
+(as in bench_kernels.py; --no-cudnn-benchmark), recorded as "cudnn_benchmark".
 
 Correctness: each impl's outputs (CPU: its last timed frame; CUDA: its last warm-up frame) against
 the fp32 eager reference on the same device: max |displacement difference| (the masked output, and
@@ -213,9 +215,10 @@ def batch_samples(inputs: list[list[np.ndarray]], batch: int) -> list[list[np.nd
 
 
 # -- building one implementation -------------------------------------------------------------------
-def _set_tf32(on: bool) -> None:
+def _set_tf32(on: bool, matmul: bool | None = None) -> None:
+    """cuDNN convolutions (and matmuls, unless `matmul` says otherwise) in TF32 or not."""
     if torch.cuda.is_available():
-        torch.backends.cuda.matmul.allow_tf32 = on
+        torch.backends.cuda.matmul.allow_tf32 = on if matmul is None else matmul
         torch.backends.cudnn.allow_tf32 = on
 
 
@@ -429,8 +432,11 @@ def stage_pass(fn, rt, n: int, device: torch.device) -> list[dict]:
 
 
 def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, device: torch.device,
-              frames: int, warmup: int, compile_timeout: float | None, verbose: bool = True) -> list[dict]:
-    """All implementations of one (model, batch): rows (frame + ours' stage rows)."""
+              frames: int, warmup: int, compile_timeout: float | None, verbose: bool = True,
+              eager_tf32: bool = False) -> list[dict]:
+    """All implementations of one (model, batch): rows (frame + ours' stage rows). eager_tf32: the
+    fp32 baselines (eager, compile) with PyTorch's default flags (cuDNN convolutions in TF32,
+    matmuls not) instead of strict fp32."""
     samples = batch_samples(inputs, batch)
     rows: list[dict] = []
     try:
@@ -469,7 +475,7 @@ def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, 
             stages: list[dict] = []
             extra: dict = {}
             try:
-                _set_tf32(False)
+                _set_tf32(eager_tf32 and spec.kind != "ours" and spec.dtype == "fp32", matmul=False)
                 if spec.kind == "compile":
                     torch._dynamo.reset()  # nothing of the previous compilation stays resident
                 fn, extra = build(spec, name, models, samples, device, compile_timeout)
@@ -551,7 +557,8 @@ def run(threads: int | None = 2, repeats: int | None = None, quick: bool = False
         models=MODELS, batches=(1, 8), impls: str | None = None, compile_: bool = True,
         compile_dtypes=None, compile_timeout: float | None = 300.0, warmup: int | None = None,
         checkpoint: str | None = None, inputs: list[str] | None = None, verbose: bool = True,
-        on_group: Callable[[list[dict]], None] | None = None) -> list[dict]:
+        on_group: Callable[[list[dict]], None] | None = None, cudnn_benchmark: bool = True,
+        eager_tf32: bool = False) -> list[dict]:
     """Rows of every (model, batch, impl). repeats: timed frames (default 200 CUDA, 20 CPU; quick:
     50 / 5). Also the suite's entry point (run(threads, repeats, quick, device=...))."""
     dev = torch.device(device)
@@ -560,6 +567,8 @@ def run(threads: int | None = 2, repeats: int | None = None, quick: bool = False
     if threads:
         torch.set_num_threads(threads)
     cuda = dev.type == "cuda"
+    if cuda:  # as bench_kernels.py: cuDNN picks its fastest algorithms (during the warm-up)
+        torch.backends.cudnn.benchmark = cudnn_benchmark
     frames = repeats or ((50 if quick else 200) if cuda else (5 if quick else 20))
     if warmup is None:
         warmup = (10 if quick else 20) if cuda else (1 if quick else 2)
@@ -578,7 +587,8 @@ def run(threads: int | None = 2, repeats: int | None = None, quick: bool = False
             if verbose:
                 print(f"frame.{name} batch {b} on {dev.type}: {len(specs)} implementations, "
                       f"{warmup} warm-up + {frames} timed frames", flush=True)
-            rows += run_group(name, b, specs, mdl, data, dev, frames, warmup, compile_timeout, verbose)
+            rows += run_group(name, b, specs, mdl, data, dev, frames, warmup, compile_timeout, verbose,
+                              eager_tf32)
             if on_group:
                 on_group(rows)
     return rows
@@ -764,6 +774,11 @@ def main(argv=None) -> int:
                     help="timed frames per impl (default 200 CUDA, 20 CPU; --quick 50 / 5)")
     ap.add_argument("--warmup", type=int, default=None,
                     help="untimed frames first (default 20 CUDA (at least 10), 2 CPU)")
+    ap.add_argument("--no-cudnn-benchmark", action="store_true",
+                    help="CUDA: leave torch.backends.cudnn.benchmark off (default: on for every impl)")
+    ap.add_argument("--eager-tf32", action="store_true",
+                    help="CUDA: the fp32 baselines with PyTorch's default flags (cuDNN convolutions "
+                         "in TF32) instead of strict fp32 (the row's tf32 field says which)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: 2 on CPU)")
     ap.add_argument("--quick", action="store_true", help="fewer frames")
     ap.add_argument("--checkpoint", help="a MotionNet or PriorMotion checkpoint instead of random weights")
@@ -817,7 +832,8 @@ def main(argv=None) -> int:
         rows = run(threads, args.frames, args.quick, args.device, models, batches, args.impls,
                    not args.no_compile, args.compile_dtypes.split(",") if args.compile_dtypes else None,
                    args.compile_timeout, args.warmup, args.checkpoint, args.inputs,
-                   on_group=write_json if args.json else None)
+                   on_group=write_json if args.json else None,
+                   cudnn_benchmark=not args.no_cudnn_benchmark, eager_tf32=args.eager_tf32)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -18,7 +18,7 @@ KEYS = {"name", "impl", "device", "dtype", "batch", "median_ms", "p90_ms", "p99_
 def test_cpu_run_json_schema(tmp_path, capsys):
     path, md = tmp_path / "e2e.json", tmp_path / "cpu.md"
     assert cli(["bench", "--e2e", "--models", "motionnet", "--batches", "1", "--frames", "2",
-                "--warmup", "1", "--no-compile", "--impls", "ours_bf16,torch_eager_bf16",
+                "--warmup", "0", "--no-compile", "--impls", "ours_bf16,torch_eager_bf16",
                 "--threads", "2", "--json", str(path), "--markdown", str(md)]) == 0
     recs = json.loads(path.read_text())
     assert recs[0]["name"] == "environment" and {"torch", "git"} <= set(recs[0]["env"])
