@@ -608,12 +608,13 @@ def _label(r: dict) -> str:
 
 
 def ratio_lines(rows: list[dict]) -> list[str]:
-    """For every ours row: each baseline's median / ours' median, same (model, batch)."""
+    """For every ours row: each baseline's median / ours' median, same (model, batch) and same run
+    (the "run" of the JSON records: rows merged by --report from several calls are not mixed)."""
     fr = [r for r in frame_rows(rows) if r.get("median_ms")]
     out = []
     for o in (r for r in fr if r["impl"].startswith("ours_")):
         base = [r for r in fr if r["name"] == o["name"] and r["batch"] == o["batch"]
-                and not r["impl"].startswith("ours_")]
+                and not r["impl"].startswith("ours_") and r.get("run") == o.get("run")]
         if base:
             out.append(f"{o['name']} b{o['batch']} {o['impl']} ({o['median_ms']:.3f} ms) is "
                        + ", ".join(f"{b['median_ms'] / o['median_ms']:.2f}x {_label(b)}" for b in base))
@@ -634,11 +635,22 @@ def correctness_lines(rows: list[dict]) -> list[str]:
     return out
 
 
-def _find(fr, name, batch, impl, dtype=None):
-    for r in fr:
-        if r["name"] == name and r["batch"] == batch and r["impl"] == impl and (dtype is None or r["dtype"] == dtype):
-            return r
-    return None
+def _find(fr, name, batch, impl, dtype=None, run=None):
+    """The matching row, of the same run as `run` where there is one (else the last)."""
+    hits = [r for r in fr if r["name"] == name and r["batch"] == batch and r["impl"] == impl
+            and (dtype is None or r["dtype"] == dtype)]
+    same = [r for r in hits if r.get("run") == run]
+    return (same or hits or [None])[-1]
+
+
+def _pair(fr, name, batch, ours_impl, impl, dtype=None):
+    """(ours row, baseline row, same_run): a pair from one run where any run has both."""
+    for o in reversed([r for r in fr if r["name"] == name and r["batch"] == batch and r["impl"] == ours_impl]):
+        b = _find(fr, name, batch, impl, dtype, o.get("run"))
+        if b is not None and b.get("run") == o.get("run"):
+            return o, b, True
+    o, b = _find(fr, name, batch, ours_impl), _find(fr, name, batch, impl, dtype)
+    return o, b, False
 
 
 def goal_lines(rows: list[dict], goal_precision: str = "fp16") -> list[str]:
@@ -657,17 +669,19 @@ def goal_lines(rows: list[dict], goal_precision: str = "fp16") -> list[str]:
             out.append(f"goal frame.{name} b1 ours_{goal_precision} <= {goal} ms: "
                        f"{o['median_ms']:.3f} ms, {'met' if ok else 'NOT met'}")
             for impl, factor in GOAL_VS.items():
-                b = _find(fc, f"frame.{name}", 1, impl, goal_precision if impl == "torch_compile" else None)
+                o2, b, same = _pair(fc, f"frame.{name}", 1, f"ours_{goal_precision}", impl,
+                                    goal_precision if impl == "torch_compile" else None)
                 if b is None:
                     out.append(f"goal frame.{name} b1 ours_{goal_precision} >= {factor:g}x {impl}: not measured")
                     continue
-                x = b["median_ms"] / o["median_ms"]
+                x = b["median_ms"] / o2["median_ms"]
                 out.append(f"goal frame.{name} b1 ours_{goal_precision} >= {factor:g}x {_label(b)}: "
-                           f"{x:.2f}x, {'met' if x >= factor else 'NOT met'}")
+                           f"{x:.2f}x, {'met' if x >= factor else 'NOT met'}"
+                           + ("" if same else " (ours and the baseline from different runs)"))
     if "cpu" in devs:
         fc = [r for r in fr if r["device"] == "cpu"]
         for o in (r for r in fc if r["impl"] in ("ours_fp32", "ours_bf16")):
-            b = _find(fc, o["name"], o["batch"], "torch_compile", o["dtype"])
+            b = _find(fc, o["name"], o["batch"], "torch_compile", o["dtype"], o.get("run"))
             if b is None:
                 out.append(f"goal {o['name']} b{o['batch']} {o['impl']} faster than torch_compile "
                            f"({o['dtype']}): not measured")
@@ -816,13 +830,15 @@ def main(argv=None) -> int:
         if m not in MODELS:
             ap.error(f"unknown model {m!r}; choose from {MODELS}")
     env = environment()
+    run_id = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     old = []
     if args.json and args.append and Path(args.json).exists():
         old = [r for r in json.loads(Path(args.json).read_text()) if r.get("name") != "environment"]
 
     def write_json(rows: list[dict]) -> int:  # after every (model, batch): a killed run keeps those
-        recs = [{"name": "environment", "env": env, "command": command,
-                 "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        for r in rows:
+            r.setdefault("run", run_id)
+        recs = [{"name": "environment", "env": env, "command": command, "run": run_id,
                  "inputs": args.inputs or [str(SAMPLE)]}] + old + rows
         tmp = Path(str(args.json) + ".tmp")
         tmp.write_text(json.dumps(recs, indent=1, default=str))

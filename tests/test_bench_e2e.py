@@ -81,6 +81,17 @@ def test_goal_checks_cuda_and_cpu():
     lines = "\n".join(E2E.goal_lines(cpu))
     assert "frame.motionnet b1 ours_fp32 faster than torch_compile (fp32, freezing): 1.20x, met" in lines
     assert "frame.motionnet b8 ours_bf16 faster than torch_compile (bf16, freezing): 0.67x, NOT met" in lines
+    # rows merged from several calls (--report): pairs from one run first, else marked as mixed
+    runs = [_row("motionnet", "ours_fp16", "fp16", 1.0, run="a"), _row("motionnet", "torch_eager_fp32", "fp32", 20.0, run="a"),
+            _row("motionnet", "ours_fp16", "fp16", 0.5, run="b"), _row("motionnet", "torch_compile", "fp16", 2.0, run="b"),
+            _row("motionnet", "torch_eager_fp32", "fp32", 4.0, run="c")]
+    lines = "\n".join(E2E.goal_lines(runs))
+    assert "torch_compile(fp16): 4.00x, met" in lines and "torch_eager_fp32: 20.00x, met" in lines
+    assert "different runs" not in lines
+    assert E2E.ratio_lines(runs) == ["frame.motionnet b1 ours_fp16 (1.000 ms) is 20.00x torch_eager_fp32",
+                                     "frame.motionnet b1 ours_fp16 (0.500 ms) is 4.00x torch_compile(fp16)"]
+    mixed = "\n".join(E2E.goal_lines(runs[2:]))
+    assert "torch_eager_fp32: 8.00x, NOT met (ours and the baseline from different runs)" in mixed
     ratios = "\n".join(E2E.ratio_lines(rows))
     assert "3.75x torch_compile(fp16)" in ratios and "8.75x torch_eager_fp32" in ratios
     table = E2E.format_table(rows)
