@@ -751,6 +751,12 @@ def report(rows: list[dict], env: dict | None, goal_precision: str = "fp16") -> 
     for r in frame_rows(rows):
         if r.get("note"):
             print(f"note {r['name']} b{r['batch']} {r['impl']}: {r['note']}")
+        if "compile_s" in r:
+            print(f"compile {r['name']} b{r['batch']} {_label(r)} ({r.get('compile_mode')}): "
+                  f"{r['compile_s']:.1f} s, {r.get('graphs')} graph(s)"
+                  + (f", {r['cudagraph_skips']} CUDA-graph skip(s)" if "cudagraph_skips" in r else ""))
+        if r.get("graph_log"):
+            print(f"graph log {r['name']} b{r['batch']} {r['impl']}: " + " | ".join(map(str, r["graph_log"])))
 
 
 def read_records(paths: list[str]) -> tuple[list[dict], dict | None]:
