@@ -1,11 +1,13 @@
 # SPDX-License-Identifier: Apache-2.0
-"""The C++ engine (csrc/engine/) seen from Python: today its MotionNet stage on the CPU.
+"""The C++ engine (csrc/engine/) seen from Python: its MotionNet on the CPU or a CUDA device.
 
-``CppMotionNetPlan(model_or_state_dict, precision)`` is a drop-in for
+``CppMotionNetPlan(model_or_state_dict, dtype, device)`` is a drop-in for
 :class:`priormotion_rt.frozen.FrozenMotionNet` (``__call__(bev) -> (features, increments, class
-logits, state logits)``) that runs the same frozen plan in C++ (bit-identical outputs: the same ops
-in the same order), with the GIL released and the engine's own thread-safety (one engine shared by
-threads is serialised). C++ hosts use the same class, ``priormotion::engine::MotionNetCpuEngine``.
+logits, state logits)``) that runs the same frozen plan in C++ (on the CPU bit-identical outputs:
+the same ops in the same order), with the GIL released and the engine's own thread-safety (one
+engine shared by threads is serialised). ``frame(bev)`` runs the whole MotionNet frame to the
+masked outputs; on CUDA it is one CUDA-graph replay on the current stream. C++ hosts use the same
+class, ``priormotion::engine::MotionNetEngine``.
 """
 from __future__ import annotations
 
@@ -16,28 +18,50 @@ import torch
 from priormotion_rt import _native
 
 _PRECISION = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}
+STAGE1_PREFIXES = ("stpn", "cell_classify", "motion_pred", "state_classify")
 
 
-def available() -> bool:
-    """Whether the loaded extension has the C++ MotionNet CPU engine."""
-    return _native.available() and hasattr(_native._C, "MotionNetCpuEngine")
+def available(device: str | torch.device = "cpu") -> bool:
+    """Whether the loaded extension has the C++ MotionNet engine for `device`."""
+    if not (_native.available() and hasattr(_native._C, "MotionNetEngine")):
+        return False
+    return torch.device(device).type == "cpu" or bool(_native._C.build_info()["with_cuda"])
 
 
 class CppMotionNetPlan:
     """The C++ engine's MotionNet plan, built from a MotionNet/PriorMotion module or a state dict
-    (stage-1 keys: stpn.*, cell_classify.*, motion_pred.*, state_classify.*)."""
+    (stage-1 keys: stpn.*, cell_classify.*, motion_pred.*, state_classify.*).
 
-    def __init__(self, model: torch.nn.Module | Mapping[str, torch.Tensor], dtype: torch.dtype):
-        if not available():
-            raise RuntimeError("the loaded priormotion_rt._C has no C++ engine (rebuild the extension)")
+    tf32: CUDA float32 convolutions on TF32 tensor cores; cuda_graph: frame() captures one CUDA
+    graph per input shape (__call__ never captures: it may itself run inside a caller's capture).
+    """
+
+    def __init__(self, model: torch.nn.Module | Mapping[str, torch.Tensor], dtype: torch.dtype,
+                 device: str | torch.device = "cpu", tf32: bool = False, cuda_graph: bool = True,
+                 threshold: float = 0.2):
+        self.device = torch.device(device)
+        if not available(self.device):
+            raise RuntimeError(f"the loaded priormotion_rt._C has no C++ engine for {self.device} "
+                               "(rebuild the extension; PRIORMOTION_CUDA=1 for CUDA)")
         if dtype not in _PRECISION:
             raise ValueError(f"dtype must be one of {list(_PRECISION)}, got {dtype}")
+        if self.device.type == "cuda" and self.device.index is None:
+            self.device = torch.device("cuda", torch.cuda.current_device())
         sd = model.state_dict() if isinstance(model, torch.nn.Module) else model
         # float32 (or better) weights as given; the engine folds BN in float64 and casts once.
-        sd = {k: v.detach().cpu() for k, v in sd.items()
-              if k.split(".", 1)[0] in ("stpn", "cell_classify", "motion_pred", "state_classify")}
+        sd = {k: v.detach().cpu() for k, v in sd.items() if k.split(".", 1)[0] in STAGE1_PREFIXES}
         self.dtype = dtype
-        self._engine = _native._C.MotionNetCpuEngine(sd, _PRECISION[dtype], None)
+        precision = "tf32" if tf32 else _PRECISION[dtype]
+        self._engine = _native._C.MotionNetEngine(sd, precision, str(self.device), None,
+                                                  cuda_graph, float(threshold))
 
     def __call__(self, bev: torch.Tensor):
         return self._engine.run_with_features(bev)
+
+    def frame(self, bev: torch.Tensor, copy_outputs: bool = True):
+        """bev -> (displacement, keep_mask, increments, class logits, state logits), float32."""
+        return self._engine.run_frame(bev, copy_outputs)
+
+    def report(self) -> list[str]:
+        """What runs where (library routine or our kernel, per layer group; captured graphs)."""
+        return list(self._engine.report())

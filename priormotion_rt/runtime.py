@@ -13,6 +13,7 @@ post-processing are native ops. ``native_kernels=False`` runs the plain referenc
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 import time
@@ -23,6 +24,7 @@ import torch
 
 from priormotion_rt import checkpoint as ckpt
 from priormotion_rt import engine
+from priormotion_rt.cuda_graph import GraphedFrame, PinnedStaging
 from priormotion_rt.engine import CppMotionNetPlan
 from priormotion_rt.frozen import (FrozenFSD, FrozenLocalMotion, FrozenMotionNet,
                                    FrozenPatternBranch, FrozenTSA, supports_packing)
@@ -61,8 +63,8 @@ class Prediction:
 
 
 class _Timer:
-    def __init__(self, device: torch.device, timings: dict[str, float]):
-        self.device, self.timings = device, timings
+    def __init__(self, device: torch.device, timings: dict[str, float], sync: bool = True):
+        self.device, self.timings, self.sync = device, timings, sync
 
     def __call__(self, name: str):
         timer = self
@@ -72,7 +74,7 @@ class _Timer:
                 self.t0 = time.perf_counter()
 
             def __exit__(self, *exc):
-                if timer.device.type == "cuda":
+                if timer.device.type == "cuda" and timer.sync:
                     torch.cuda.synchronize(timer.device)
                 timer.timings[name] = (time.perf_counter() - self.t0) * 1e3
 
@@ -97,18 +99,23 @@ class Runtime:
     checkpoint: a path, a LoadedCheckpoint, or an nn.Module (MotionNet / PriorMotion) to wrap;
     precision: fp32 | tf32 (CUDA matmul/conv in TF32) | fp16 | bf16 (weights and activations);
     threads: CPU threads for torch (None leaves torch's setting);
-    native_kernels: the frozen CPU plan of the MotionNet stage, and PriorMotion's attention cores
-        and SGRU rollout as priormotion ops (False: the plain PyTorch reference model throughout).
+    native_kernels: the C++ engine's MotionNet stage, and PriorMotion's attention cores and SGRU
+        rollout as priormotion ops (False: the plain PyTorch reference model throughout);
+    cuda_graph: on CUDA, replay one captured graph per frame shape (see the module doc);
+    profile: on CUDA, synchronise after each stage so that timings_ms are GPU times.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | ckpt.LoadedCheckpoint | torch.nn.Module,
                  device: str | torch.device = "cpu", precision: str = "fp32",
-                 threads: int | None = None, native_kernels: bool = True):
+                 threads: int | None = None, native_kernels: bool = True,
+                 cuda_graph: bool = True, profile: bool = False):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.device = torch.device(device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise RuntimeError(f"device={device!r} but torch sees no CUDA device")
+        if self.device.type == "cuda" and self.device.index is None:
+            self.device = torch.device("cuda", torch.cuda.current_device())
         if self.device.type not in ("cpu", "cuda"):
             raise ValueError(f"device must be cpu or cuda, got {device!r}")
         if precision == "tf32" and self.device.type != "cuda":
@@ -130,7 +137,15 @@ class Runtime:
         # The frozen plans fold BN from the weights as given (float32 or better), before the cast.
         self.plan = fsd_plan = tsa_plan = local_plan = None
         branch_plans = [None, None]
-        if native_kernels and supports_packing(self.device, self.dtype):
+        cuda = self.device.type == "cuda"
+        self.cuda_graph, self.profile = cuda and cuda_graph, profile
+        self._graphs: dict[tuple, GraphedFrame | None] = {}
+        self.graph_log: list[str] = []
+        self._staging: list[PinnedStaging] | None = [] if cuda else None
+        if native_kernels and cuda and engine.available(self.device):
+            self.plan = CppMotionNetPlan(model, self.dtype, self.device, tf32=precision == "tf32",
+                                         cuda_graph=cuda_graph)
+        elif native_kernels and supports_packing(self.device, self.dtype):
             # The C++ engine's MotionNet plan where the build has it (the same ops and order as
             # the Python FrozenMotionNet, bit-identical, without the Python overhead).
             self.plan = (CppMotionNetPlan(model, self.dtype) if engine.available()
@@ -180,9 +195,57 @@ class Runtime:
         """bev (B, 5, H, W, 13) -> Prediction. samples=K > 0 adds K seeded hypotheses (PriorMotion)."""
         return self._run(bev, samples, seed, use_prior, {})
 
+    def _flags(self):
+        """cuDNN/cuBLAS TF32 on exactly for precision='tf32' (torch's cuDNN default is on)."""
+        if self.device.type != "cuda":
+            return contextlib.nullcontext()
+        tf32 = self.precision == "tf32"
+        stack = contextlib.ExitStack()
+        stack.enter_context(torch.backends.cudnn.flags(enabled=True, benchmark=True,
+                                                       deterministic=False, allow_tf32=tf32))
+        old = torch.backends.cuda.matmul.allow_tf32
+        torch.backends.cuda.matmul.allow_tf32 = tf32
+        stack.callback(setattr, torch.backends.cuda.matmul, "allow_tf32", old)
+        return stack
+
+    def _frame(self, bev: torch.Tensor, use_prior: bool) -> tuple[torch.Tensor, ...]:
+        """grid -> (displacement, keep, increments, class logits, state logits), no samples."""
+        if self.kind == ckpt.KIND_MOTIONNET:
+            if isinstance(self.plan, CppMotionNetPlan) and self.device.type == "cuda":
+                return self.plan.frame(bev)  # one graph replay inside the engine
+            inc, cls, state = self.plan(bev)[1:] if self.plan is not None else self.model(bev)
+            inc = inc.reshape(bev.shape[0], NUM_FUTURE_STEPS, 2, *bev.shape[2:4])
+        else:
+            out = self.model(bev, samples=0, use_prior=use_prior)
+            inc, cls, state = out.increments, out.class_logits, out.state_logits
+        inc, cls, state = inc.float(), cls.float(), state.float()
+        disp, keep = motion_postprocess(inc, cls, state)
+        return disp, keep, inc, cls, state
+
+    def _graphed_frame(self, bev: torch.Tensor, use_prior: bool) -> tuple[torch.Tensor, ...] | None:
+        """The frame as one graph replay, or None where it cannot be captured (logged once)."""
+        if self.kind == ckpt.KIND_MOTIONNET and isinstance(self.plan, CppMotionNetPlan):
+            return None  # the C++ engine captures and replays MotionNet frames itself
+        key = (tuple(bev.shape), bev.dtype, use_prior)
+        if key not in self._graphs:
+            try:
+                self._graphs[key] = GraphedFrame(lambda x: self._frame(x, use_prior), bev)
+                self.graph_log.append(f"CUDA graph captured for bev {list(bev.shape)} {bev.dtype}")
+            except Exception as e:  # noqa: BLE001 - any capture failure falls back to eager
+                self._graphs[key] = None
+                self.graph_log.append(f"CUDA graph capture failed for bev {list(bev.shape)} "
+                                      f"{bev.dtype}, running eagerly: {type(e).__name__}: {e}")
+        g = self._graphs[key]
+        return None if g is None else g(bev)
+
     def _run(self, bev: torch.Tensor, samples: int, seed: int | None, use_prior: bool,
              timings: dict[str, float]) -> Prediction:
-        timer = _Timer(self.device, timings)
+        with self._flags():
+            return self._run_flagged(bev, samples, seed, use_prior, timings)
+
+    def _run_flagged(self, bev: torch.Tensor, samples: int, seed: int | None, use_prior: bool,
+                     timings: dict[str, float]) -> Prediction:
+        timer = _Timer(self.device, timings, self.profile)
         if samples < 0:
             raise ValueError(f"samples must be >= 0, got {samples}")
         if self.kind == ckpt.KIND_MOTIONNET and (samples or not use_prior):
@@ -190,6 +253,14 @@ class Runtime:
         bev = self._check_bev(bev)
         b, _, h, w, _ = bev.shape
         hyp = None
+        if samples == 0 and self.device.type == "cuda":
+            with timer("frame"):  # model + post-processing in one replay (or one engine call)
+                out = self._graphed_frame(bev, use_prior) if self.cuda_graph else None
+                if out is None:
+                    out = self._frame(bev, use_prior)
+            disp, keep, inc, cls, state = out
+            self.last_timings = timings
+            return Prediction(disp, inc, cls, state, keep, None, dict(timings))
         with timer("model"):
             if self.kind == ckpt.KIND_MOTIONNET and self.plan is not None:
                 _, inc, cls, state = self.plan(bev)
@@ -206,6 +277,37 @@ class Runtime:
         return Prediction(disp, inc, cls, state, keep, None if hyp is None else hyp.float(),
                           dict(timings))
 
+    def _stage(self, sweeps: list, sample: int) -> list:
+        """On CUDA, host point arrays through pinned buffers (one set per batch slot)."""
+        if self._staging is None:
+            return sweeps
+        while len(self._staging) <= sample:
+            self._staging.append(PinnedStaging(self.device))
+        return self._staging[sample].to_device(sweeps)
+
+    def predict_many(self, samples_sweeps: Sequence[Sequence[Any]], transforms: Any = None,
+                     samples: int = 0, seed: int | None = None) -> Prediction:
+        """A batch of B samples from raw points: B sequences of 5 point arrays (each as for
+        :meth:`predict`); transforms: None or B (5, 4, 4) poses. Returns a Prediction of batch B."""
+        if isinstance(samples_sweeps, (str, bytes)) or not hasattr(samples_sweeps, "__len__"):
+            raise TypeError("samples_sweeps must be a sequence of samples, each 5 point arrays")
+        if len(samples_sweeps) == 0:
+            raise ValueError("samples_sweeps must hold at least one sample, got an empty sequence")
+        if transforms is not None and len(transforms) != len(samples_sweeps):
+            raise ValueError(f"transforms must hold one (5, 4, 4) pose set per sample "
+                             f"({len(samples_sweeps)}), got {len(transforms)}")
+        for i, sweeps in enumerate(samples_sweeps):
+            if isinstance(sweeps, (str, bytes)) or not hasattr(sweeps, "__len__") or len(sweeps) != 5:
+                raise ValueError(f"samples_sweeps[{i}] must hold 5 point arrays (oldest first)")
+        timings: dict[str, float] = {}
+        with torch.inference_mode():
+            with _Timer(self.device, timings, self.profile)("voxelize"):
+                grid = torch.stack([voxelize(self._stage(list(sw), i),
+                                             None if transforms is None else transforms[i],
+                                             device=self.device)
+                                    for i, sw in enumerate(samples_sweeps)])
+            return self._run(grid, samples, seed, True, timings)
+
     def predict(self, sweeps: Sequence[Any], transforms: Any = None, samples: int = 0,
                 seed: int | None = None) -> Prediction:
         """One sample from raw points: 5 arrays (N_t, >=3) (numpy or torch), oldest first;
@@ -216,6 +318,6 @@ class Runtime:
             raise ValueError(f"sweeps must hold 5 point arrays (oldest first), got {len(sweeps)}")
         timings: dict[str, float] = {}
         with torch.inference_mode():
-            with _Timer(self.device, timings)("voxelize"):
-                grid = voxelize(list(sweeps), transforms, device=self.device)
+            with _Timer(self.device, timings, self.profile)("voxelize"):
+                grid = voxelize(self._stage(list(sweeps), 0), transforms, device=self.device)
             return self._run(grid[None], samples, seed, True, timings)

@@ -18,7 +18,7 @@ python -c "import pytest" 2>/dev/null || { python -m pip install -q --no-index -
 t0=$(date +%s)
 TORCH_CUDA_ARCH_LIST=9.0 PRIORMOTION_CUDA=1 python -m pip install --no-build-isolation --no-deps -e . > "$OUT/build.log" 2>&1 || { tail -60 "$OUT/build.log"; exit 1; }
 echo "build: $(( $(date +%s) - t0 )) s"; grep "priormotion-rt build" "$OUT/build.log"
-CHECKS="tools/gpu_check_ops.py tools/gpu_check_window_attention.py tools/gpu_check_sgru.py"
+CHECKS=${CHECKS:-"tools/gpu_check_ops.py tools/gpu_check_window_attention.py tools/gpu_check_sgru.py tools/gpu_check_engine.py"}
 if [[ " $MODE " == *" test "* ]]; then
   timeout ${TEST_TIMEOUT:-240} python -m pytest -q -m cuda -p no:cacheprovider ${TESTS:-tests} 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
   [ -n "${NO_CHECKS:-}" ] || for c in $CHECKS; do

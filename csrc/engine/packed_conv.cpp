@@ -6,7 +6,11 @@
 #include <ATen/ops/add.h>
 #include <ATen/ops/conv2d.h>
 #include <ATen/ops/conv3d.h>
+#include <ATen/ops/cudnn_convolution.h>
+#include <ATen/ops/cudnn_convolution_add_relu.h>
+#include <ATen/ops/cudnn_convolution_relu.h>
 #include <ATen/ops/relu.h>
+#include <ATen/Context.h>
 #include <c10/util/Exception.h>
 
 #include <string>
@@ -20,7 +24,7 @@ bool onednn_supports(at::ScalarType t) { return ops().supports(t); }
 
 PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>& bias,
                        std::vector<int64_t> stride, std::vector<int64_t> padding,
-                       at::ScalarType dtype)
+                       at::ScalarType dtype, c10::Device device, bool tf32)
     : stride_(std::move(stride)), padding_(std::move(padding)) {
   const int64_t dims = weight.dim() - 2;
   TORCH_CHECK(dims == 2 || dims == 3, "PackedConv: weight must be 4-D or 5-D, got ",
@@ -30,9 +34,53 @@ PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>
               "PackedConv: stride and padding need ", dims, " entries");
   dilation_.assign(dims, 1);
   format_ = dims == 2 ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::ChannelsLast3d;
-  weight_ = weight.to(dtype).contiguous(format_);
-  if (bias) bias_ = bias->to(dtype).contiguous();
-  onednn_ = weight_.device().is_cpu() && onednn_supports(dtype);
+  TORCH_CHECK(!tf32 || (device.is_cuda() && dtype == at::kFloat),
+              "PackedConv: TF32 is a CUDA float32 mode");
+  weight_ = weight.to(device, dtype).contiguous(format_);
+  if (bias) bias_ = bias->to(device, dtype).contiguous();
+  onednn_ = device.is_cpu() && onednn_supports(dtype);
+  cuda_ = device.is_cuda();
+  tf32_ = tf32;
+}
+
+std::string PackedConv::describe() const {
+  if (onednn_) return "oneDNN prepacked (mkldnn::_convolution_pointwise, ReLU/add post-ops)";
+  if (!cuda_) return "at::conv2d/conv3d (no oneDNN for this dtype)";
+  const std::string prec = tf32_ ? "TF32" : c10::toString(weight_.scalar_type());
+  if (weight_.scalar_type() != at::kFloat && cuda_fused_)
+    return "cuDNN fused conv+bias(+add)+ReLU where ReLU follows, " + prec + ", channels-last";
+  std::string d = "cuDNN conv, " + prec + ", channels-last, then bias/add/ReLU";
+  if (!unfused_why_.empty()) d += " (fused form refused: " + unfused_why_ + ")";
+  return d;
+}
+
+at::Tensor PackedConv::run_cuda(const at::Tensor& x_in, bool relu,
+                                const std::optional<at::Tensor>& add) {
+  TORCH_CHECK(x_in.device() == weight_.device(), "PackedConv: input on ", x_in.device(),
+              ", weights on ", weight_.device());
+  const at::Tensor x = x_in.contiguous(format_);
+  if (relu && cuda_fused_ && weight_.scalar_type() != at::kFloat) {
+    try {
+      if (add)
+        return at::cudnn_convolution_add_relu(x, weight_, add->contiguous(format_), 1.0, bias_,
+                                              stride_, padding_, dilation_, 1);
+      return at::cudnn_convolution_relu(x, weight_, bias_, stride_, padding_, dilation_, 1);
+    } catch (const c10::Error& e) {
+      cuda_fused_ = false;
+      unfused_why_ = e.what_without_backtrace();
+      unfused_why_ = unfused_why_.substr(0, unfused_why_.find('\n'));
+    }
+  }
+  at::Tensor y = at::cudnn_convolution(x, weight_, padding_, stride_, dilation_, 1,
+                                       at::globalContext().benchmarkCuDNN(),
+                                       /*deterministic=*/false, /*allow_tf32=*/tf32_);
+  if (bias_) {
+    std::vector<int64_t> shape(y.dim(), 1);
+    shape[1] = -1;
+    y.add_(bias_->view(shape));
+  }
+  if (add) y.add_(*add);
+  return relu ? y.relu_() : y;
 }
 
 const at::Tensor& PackedConv::pack(const at::Tensor& x) {
@@ -47,6 +95,7 @@ at::Tensor PackedConv::operator()(const at::Tensor& x_in, bool relu,
                                   const std::optional<at::Tensor>& add) {
   TORCH_CHECK(x_in.scalar_type() == weight_.scalar_type(), "PackedConv: input dtype ",
               x_in.scalar_type(), " != the engine's ", weight_.scalar_type());
+  if (cuda_) return run_cuda(x_in, relu, add);
   if (!onednn_) {
     at::Tensor y = weight_.dim() == 4
                        ? at::conv2d(x_in, weight_, bias_, stride_, padding_)

@@ -3,13 +3,20 @@
 // BatchNorm folded in float64 and rounded once, the weight reordered once per input shape into
 // oneDNN's layout (mkldnn::_reorder_convolution_weight) and run as mkldnn::_convolution_pointwise
 // with ReLU and/or a residual add as post-ops; at::conv2d/conv3d where oneDNN lacks the dtype.
+// On CUDA: channels-last weights for cuDNN; fp16/bf16 with ReLU run as cuDNN's fused
+// convolution + bias (+ residual) + ReLU (at::cudnn_convolution_relu / _add_relu); fp32 runs
+// at::cudnn_convolution with TF32 explicitly on or off (the engine's precision, not the process's
+// global flag), then bias/add/ReLU. If cuDNN refuses the fused form for a shape, the first call
+// falls back to the unfused one for good and describe() says why.
 // Not thread-safe by itself: the pack cache fills on first use of a shape (the engine serialises).
 #pragma once
 
 #include <ATen/core/Tensor.h>
+#include <c10/core/Device.h>
 
 #include <map>
 #include <optional>
+#include <string>
 #include <vector>
 
 namespace priormotion::engine {
@@ -19,21 +26,28 @@ class PackedConv {
   PackedConv() = default;
   // weight (Cout, Cin, k...) and bias (Cout,) in float64 (folded); 2-D or 3-D.
   PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>& bias,
-             std::vector<int64_t> stride, std::vector<int64_t> padding, at::ScalarType dtype);
+             std::vector<int64_t> stride, std::vector<int64_t> padding, at::ScalarType dtype,
+             c10::Device device = c10::Device(c10::kCPU), bool tf32 = false);
 
   // act(conv(x) + bias [+ add]); x in the engine's dtype; channels-last output.
   at::Tensor operator()(const at::Tensor& x, bool relu, const std::optional<at::Tensor>& add = {});
 
   int64_t out_channels() const { return weight_.size(0); }
+  // Which library routine runs this convolution (for the engine's report).
+  std::string describe() const;
 
  private:
   const at::Tensor& pack(const at::Tensor& x);
+  at::Tensor run_cuda(const at::Tensor& x, bool relu, const std::optional<at::Tensor>& add);
 
   at::Tensor weight_;
   std::optional<at::Tensor> bias_;
   std::vector<int64_t> stride_, padding_, dilation_;
   at::MemoryFormat format_ = at::MemoryFormat::ChannelsLast;
   bool onednn_ = false;
+  bool cuda_ = false, tf32_ = false;
+  bool cuda_fused_ = true;    // fp16/bf16 + ReLU: cuDNN's fused form until it refuses a shape
+  std::string unfused_why_;  // cuDNN's message when it did
   std::map<std::vector<int64_t>, at::Tensor> packs_;
 };
 

@@ -8,7 +8,7 @@
 #include <optional>
 #include <string>
 
-#include "engine/motionnet_cpu.h"
+#include "engine/motionnet_engine.h"
 
 namespace {
 
@@ -22,13 +22,6 @@ std::string cpu_isa_compiled() {
 #else
   return "baseline";
 #endif
-}
-
-at::ScalarType parse_precision(const std::string& p) {
-  if (p == "fp32") return at::kFloat;
-  if (p == "bf16") return at::kBFloat16;
-  if (p == "fp16") return at::kHalf;
-  TORCH_CHECK(false, "precision must be 'fp32', 'bf16' or 'fp16', got '", p, "'");
 }
 
 pybind11::dict build_info() {
@@ -52,28 +45,63 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "PriorMotion-RT native core: build information (ops register via torch.library)";
   m.def("build_info", &build_info, "How this extension was built: CUDA, compiler, ISA, OpenMP.");
 
-  using priormotion::engine::MotionNetCpuEngine;
-  pybind11::class_<MotionNetCpuEngine>(
-      m, "MotionNetCpuEngine",
-      "The C++ engine's frozen MotionNet plan on the CPU (csrc/engine/motionnet_cpu.h). "
-      "run(bev) -> (increments (B, 20, 2, H, W), class logits, state logits). Thread-safe "
-      "(serialised); the GIL is released while it runs.")
-      .def(pybind11::init([](const std::string& path, const std::string& precision) {
-             return MotionNetCpuEngine::from_file(path, parse_precision(precision));
+  using priormotion::engine::EngineOptions;
+  using priormotion::engine::MotionNetEngine;
+  auto options = [](const std::string& precision, const std::string& device,
+                    std::optional<bool> phase_decoder, bool cuda_graph, double threshold) {
+    EngineOptions o = priormotion::engine::engine_options(precision, device);
+    o.phase_decoder = phase_decoder;
+    o.cuda_graph = cuda_graph;
+    o.threshold = threshold;
+    return o;
+  };
+  pybind11::class_<MotionNetEngine>(
+      m, "MotionNetEngine",
+      "The C++ engine's frozen MotionNet plan (csrc/engine/motionnet_engine.h) on the CPU or a CUDA "
+      "device. run(bev) -> (increments (B, 20, 2, H, W), class logits, state logits); "
+      "run_frame(bev) -> (displacement, keep_mask, increments, class logits, state logits), on CUDA "
+      "one captured graph replay per frame. Thread-safe (serialised); the GIL is released while it "
+      "runs.")
+      .def(pybind11::init([options](const std::string& path, const std::string& precision,
+                                    const std::string& device, std::optional<bool> phase_decoder,
+                                    bool cuda_graph, double threshold) {
+             return MotionNetEngine::from_file(
+                 path, options(precision, device, phase_decoder, cuda_graph, threshold));
            }),
            pybind11::arg("checkpoint"), pybind11::arg("precision") = "fp32",
+           pybind11::arg("device") = "cpu", pybind11::arg("phase_decoder") = std::nullopt,
+           pybind11::arg("cuda_graph") = true, pybind11::arg("threshold") = 0.2,
            "Load a MotionNet checkpoint file (official training dict or state dict) in C++.")
-      .def(pybind11::init([](const std::map<std::string, at::Tensor>& state_dict,
-                             const std::string& precision, std::optional<bool> phase_decoder) {
-             return std::make_unique<MotionNetCpuEngine>(state_dict, parse_precision(precision),
-                                                         phase_decoder);
+      .def(pybind11::init([options](const std::map<std::string, at::Tensor>& state_dict,
+                                    const std::string& precision, const std::string& device,
+                                    std::optional<bool> phase_decoder, bool cuda_graph,
+                                    double threshold) {
+             return std::make_unique<MotionNetEngine>(
+                 state_dict, options(precision, device, phase_decoder, cuda_graph, threshold));
            }),
            pybind11::arg("state_dict"), pybind11::arg("precision") = "fp32",
-           pybind11::arg("phase_decoder") = std::nullopt)
-      .def("run", &MotionNetCpuEngine::run, pybind11::arg("bev"),
+           pybind11::arg("device") = "cpu", pybind11::arg("phase_decoder") = std::nullopt,
+           pybind11::arg("cuda_graph") = true, pybind11::arg("threshold") = 0.2)
+      .def("run", &MotionNetEngine::run, pybind11::arg("bev"),
            pybind11::call_guard<pybind11::gil_scoped_release>())
-      .def("features", &MotionNetCpuEngine::features, pybind11::arg("bev"),
+      .def("features", &MotionNetEngine::features, pybind11::arg("bev"),
            pybind11::call_guard<pybind11::gil_scoped_release>())
-      .def("run_with_features", &MotionNetCpuEngine::run_with_features, pybind11::arg("bev"),
-           pybind11::call_guard<pybind11::gil_scoped_release>());
+      .def("run_with_features", &MotionNetEngine::run_with_features, pybind11::arg("bev"),
+           pybind11::call_guard<pybind11::gil_scoped_release>())
+      .def(
+          "run_frame",
+          [](MotionNetEngine& e, const at::Tensor& bev, bool copy_outputs) {
+            // The caller's current stream (torch.cuda.stream(...) in Python) is the frame's stream.
+            auto f = e.run_frame(bev, std::nullopt, copy_outputs);
+            return std::make_tuple(f.displacement, f.keep_mask, f.increments, f.class_logits,
+                                   f.state_logits);
+          },
+          pybind11::arg("bev"), pybind11::arg("copy_outputs") = true,
+          pybind11::call_guard<pybind11::gil_scoped_release>())
+      .def("report", &MotionNetEngine::report,
+           pybind11::call_guard<pybind11::gil_scoped_release>())
+      .def_property_readonly("device", [](const MotionNetEngine& e) { return e.device().str(); })
+      .def_property_readonly("dtype", [](const MotionNetEngine& e) {
+        return std::string(c10::toString(e.dtype()));
+      });
 }

@@ -18,7 +18,7 @@
 #include <string>
 #include <vector>
 
-#include "engine/motionnet_cpu.h"
+#include "engine/motionnet_engine.h"
 #include "ops/ops.h"
 
 namespace {
@@ -45,7 +45,7 @@ int main(int argc, char** argv) {
   try {
     const std::string precision = argc > 8 ? argv[8] : "fp32";
     TORCH_CHECK(precision == "fp32" || precision == "bf16", "precision must be fp32 or bf16");
-    auto engine = priormotion::engine::MotionNetCpuEngine::from_file(
+    auto engine = priormotion::engine::MotionNetEngine::from_file(
         argv[1], precision == "fp32" ? at::kFloat : at::kBFloat16);
     std::vector<at::Tensor> sweeps;
     for (int i = 3; i < 8; ++i) sweeps.push_back(read_pcd_bin(argv[i]));

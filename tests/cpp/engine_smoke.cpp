@@ -8,16 +8,16 @@
 #include <fstream>
 #include <iostream>
 
-#include "engine/motionnet_cpu.h"
+#include "engine/motionnet_engine.h"
 
 int main(int argc, char** argv) {
   if (argc < 2 || !std::ifstream(argv[1]).good()) {
     std::cout << "engine_smoke: no checkpoint file given; skipped\n";
     return 77;
   }
-  using priormotion::engine::MotionNetCpuEngine;
+  using priormotion::engine::MotionNetEngine;
   for (at::ScalarType dtype : {at::kFloat, at::kBFloat16}) {
-    auto engine = MotionNetCpuEngine::from_file(argv[1], dtype);
+    auto engine = MotionNetEngine::from_file(argv[1], dtype);
     at::manual_seed(0);
     at::Tensor bev = at::rand({1, 5, 32, 48, 13}) < 0.05;
     auto [inc, cls, state] = engine->run(bev);

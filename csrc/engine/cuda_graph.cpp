@@ -1,0 +1,125 @@
+// SPDX-License-Identifier: Apache-2.0
+#include "engine/cuda_graph.h"
+
+#include <c10/util/Exception.h>
+
+#if PRIORMOTION_WITH_CUDA
+#include <ATen/cuda/CUDAEvent.h>
+#include <ATen/cuda/CUDAGraph.h>
+#include <ATen/ops/empty.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <cuda_runtime_api.h>
+
+#include <cstring>
+#include <optional>
+#endif
+
+namespace priormotion::engine {
+
+#if PRIORMOTION_WITH_CUDA
+
+bool cuda_built() { return true; }
+
+struct CudaGraphRunner::Impl {
+  at::cuda::CUDAGraph graph;
+  std::vector<at::Tensor> outputs;
+  c10::Device device{at::kCUDA};
+};
+
+CudaGraphRunner::CudaGraphRunner(const Fn& fn, c10::Device device, int warmup)
+    : impl_(std::make_unique<Impl>()) {
+  TORCH_CHECK(device.is_cuda(), "CudaGraphRunner: device must be CUDA, got ", device);
+  impl_->device = device;
+  c10::cuda::CUDAGuard guard(device);
+  // Capture needs a stream other than the legacy default one; it is ordered after the caller's
+  // current stream (whose work may have produced the static inputs) and the caller's stream after it.
+  at::cuda::CUDAStream caller = at::cuda::getCurrentCUDAStream(device.index());
+  at::cuda::CUDAStream side = at::cuda::getStreamFromPool(false, device.index());
+  at::cuda::CUDAEvent ready;
+  ready.record(caller);
+  ready.block(side);
+  {
+    c10::cuda::CUDAStreamGuard on_side(side);
+    for (int i = 0; i < warmup; ++i) fn();
+    side.synchronize();  // warm-up errors surface here, outside the capture
+    impl_->graph.capture_begin({0, 0}, cudaStreamCaptureModeThreadLocal);
+    try {
+      impl_->outputs = fn();
+    } catch (...) {
+      try {
+        impl_->graph.capture_end();
+      } catch (...) {
+      }
+      throw;
+    }
+    impl_->graph.capture_end();
+  }
+  at::cuda::CUDAEvent done;
+  done.record(side);
+  done.block(caller);
+}
+
+CudaGraphRunner::~CudaGraphRunner() = default;
+
+const std::vector<at::Tensor>& CudaGraphRunner::replay() {
+  c10::cuda::CUDAGuard guard(impl_->device);
+  impl_->graph.replay();  // on the current stream
+  return impl_->outputs;
+}
+
+const std::vector<at::Tensor>& CudaGraphRunner::outputs() const { return impl_->outputs; }
+
+struct PinnedStaging::Impl {
+  at::Tensor pinned;                      // uint8 page-locked bytes, grown as needed
+  std::optional<at::cuda::CUDAEvent> copied;  // the last copy out of `pinned`
+};
+
+PinnedStaging::PinnedStaging() : impl_(std::make_unique<Impl>()) {}
+PinnedStaging::~PinnedStaging() {
+  if (impl_ && impl_->copied) impl_->copied->synchronize();  // the DMA may still read the buffer
+}
+
+void PinnedStaging::copy(at::Tensor& dst, const at::Tensor& src_in) {
+  TORCH_CHECK(dst.is_cuda() && src_in.device().is_cpu(), "PinnedStaging: copies CPU -> CUDA");
+  TORCH_CHECK(dst.sizes() == src_in.sizes(), "PinnedStaging: shape ", src_in.sizes(), " != ",
+              dst.sizes());
+  const at::Tensor src = src_in.to(dst.scalar_type()).contiguous();
+  TORCH_CHECK(dst.is_contiguous(), "PinnedStaging: dst must be contiguous");
+  const int64_t bytes = src.numel() * static_cast<int64_t>(src.element_size());
+  if (impl_->copied) impl_->copied->synchronize();  // the previous DMA is done with the buffer
+  if (!impl_->pinned.defined() || impl_->pinned.numel() < bytes)
+    impl_->pinned = at::empty({bytes}, at::TensorOptions().dtype(at::kByte).pinned_memory(true));
+  std::memcpy(impl_->pinned.data_ptr(), src.data_ptr(), static_cast<size_t>(bytes));
+  c10::cuda::CUDAGuard guard(dst.device());
+  at::cuda::CUDAStream stream = at::cuda::getCurrentCUDAStream(dst.device().index());
+  C10_CUDA_CHECK(cudaMemcpyAsync(dst.data_ptr(), impl_->pinned.data_ptr(),
+                                 static_cast<size_t>(bytes), cudaMemcpyHostToDevice, stream));
+  if (!impl_->copied) impl_->copied.emplace();
+  impl_->copied->record(stream);
+}
+
+#else  // a CPU-only build
+
+bool cuda_built() { return false; }
+struct CudaGraphRunner::Impl {};
+CudaGraphRunner::CudaGraphRunner(const Fn&, c10::Device, int) {
+  TORCH_CHECK(false, "CUDA graphs: this priormotion build has no CUDA (rebuild with PRIORMOTION_CUDA=1)");
+}
+CudaGraphRunner::~CudaGraphRunner() = default;
+const std::vector<at::Tensor>& CudaGraphRunner::replay() {
+  C10_THROW_ERROR(Error, "CUDA graphs: this priormotion build has no CUDA");
+}
+const std::vector<at::Tensor>& CudaGraphRunner::outputs() const {
+  C10_THROW_ERROR(Error, "CUDA graphs: this priormotion build has no CUDA");
+}
+struct PinnedStaging::Impl {};
+PinnedStaging::PinnedStaging() = default;
+PinnedStaging::~PinnedStaging() = default;
+void PinnedStaging::copy(at::Tensor&, const at::Tensor&) {
+  TORCH_CHECK(false, "pinned staging: this priormotion build has no CUDA");
+}
+
+#endif
+
+}  // namespace priormotion::engine

@@ -1,0 +1,61 @@
+// SPDX-License-Identifier: Apache-2.0
+// CUDA graphs and pinned input staging for the engine, behind a header without CUDA includes so
+// that CPU-only builds (and hosts) compile it; in a build without CUDA every entry throws.
+//
+// CudaGraphRunner: the engine's fixed-shape frame is a few dozen library and kernel launches
+// (~50 for MotionNet, several hundred for PriorMotion) whose launch cost on the host is larger than
+// their GPU time at batch 1. Capturing them once and replaying the graph leaves one launch per
+// frame. The callable is run `warmup` times on a side stream first (cuDNN picks its algorithms
+// and allocates workspaces, lazy inits happen), then captured once (thread-local capture mode, so
+// other threads of the process may keep using CUDA). Its input tensors must be fixed buffers the
+// callable reads (the caller copies new inputs into them before replay); its outputs are the
+// graph's buffers, rewritten by every replay.
+//
+// PinnedStaging: host inputs go through one reusable page-locked buffer, so the host-to-device copy
+// is a true asynchronous DMA on the caller's stream; an event recorded after the copy is waited on
+// before the buffer is overwritten by the next call.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+#include <c10/core/Device.h>
+
+#include <functional>
+#include <memory>
+#include <vector>
+
+namespace priormotion::engine {
+
+// Whether this library was built with CUDA (graphs and staging work only then).
+bool cuda_built();
+
+class CudaGraphRunner {
+ public:
+  using Fn = std::function<std::vector<at::Tensor>()>;
+  CudaGraphRunner(const Fn& fn, c10::Device device, int warmup = 2);
+  ~CudaGraphRunner();
+  CudaGraphRunner(const CudaGraphRunner&) = delete;
+  CudaGraphRunner& operator=(const CudaGraphRunner&) = delete;
+
+  // Replays on the device's current stream; returns the graph's output buffers.
+  const std::vector<at::Tensor>& replay();
+  const std::vector<at::Tensor>& outputs() const;
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+class PinnedStaging {
+ public:
+  PinnedStaging();
+  ~PinnedStaging();
+  // dst (CUDA) <- src (CPU) on the current stream of dst's device, through the pinned buffer; returns
+  // without waiting for the copy.
+  void copy(at::Tensor& dst, const at::Tensor& src);
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace priormotion::engine

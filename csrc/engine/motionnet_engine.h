@@ -1,0 +1,109 @@
+// SPDX-License-Identifier: Apache-2.0
+// The C++ engine's MotionNet: the frozen plan of priormotion_rt/frozen/motionnet.py (on the CPU the
+// same ops in the same order, so the two agree bit for bit), built from a state dict with no
+// Python, on the CPU (oneDNN) or a CUDA device (cuDNN + our kernels, whole frame in a CUDA graph).
+//
+//   run(bev)       bev (B, 5, H, W, 13) bool/uint8/float on the engine's device ->
+//                  (increments (B, 20, 2, H, W), class logits (B, 5, H, W), state logits (B, 2, H, W)),
+//                  strided views of one channels-last head map in the engine's dtype.
+//   run_frame(bev) the whole frame to MotionNet's masked outputs (+ motion_postprocess), see Frame.
+//                  bev may be on the CPU for a CUDA engine (copied through pinned staging). On CUDA
+//                  (options.cuda_graph) the frame of each input shape/dtype is captured once in a CUDA
+//                  graph and replayed on the caller's stream (`stream`, else the current one); nothing
+//                  waits for the GPU.
+// Thread-safety: every entry holds the engine's mutex (pack caches and graphs fill on first use), so
+// threads sharing one engine are serialised; several engines in one process are independent. Use
+// one engine per thread to run in parallel.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+#include <c10/core/Device.h>
+#include <c10/core/Stream.h>
+
+#include <map>
+#include <memory>
+#include <mutex>
+#include <optional>
+#include <string>
+#include <tuple>
+#include <vector>
+
+#include "engine/cuda_graph.h"
+#include "engine/packed_conv.h"
+#include "engine/state_dict.h"
+
+namespace priormotion::engine {
+
+struct EngineOptions {
+  at::ScalarType dtype = at::kFloat;     // weights and activations: float32, bfloat16, float16
+  c10::Device device = c10::Device(c10::kCPU);
+  bool tf32 = false;                     // CUDA float32 convolutions on TF32 tensor cores
+  std::optional<bool> phase_decoder;     // the fp32 decoder trick; default: fp32 on the CPU only
+  bool cuda_graph = true;                // run_frame on CUDA: one graph per input shape and dtype
+  double threshold = 0.2;                // motion_postprocess's |d_20| threshold (metres)
+};
+
+// "fp32" | "tf32" | "fp16" | "bf16" on "cpu" | "cuda[:N]" (tf32 is CUDA only).
+EngineOptions engine_options(const std::string& precision, const std::string& device);
+
+// run_frame's outputs (float32 unless said), MotionNet's eval semantics (ops::motion_postprocess):
+struct Frame {
+  at::Tensor displacement;  // (B, 20, 2, H, W) cumulative metres, zero where keep_mask is false
+  at::Tensor keep_mask;     // (B, H, W) bool
+  at::Tensor increments;    // (B, 20, 2, H, W) per-step motion
+  at::Tensor class_logits;  // (B, 5, H, W)
+  at::Tensor state_logits;  // (B, 2, H, W)
+};
+
+class MotionNetEngine {
+ public:
+  MotionNetEngine(const StateDict& sd, EngineOptions options);
+  // The CPU engine of the first slice: dtype on the CPU.
+  MotionNetEngine(const StateDict& sd, at::ScalarType dtype, std::optional<bool> phase_decoder = {});
+  static std::unique_ptr<MotionNetEngine> from_file(const std::string& path, EngineOptions options);
+  static std::unique_ptr<MotionNetEngine> from_file(const std::string& path, at::ScalarType dtype);
+
+  std::tuple<at::Tensor, at::Tensor, at::Tensor> run(const at::Tensor& bev);
+  at::Tensor features(const at::Tensor& bev);  // (B, 32, H, W)
+  // (features, increments, class logits, state logits): PriorMotion's stage 1. No host sync on
+  // CUDA, so an outer CUDA-graph capture (the Python runtime's PriorMotion frame) may record it.
+  std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> run_with_features(const at::Tensor& bev);
+  // copy_outputs=false returns the graph's own buffers on CUDA: valid only until the next
+  // run_frame of this engine (any thread); true (default) returns fresh tensors.
+  Frame run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream = {},
+                  bool copy_outputs = true);
+
+  at::ScalarType dtype() const { return opt_.dtype; }
+  c10::Device device() const { return opt_.device; }
+  const EngineOptions& options() const { return opt_; }
+  // What runs where: one line per layer group (library routine or our kernel) and per captured graph.
+  std::vector<std::string> report();
+
+ private:
+  at::Tensor features_locked(const at::Tensor& bev);
+  std::tuple<at::Tensor, at::Tensor, at::Tensor> heads_locked(const at::Tensor& features);
+  Frame frame_locked(const at::Tensor& bev);
+  at::Tensor temporal(PackedConv& conv, const at::Tensor& x, int64_t batch);
+  at::Tensor decode(const std::string& name, const at::Tensor& low, const at::Tensor& skip,
+                    int64_t batch);
+  void check_bev(const at::Tensor& bev, bool any_device) const;
+
+  EngineOptions opt_;
+  bool phase_decoder_;
+  std::map<std::string, PackedConv> convs_;
+  std::map<std::string, std::pair<PackedConv, PackedConv>> decoder_;  // corner, skip half
+  PackedConv temporal1_, temporal2_, head1_, head2_;
+  at::Tensor pre1_weight_, pre1_bias_;  // float32, for occupancy_conv
+  std::vector<int64_t> head_splits_;    // classes, 2 * steps, states
+  // CUDA frames: per (shape, dtype) of the input, its device buffer and the captured graph.
+  struct Graphed {
+    at::Tensor input;
+    std::unique_ptr<CudaGraphRunner> graph;
+  };
+  std::map<std::string, Graphed> graphs_;
+  std::unique_ptr<PinnedStaging> staging_;
+  std::vector<std::string> graph_log_;
+  std::mutex mutex_;
+};
+
+}  // namespace priormotion::engine

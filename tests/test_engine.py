@@ -1,0 +1,270 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The C++ engine's MotionNet (csrc/engine/): checkpoint loading without Python; on the CPU agreement
+with the Python frozen plan (bit for bit: the same ops in the same order) and the reference; whole
+frames (run_frame) on the CPU and CUDA (graph-captured) within the tolerance table."""
+import copy
+import threading
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import priormotion_rt as pm
+from priormotion_rt import _native
+from priormotion_rt.frozen import FrozenMotionNet, supports_packing
+from priormotion_rt.models import MotionNet
+
+from conftest import DEVICES
+
+pytestmark = pytest.mark.skipif(
+    not _native.available() or not hasattr(_native._C, "MotionNetEngine")
+    or not supports_packing(torch.device("cpu"), torch.float32),
+    reason="extension without the C++ engine, or torch without oneDNN")
+
+# run_frame against the float64 reference frame: (increments/displacement atol, logits atol).
+# fp16/bf16 are bounded by twice the reference model's own error in that precision (below).
+FRAME_ATOL = {"fp32": 1e-4, "tf32": 5e-2}
+
+
+def _engine(*args, **kw):
+    return _native._C.MotionNetEngine(*args, **kw)
+
+
+@pytest.fixture(scope="module")
+def net():
+    torch.manual_seed(0)
+    m = MotionNet()
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, nn.modules.batchnorm._BatchNorm):
+                n = mod.num_features
+                mod.running_mean.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
+                mod.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
+                mod.weight.copy_(torch.rand(n, generator=g) + 0.5)
+    return m.eval()
+
+
+def _bev(b=1, h=64, w=48, seed=2):
+    return torch.rand(b, 5, h, w, 13, generator=torch.Generator().manual_seed(seed)) < 0.08
+
+
+@pytest.mark.parametrize("precision, dtype", [("fp32", torch.float32), ("bf16", torch.bfloat16)])
+@pytest.mark.parametrize("phase_decoder", [None, True, False])
+def test_equals_the_python_plan(net, precision, dtype, phase_decoder):
+    if not supports_packing(torch.device("cpu"), dtype):
+        pytest.skip(f"oneDNN lacks {dtype} here")
+    bev = _bev(2)
+    eng = _engine(net.state_dict(), precision, phase_decoder=phase_decoder)
+    with torch.inference_mode():
+        _, inc, cls, st = FrozenMotionNet(net, dtype, "cpu", phase_decoder=phase_decoder)(bev)
+        e_inc, e_cls, e_st = eng.run(bev)
+    assert e_inc.shape == (2, 20, 2, 64, 48) and e_inc.dtype == dtype
+    assert torch.equal(e_inc, inc) and torch.equal(e_cls, cls) and torch.equal(e_st, st)
+
+
+def test_fp32_matches_the_reference_and_float_bev(net):
+    bev = _bev(1, 32, 32, seed=5)
+    eng = _engine(net.state_dict(), "fp32")
+    with torch.inference_mode():
+        inc, cls, st = net(bev)
+        for grid in (bev, bev.float(), bev.to(torch.uint8) * 2):  # sparse path, dense path x2
+            ref = net(grid) if grid.dtype != torch.bool else (inc, cls, st)
+            e_inc, e_cls, e_st = eng.run(grid)
+            assert (e_inc.reshape(-1, 2, 32, 32) - ref[0]).abs().max() <= 1e-4
+            assert (e_cls - ref[1]).abs().max() <= 1e-4 and (e_st - ref[2]).abs().max() <= 1e-4
+
+
+def test_loads_the_official_checkpoint_file(conformance_checkpoint, conformance):
+    """The C++ unpickler reads the official training dict (module.-prefixed model_state_dict)."""
+    eng = _engine(str(conformance_checkpoint), "fp32")
+    rt = pm.Runtime(conformance_checkpoint)
+    bev = torch.from_numpy(conformance["bev"][1:2])
+    with torch.inference_mode():
+        e_inc, e_cls, e_st = eng.run(bev)
+    p = rt.predict_bev(bev)
+    assert torch.equal(e_inc.float(), p.increments) and torch.equal(e_cls.float(), p.category_logits)
+    assert np.abs(e_st.numpy() - conformance["state_logits"][1:2]).max() <= 1e-4
+
+
+def test_threads_sharing_one_engine_agree(net):
+    eng = _engine(net.state_dict(), "fp32")
+    bevs = [_bev(1, 32, 32, seed=s) for s in range(4)]
+    with torch.inference_mode():
+        expected = [eng.run(b)[0].clone() for b in bevs]
+    results = [None] * 4
+
+    def work(i):
+        with torch.inference_mode():
+            results[i] = eng.run(bevs[i])[0].clone()
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(torch.equal(r, e) for r, e in zip(results, expected))
+
+
+def test_bad_checkpoints_name_the_file_or_key(net, tmp_path):
+    with pytest.raises(RuntimeError, match="cannot open the checkpoint file"):
+        _engine(str(tmp_path / "missing.pth"))
+    junk = tmp_path / "junk.pth"
+    junk.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(RuntimeError, match="not a torch.save zip archive"):
+        _engine(str(junk))
+    truncated = tmp_path / "truncated.pth"
+    torch.save(net.state_dict(), truncated)
+    truncated.write_bytes(truncated.read_bytes()[:100_000])
+    with pytest.raises(RuntimeError, match="truncated.pth"):
+        _engine(str(truncated))
+    ordered = tmp_path / "ordered.pth"  # an OrderedDict state_dict saved as is
+    torch.save(net.state_dict(), ordered)
+    with pytest.raises(RuntimeError, match="OrderedDict"):
+        _engine(str(ordered))
+    plain = tmp_path / "plain.pth"
+    torch.save({"model_state_dict": {f"module.{k}": v for k, v in net.state_dict().items()}}, plain)
+    bev = _bev(1, 32, 32)
+    with torch.inference_mode():
+        assert torch.equal(_engine(str(plain)).run(bev)[0], _engine(net.state_dict()).run(bev)[0])
+    sd = dict(net.state_dict())
+    del sd["stpn.conv_pre_1.weight"]
+    with pytest.raises(RuntimeError, match="missing key 'stpn.conv_pre_1.weight'"):
+        _engine(sd)
+    sd = dict(net.state_dict())
+    sd["motion_pred.conv2.weight"] = torch.zeros(38, 32, 1, 1)
+    with pytest.raises(RuntimeError, match="'motion_pred.conv2.weight' must have shape"):
+        _engine(sd)
+    with pytest.raises(RuntimeError, match="precision must be"):
+        _engine(net.state_dict(), "int8")
+
+
+def test_bad_bev(net):
+    eng = _engine(net.state_dict(), "fp32")
+    with pytest.raises(RuntimeError, match=r"bev must be \(B, 5, H, W, 13\)"):
+        eng.run(torch.zeros(1, 4, 32, 32, 13, dtype=torch.bool))
+    with pytest.raises(RuntimeError, match="multiples of 16"):
+        eng.run(torch.zeros(1, 5, 30, 32, 13, dtype=torch.bool))
+
+
+def test_runtime_runs_the_cpp_plan(net):
+    from priormotion_rt.engine import CppMotionNetPlan
+    rt = pm.Runtime(net)
+    assert isinstance(rt.plan, CppMotionNetPlan)
+    bev = _bev(1, 32, 32)
+    with torch.inference_mode():
+        _, inc, cls, st = FrozenMotionNet(net, torch.float32, "cpu")(bev)
+    p = rt.predict_bev(bev)
+    assert torch.equal(p.increments, inc.float()) and torch.equal(p.category_logits, cls)
+
+
+def _reference_frame(net, bev, dtype, device):
+    """The plain PyTorch frame: the reference model in `dtype` + motion_postprocess's reference."""
+    from priormotion_rt.ops.motion_postprocess import motion_postprocess_reference
+    m = copy.deepcopy(net).to(device, dtype)
+    with torch.inference_mode():
+        inc, cls, st = m(bev.to(device))
+        inc = inc.reshape(bev.shape[0], 20, 2, *bev.shape[2:4]).double()
+        disp, keep = motion_postprocess_reference(inc, cls.double(), st.double())
+    return disp.double(), keep, inc, cls.double(), st.double()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("precision", ["fp32", "tf32", "fp16", "bf16"])
+@pytest.mark.parametrize("cuda_graph", [True, False])
+def test_run_frame_matches_the_reference(net, device, precision, cuda_graph):
+    if device == "cpu" and (precision in ("tf32", "fp16") or not cuda_graph):
+        pytest.skip("tf32 is CUDA only, fp16 has no fast CPU path, graphs are CUDA only")
+    if device == "cpu" and not supports_packing(torch.device("cpu"), torch.bfloat16) \
+            and precision == "bf16":
+        pytest.skip("oneDNN lacks bf16 here")
+    bev = _bev(2, 32, 48, seed=11)
+    eng = _engine(net.state_dict(), precision, device, cuda_graph=cuda_graph)
+    ref = _reference_frame(net, bev, torch.float64, "cpu")
+    for src in (bev, bev.to(device)):  # host input (pinned staging on CUDA) and device input
+        with torch.inference_mode():
+            disp, keep, inc, cls, st = eng.run_frame(src)
+            disp2, *_ = eng.run_frame(src)  # the second call replays the captured graph
+        assert disp.device.type == device and disp.dtype == torch.float32 and keep.dtype == torch.bool
+        assert disp.shape == (2, 20, 2, 32, 48) and keep.shape == (2, 32, 48)
+        assert torch.equal(disp, disp2)
+        if precision in FRAME_ATOL:
+            tol = FRAME_ATOL[precision]
+        else:  # twice the reference model's own error in this precision, plus a small floor
+            low = _reference_frame(net, bev, {"fp16": torch.float16, "bf16": torch.bfloat16}[precision],
+                                   device)
+            tol = 2 * (low[2].cpu() - ref[2]).abs().max().item() + 1e-3
+        assert (inc.double().cpu() - ref[2]).abs().max() <= tol
+        assert (cls.double().cpu() - ref[3]).abs().max() <= tol
+        # Masks may differ only where the reference is within the tolerance of a decision.
+        d = keep.cpu() != ref[1]
+        if precision == "fp32":
+            assert not d.any()
+        both = ~d[:, None, None]
+        assert (disp.double().cpu() - ref[0])[both.expand_as(ref[0])].abs().max() <= 20 * tol
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_run_frame_bad_input_names_the_argument(net, device):
+    eng = _engine(net.state_dict(), "fp32", device)
+    with pytest.raises(RuntimeError, match=r"bev must be \(B, 5, H, W, 13\)"):
+        eng.run_frame(torch.zeros(1, 5, 32, 32, 12, dtype=torch.bool))
+    with pytest.raises(RuntimeError, match="at least one sample"):
+        eng.run_frame(torch.zeros(0, 5, 32, 32, 13, dtype=torch.bool))
+    with pytest.raises(RuntimeError, match="NaN or infinite"):
+        eng.run_frame(torch.full((1, 5, 32, 32, 13), float("nan")))
+    with pytest.raises(RuntimeError, match="bool, uint8 or floating"):
+        eng.run_frame(torch.zeros(1, 5, 32, 32, 13, dtype=torch.int32))
+    if device == "cpu":
+        with pytest.raises(RuntimeError, match="precision 'tf32' is a CUDA mode"):
+            _engine(net.state_dict(), "tf32", "cpu")
+
+
+def test_cuda_engine_refused_without_a_cuda_build(net):
+    if _native._C.build_info()["with_cuda"]:
+        pytest.skip("this build has CUDA")
+    with pytest.raises(RuntimeError, match="no CUDA kernels"):
+        _engine(net.state_dict(), "fp16", "cuda")
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_report_says_what_runs_where(net, device):
+    eng = _engine(net.state_dict(), "fp16" if device == "cuda" else "fp32", device)
+    with torch.inference_mode():
+        eng.run_frame(_bev(1, 32, 32))
+    rep = "\n".join(eng.report())
+    assert ("cuDNN" if device == "cuda" else "oneDNN") in rep
+    assert "motion_postprocess" in rep and ("CUDA graph captured" in rep) == (device == "cuda")
+
+
+@pytest.mark.cuda
+def test_cuda_frame_runs_on_the_callers_stream(net):
+    eng = _engine(net.state_dict(), "fp16", "cuda")
+    bev = _bev(1, 32, 32).cuda()
+    with torch.inference_mode():
+        expected = eng.run_frame(bev)[0]
+        s = torch.cuda.Stream()
+        with torch.cuda.stream(s):
+            out = eng.run_frame(bev)[0]
+        s.synchronize()
+    assert torch.equal(out, expected)
+
+
+@pytest.mark.cuda
+def test_several_cuda_engines_and_threads(net):
+    engines = [_engine(net.state_dict(), "fp16", "cuda") for _ in range(2)]
+    bevs = [_bev(1, 32, 32, seed=s).cuda() for s in range(4)]
+    with torch.inference_mode():
+        expected = [engines[0].run_frame(b)[0] for b in bevs]
+    results = [None] * 4
+
+    def work(i):
+        with torch.inference_mode():
+            results[i] = engines[i % 2].run_frame(bevs[i])[0]
+            torch.cuda.current_stream().synchronize()
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(torch.equal(r, e) for r, e in zip(results, expected))

@@ -1,0 +1,107 @@
+# SPDX-License-Identifier: Apache-2.0
+"""pm.Runtime on CUDA: the C++ engine's MotionNet and the graph-captured PriorMotion frame, every
+precision, against the float64 reference (the tolerance table below); graph replay == eager;
+pinned point staging; the caller's stream. All marked cuda (skipped without a GPU)."""
+import numpy as np
+import pytest
+import torch
+
+import priormotion_rt as pm
+from priormotion_rt import engine
+from priormotion_rt.models import MotionNet
+from priormotion_rt.models.priormotion import build_priormotion
+
+pytestmark = [pytest.mark.cuda,
+              pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")]
+
+LOW = {"fp16": torch.float16, "bf16": torch.bfloat16}
+# Max abs error of increments / logits against float64. fp16/bf16: twice the reference model's own
+# error in that precision on the same GPU + a small floor (the design rule).
+ATOL = {"fp32": 1e-4, "tf32": 5e-2}
+
+
+def _model(kind):
+    torch.manual_seed(0)
+    return (MotionNet() if kind == "motionnet" else build_priormotion(seed=3)).eval()
+
+
+def _bev(kind, b=1):
+    g = torch.Generator().manual_seed(2)
+    n = 64 if kind == "motionnet" else 64
+    return torch.rand(b, 5, n, n, 13, generator=g) < 0.05
+
+
+def _outputs(model, bev, dtype, kind):
+    m = _copy(model).to("cuda", dtype)
+    with torch.inference_mode():
+        x = bev.cuda().to(dtype)
+        if kind == "motionnet":
+            inc, cls, st = m(x)
+            inc = inc.reshape(bev.shape[0], 20, 2, *bev.shape[2:4])
+        else:
+            o = m(x)
+            inc, cls, st = o.increments, o.class_logits, o.state_logits
+    return inc.double().cpu(), cls.double().cpu(), st.double().cpu()
+
+
+def _copy(m):
+    import copy
+    return copy.deepcopy(m)
+
+
+@pytest.mark.parametrize("kind", ["motionnet", "priormotion"])
+@pytest.mark.parametrize("precision", ["fp32", "tf32", "fp16", "bf16"])
+def test_cuda_runtime_within_the_table(kind, precision):
+    model, bev = _model(kind), _bev(kind, b=2)
+    with torch.backends.cudnn.flags(enabled=True, allow_tf32=False):
+        ref = _outputs(model.double(), bev, torch.float64, kind)
+        tol = ATOL.get(precision)
+        if tol is None:
+            low = _outputs(model.float(), bev, LOW[precision], kind)
+            tol = 2 * max((a - b).abs().max().item() for a, b in zip(low, ref)) + 1e-3
+    rt = pm.Runtime(model.float(), device="cuda", precision=precision)
+    p = rt.predict_bev(bev)
+    p2 = rt.predict_bev(bev)  # a replay of the captured graph
+    assert torch.equal(p.displacement, p2.displacement) and torch.equal(p.keep_mask, p2.keep_mask)
+    for got, want in zip((p.increments, p.category_logits, p.state_logits), ref):
+        assert got.device.type == "cuda" and got.dtype == torch.float32
+        assert (got.double().cpu() - want).abs().max().item() <= tol, (precision, tol)
+    if kind == "priormotion":
+        assert any("captured" in line for line in rt.graph_log), rt.graph_log
+    else:
+        assert isinstance(rt.plan, engine.CppMotionNetPlan)
+        assert any("CUDA graph captured" in line for line in rt.plan.report())
+
+
+@pytest.mark.parametrize("kind", ["motionnet", "priormotion"])
+def test_graph_replay_equals_eager(kind):
+    model, bev = _model(kind), _bev(kind)
+    a = pm.Runtime(model, device="cuda", precision="fp16").predict_bev(bev)
+    b = pm.Runtime(model, device="cuda", precision="fp16", cuda_graph=False).predict_bev(bev)
+    assert torch.equal(a.increments, b.increments) and torch.equal(a.keep_mask, b.keep_mask)
+
+
+def test_points_through_pinned_staging_match_the_grid():
+    rng = np.random.default_rng(0)
+    sweeps = [np.c_[rng.uniform(-30, 30, (2000, 2)), rng.uniform(-2, 1, (2000, 1))].astype(np.float32)
+              for _ in range(5)]
+    rt = pm.Runtime(_model("motionnet"), device="cuda", precision="fp16")
+    grid = pm.voxelize(sweeps)[None]
+    want = rt.predict_bev(grid)
+    for _ in range(3):  # the staging buffers are reused
+        got = rt.predict(sweeps)
+        assert torch.equal(got.displacement, want.displacement)
+    many = rt.predict_many([sweeps, sweeps])
+    assert many.displacement.shape[0] == 2 and torch.equal(many.displacement[1], want.displacement[0])
+
+
+def test_frame_on_the_callers_stream_and_profile_timings():
+    model, bev = _model("priormotion"), _bev("priormotion")
+    rt = pm.Runtime(model, device="cuda", precision="fp16", profile=True)
+    want = rt.predict_bev(bev)
+    assert set(want.timings_ms) == {"frame"}
+    s = torch.cuda.Stream()
+    with torch.cuda.stream(s):
+        got = rt.predict_bev(bev.cuda())
+    s.synchronize()
+    assert torch.equal(got.displacement, want.displacement)
