@@ -856,7 +856,7 @@ def main(argv=None) -> int:
                    args.compile_timeout, args.warmup, args.checkpoint, args.inputs,
                    on_group=write_json if args.json else None,
                    cudnn_benchmark=not args.no_cudnn_benchmark, eager_tf32=args.eager_tf32)
-    except ValueError as e:
+    except (ValueError, RuntimeError) as e:  # bad options, no CUDA device
         print(f"error: {e}", file=sys.stderr)
         return 2
     print()
