@@ -42,9 +42,27 @@ masked figure vacuous: hence the unmasked one.
 An implementation that raises becomes a row with "error" (median_ms None); the others still run.
 
     python bench/bench_e2e.py --device cpu --threads 2 --frames 20 --json e2e_cpu.json
-    python bench/bench_e2e.py --device cuda --models motionnet --batches 1 --json mn_b1.json \
-        --markdown auto --compile-timeout 240
+    priormotion-rt bench --e2e --quick --batches 1          # the same through the CLI
     python bench/bench_e2e.py --report a.json b.json [--markdown FILE]  # tables from saved runs
+
+The whole CUDA run does not fit one 10-minute call (max-autotune compiles of whole models take
+minutes each): run it in parts, each writing its own JSON (rewritten after every (model, batch),
+so a part killed by `timeout` keeps what it finished), then merge them with --report. Speed-ups
+and goals pair ours with the baselines of the same part, which is why the compile parts time
+ours_fp16 and torch_eager_fp32 again (seconds). bench/out/ is git-ignored and, like Inductor's
+cache in /tmp, survives between calls on a warm machine.
+
+    E="timeout 540 python bench/bench_e2e.py --device cuda"
+    $E --models motionnet --no-compile --json bench/out/e2e_mn_eager.json
+    $E --models priormotion --no-compile --json bench/out/e2e_pm_eager.json
+    $E --models motionnet --batches 1 --impls ours_fp16,torch_eager_fp32,torch_compile \
+       --compile-timeout 420 --json bench/out/e2e_mn_b1_compile.json
+    $E --models priormotion --batches 1 --impls ours_fp16,torch_eager_fp32,torch_compile \
+       --compile-timeout 420 --json bench/out/e2e_pm_b1_compile.json
+    # then, as device time allows: torch_compile_nocudagraphs at batch 1, torch_compile at batch 8
+    $E --batches 1 --impls ours_fp16,torch_compile_nocudagraphs --compile-timeout 240 \
+       --json bench/out/e2e_b1_nocg.json
+    python bench/bench_e2e.py --report bench/out/e2e_*.json --markdown auto
 """
 from __future__ import annotations
 
