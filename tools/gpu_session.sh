@@ -4,6 +4,7 @@
 #             compile, CUDA graph, timings)
 #   sanitize  compute-sanitizer memcheck and racecheck over the proof scripts' --sanitize mode
 #   bench     the kernel benchmark suite and the frame benchmarks
+#   e2e       bench/bench_e2e.py with $E2E_ARGS (its own --json under bench/out), JSON copied to $OUT
 # Several modes: MODE="test sanitize". Logs land in $OUT (at most 8 files come back, so logs are
 # grouped). Needs .fixtures/ (a copy of ../shared's conformance/ and data/) and .whl/ (wheels, used
 # only where a package is missing).
@@ -16,8 +17,15 @@ export PYTHONUNBUFFERED=1 MAX_JOBS=16 PRIORMOTION_SHARED=$PWD/.fixtures
 # The wheels only where pytest is missing: over an installed pytest they break its plugins.
 python -c "import pytest" 2>/dev/null || { python -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && export PYTHONPATH=/tmp/site; }
 t0=$(date +%s)
-TORCH_CUDA_ARCH_LIST=9.0 PRIORMOTION_CUDA=1 python -m pip install --no-build-isolation --no-deps -e . > "$OUT/build.log" 2>&1 || { tail -60 "$OUT/build.log"; exit 1; }
-echo "build: $(( $(date +%s) - t0 )) s"; grep "priormotion-rt build" "$OUT/build.log"
+# A warm machine keeps ignored build outputs between calls: rebuild only when the sources changed.
+stamp=$(cat setup.py $(find csrc -type f | sort) | sha1sum | cut -c1-16)
+if [ "$(cat build/.cuda_stamp 2>/dev/null)" = "$stamp" ] && python -c "import priormotion_rt._C as c; assert c.build_info()['with_cuda']" 2>/dev/null; then
+  echo "build: sources unchanged since the last CUDA build on this machine ($stamp), not rebuilt"
+else
+  TORCH_CUDA_ARCH_LIST=9.0 PRIORMOTION_CUDA=1 python -m pip install --no-build-isolation --no-deps -e . > "$OUT/build.log" 2>&1 || { tail -60 "$OUT/build.log"; exit 1; }
+  mkdir -p build && echo "$stamp" > build/.cuda_stamp
+  echo "build: $(( $(date +%s) - t0 )) s"; grep "priormotion-rt build" "$OUT/build.log"
+fi
 CHECKS=${CHECKS:-"tools/gpu_check_ops.py tools/gpu_check_window_attention.py tools/gpu_check_sgru.py tools/gpu_check_engine.py"}
 if [[ " $MODE " == *" test "* ]]; then
   timeout ${TEST_TIMEOUT:-240} python -m pytest -q -m cuda -p no:cacheprovider ${TESTS:-tests} 2>&1 | tee "$OUT/pytest_cuda.log" | tail -25
@@ -39,5 +47,14 @@ if [[ " $MODE " == *" bench "* ]]; then
   [ -n "${FRAMES:-}" ] && for prec in fp32 fp16; do
     timeout 120 priormotion-rt bench --device cuda --precision $prec --repeats 50 --json "$OUT/frame_cuda_$prec.json" 2>&1 | tail -6
   done
+fi
+if [[ " $MODE " == *" e2e "* ]]; then
+  mkdir -p bench/out
+  IFS=';' read -ra parts <<< "${E2E_ARGS:---no-compile --json bench/out/e2e_eager.json}"
+  for a in "${parts[@]}"; do
+    echo "== bench_e2e $a"
+    timeout ${E2E_TIMEOUT:-540} python bench/bench_e2e.py --device cuda $a 2>&1 | tail -${E2E_TAIL:-40}
+  done 2>&1 | tee -a "$OUT/e2e.log"
+  cp bench/out/e2e_*.json "$OUT/" 2>/dev/null
 fi
 exit 0
