@@ -10,6 +10,8 @@
 
 #include "engine/motionnet_engine.h"
 
+void bind_priormotion_engine(pybind11::module_& m);  // priormotion_binding.cpp
+
 namespace {
 
 std::string cpu_isa_compiled() {
@@ -104,4 +106,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       .def_property_readonly("dtype", [](const MotionNetEngine& e) {
         return std::string(c10::toString(e.dtype()));
       });
+  bind_priormotion_engine(m);
 }

@@ -1,0 +1,123 @@
+// SPDX-License-Identifier: Apache-2.0
+// DSpG of the PriorMotion engine, ported from priormotion_rt/models/dspg.py (deterministic: Z0 = mu
+// of p(Z | B_prior); log_sigma and the free latent head are not needed) with the runtime's plans
+// (frozen/dspg.py): BN-folded branches with fused residual add + ReLU, the SGRU rollout op, the FSD
+// as a 2x2 corner conv at 1/4 resolution + fsd_decode per step.
+#include <ATen/TensorOperators.h>
+#include <ATen/ops/cat.h>
+#include <ATen/ops/rsub.h>
+#include <ATen/ops/stack.h>
+#include <ATen/ops/upsample_nearest2d.h>
+#include <ATen/ops/zeros.h>
+#include <c10/util/Exception.h>
+
+#include "engine/priormotion_parts.h"
+#include "ops/ops.h"
+
+namespace priormotion::engine::pm_detail {
+namespace {
+constexpr int64_t kUp = 4;  // the latent grid is 1/4 of the BEV grid
+}
+
+DSpG::Branch DSpG::branch(Weights& w, const std::string& p, int64_t in, int64_t width,
+                          int64_t blocks, int64_t out) {
+  auto conv = [this](std::pair<at::Tensor, at::Tensor> wb, int64_t pad) {
+    return PackedConv(wb.first, wb.second, {1, 1}, {pad, pad}, t_.dtype, t_.device, t_.tf32);
+  };
+  Branch b{conv(w.fold(p + ".stem.0", p + ".stem.1", {width, in, 3, 3}), 1), {}, std::nullopt};
+  for (int64_t i = 0; i < blocks; ++i) {
+    const std::string q = p + ".blocks." + std::to_string(i);
+    b.blocks.emplace_back(conv(w.fold(q + ".conv1", q + ".bn1", {width, width, 3, 3}), 1),
+                          conv(w.fold(q + ".conv2", q + ".bn2", {width, width, 3, 3}), 1));
+  }
+  if (out != width) b.proj = conv(w.fold(p + ".proj", "", {out, width, 1, 1}), 0);
+  return b;
+}
+
+DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg), t_(t) {
+  const int64_t pc = cfg.prior_channels, dyn = cfg.dynamic_channels, lat = cfg.latent_channels;
+  const int64_t hid = cfg.hidden_channels, fc = cfg.feature_channels, fsd = cfg.fsd_channels;
+  auto conv = [&t](const at::Tensor& wt, const std::optional<at::Tensor>& bias, int64_t pad) {
+    return PackedConv(wt, bias, {1, 1}, {pad, pad}, t.dtype, t.device, t.tf32);
+  };
+  const std::string p = "dspg.";
+  dynamic_ = branch(w, p + "dynamic_branch", pc, dyn, cfg.dynamic_blocks, dyn);
+  static_ = branch(w, p + "static_branch", pc, cfg.static_channels, cfg.static_blocks, dyn);
+  // latent_head (no hidden layers): the 1x1 conv's first `latent` rows are mu; log_sigma is unused.
+  auto [mw, mb] = w.fold(p + "latent_head.out", "", {2 * lat, dyn, 1, 1});
+  mu_ = conv(mw.slice(0, 0, lat), mb.slice(0, 0, lat), 0);
+  auto [hw, hb] = w.fold(p + "h0_conv", "", {hid, pc, 3, 3});
+  h0_ = conv(hw, hb, 1);
+  // SGRU weights over [Z0, h] as stored; the op splits off the Z0 halves itself.
+  auto [gw, gb] = w.fold(p + "sgru.gates", "", {2 * hid, lat + hid, 3, 3});
+  auto [cw, cb] = w.fold(p + "sgru.candidate", "", {hid, lat + hid, 3, 3});
+  gate_w_ = gw.to(t.device, t.dtype).contiguous();
+  gate_b_ = gb.to(t.device, t.dtype);
+  cand_w_ = cw.to(t.device, t.dtype).contiguous();
+  cand_b_ = cb.to(t.device, t.dtype);
+  // FSD: conv1 over [up4(h_t), Bf] = corner conv of h_t (all 16 phases) + a step-invariant base.
+  auto [f1w, f1b] = w.fold(p + "fsd.conv1", "", {fsd, hid + fc, 3, 3});
+  fsd_corner_ = conv(corner_weight(f1w.slice(1, 0, hid), kUp), std::nullopt, 1);
+  fsd_base_ = conv(f1w.slice(1, hid), f1b, 1);
+  auto [f2w, f2b] = w.fold(p + "fsd.conv2", "", {2, fsd, 1, 1});
+  fsd_w2_ = f2w.reshape({2, fsd}).to(t.device, at::kFloat).contiguous();
+  fsd_b2_ = f2b.to(t.device, at::kFloat);
+  auto [lw, lb] = w.fold(p + "latent_to_feature", "", {fc, lat, 3, 3});
+  to_feature_ = conv(lw, lb, 1);
+  // Refined heads as MotionNetEngine's: both 3x3 conv1 in one (fc -> 2 fc), block-diagonal 1x1.
+  std::vector<at::Tensor> w1, b1, w2, b2;
+  const std::vector<std::pair<std::string, int64_t>> heads{
+      {"refined_cell_classify", cfg.num_classes}, {"refined_state_classify", cfg.num_states}};
+  for (const auto& [name, outs] : heads) {
+    auto [a, ab] = w.fold(p + name + ".conv1", p + name + ".bn1", {fc, fc, 3, 3});
+    auto [c, cb2] = w.fold(p + name + ".conv2", "", {outs, fc, 1, 1});
+    w1.push_back(a);
+    b1.push_back(ab);
+    w2.push_back(c);
+    b2.push_back(cb2);
+  }
+  head1_ = conv(at::cat(w1), at::cat(b1), 1);
+  at::Tensor wd = at::zeros({cfg.num_classes + cfg.num_states, 2 * fc, 1, 1}, w2[0].options());
+  wd.slice(0, 0, cfg.num_classes).slice(1, 0, fc).copy_(w2[0]);
+  wd.slice(0, cfg.num_classes).slice(1, fc).copy_(w2[1]);
+  head2_ = conv(wd, at::cat(b2), 0);
+}
+
+at::Tensor DSpG::run_body(Branch& b, const at::Tensor& x_in) {
+  at::Tensor x = b.stem(x_in, true);
+  for (auto& [c1, c2] : b.blocks) x = c2(c1(x, true), true, x);  // relu(x + bn2(conv2(...)))
+  return x;
+}
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor& features,
+                                                                const RVpEOutput& r) {
+  const int64_t hh = features.size(2), ww = features.size(3);
+  // Dynamic/static split; the static projection adds the dynamic output as a fused post-op.
+  at::Tensor dyn = run_body(dynamic_, r.prior * r.p_moving);
+  at::Tensor sta = run_body(static_, r.prior * at::rsub(r.p_moving, 1));
+  at::Tensor split = static_.proj ? (*static_.proj)(sta, false, dyn) : dyn + sta;
+  at::Tensor z0 = mu_(split, false);  // (B, latent, h, w): Z0 = mu
+  at::Tensor h0 = h0_(r.prior, false);
+  // (B, Tf, hid, h, w) over a (Tf, B, h, w, hid) buffer: each step a dense channels-last map.
+  at::Tensor hs = ops::sgru_rollout(z0, h0, gate_w_, gate_b_, cand_w_, cand_b_, cfg_.out_seq_len,
+                                    cfg_.sgru_candidate);
+  at::Tensor base = fsd_base_(features, false);  // (B, fsd, H, W), once per frame
+  std::vector<at::Tensor> deltas;
+  deltas.reserve(cfg_.out_seq_len);
+  for (int64_t s = 0; s < cfg_.out_seq_len; ++s)  // one step at a time: one corner map alive
+    deltas.push_back(ops::fsd_decode(fsd_corner_(hs.select(1, s), false), base, fsd_w2_, fsd_b2_, kUp));
+  at::Tensor inc = at::stack(deltas, 1);  // (B, Tf, 2, H, W)
+  // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads.
+  at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
+  at::Tensor y = head2_(head1_(features + up, true), false);  // (B, 7, H, W) channels-last
+  return {inc, y.slice(1, 0, cfg_.num_classes), y.slice(1, cfg_.num_classes)};
+}
+
+std::vector<std::string> DSpG::describe() const {
+  return {"DSpG branches, latent mu, h0, latent_to_feature, refined heads (32->64 3x3 + "
+          "block-diagonal 64->7 1x1): " + head1_.describe(),
+          "DSpG rollout: priormotion::sgru_rollout (Z0 halves once), FSD per step: 2x2 corner conv "
+          "of h_t at 1/4 resolution + priormotion::fsd_decode (phase pick + base + ReLU + 1x1)"};
+}
+
+}  // namespace priormotion::engine::pm_detail

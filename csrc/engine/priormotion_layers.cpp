@@ -1,0 +1,129 @@
+// SPDX-License-Identifier: Apache-2.0
+// Building blocks of the PriorMotion engine: strict weight reading, BN folding, linears (oneDNN
+// prepacked on the CPU), LayerNorm, the FSD corner weight.
+#include <ATen/TensorOperators.h>
+#include <ATen/core/List.h>
+#include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/ops/einsum.h>
+#include <ATen/ops/gelu.h>
+#include <ATen/ops/layer_norm.h>
+#include <ATen/ops/linear.h>
+#include <ATen/ops/sqrt.h>
+#include <ATen/ops/zeros.h>
+#include <c10/util/Exception.h>
+
+#include "engine/priormotion_parts.h"
+
+namespace priormotion::engine::pm_detail {
+
+const at::Tensor& Weights::at(const std::string& key, at::IntArrayRef shape) {
+  used_.insert(key);
+  return tensor_at(sd_, key, shape);  // "checkpoint: missing key '...'" / "must have shape"
+}
+
+std::pair<at::Tensor, at::Tensor> Weights::fold(const std::string& conv, const std::string& bn,
+                                                at::IntArrayRef wshape) {
+  at::Tensor w = f64(conv + ".weight", wshape);
+  at::Tensor b = f64(conv + ".bias", {wshape[0]});
+  if (bn.empty()) return {w, b};
+  const int64_t n = wshape[0];
+  // Eval BatchNorm: y = s * (x - mean) + beta, s = gamma / sqrt(var + eps), rounded once later.
+  at::Tensor s = f64(bn + ".weight", {n}) / at::sqrt(f64(bn + ".running_var", {n}) + 1e-5);
+  mark(bn + ".num_batches_tracked");
+  std::vector<int64_t> bshape(w.dim(), 1);
+  bshape[0] = n;
+  return {w * s.view(bshape), (b - f64(bn + ".running_mean", {n})) * s + f64(bn + ".bias", {n})};
+}
+
+namespace {
+
+using LinearFn = at::Tensor(const at::Tensor&, const at::Tensor&, const std::optional<at::Tensor>&,
+                            c10::string_view, c10::List<std::optional<at::Scalar>>,
+                            std::optional<c10::string_view>);
+using LinearAddFn = at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                               const std::optional<at::Tensor>&, c10::string_view);
+using ReorderFn = at::Tensor(const at::Tensor&, std::optional<int64_t>);
+
+// mkldnn::_linear_pointwise(.binary) and _reorder_linear_weight, looked up once (what Inductor's
+// freezing emits for linears; absent on a torch without oneDNN).
+struct LinearOps {
+  std::optional<c10::TypedOperatorHandle<LinearFn>> unary;
+  std::optional<c10::TypedOperatorHandle<LinearAddFn>> binary;
+  std::optional<c10::TypedOperatorHandle<ReorderFn>> reorder;
+  bool ok() const { return unary && binary && reorder; }
+};
+
+const LinearOps& linear_ops() {
+  static const LinearOps o = [] {
+    LinearOps r;
+    auto& d = c10::Dispatcher::singleton();
+    auto u = d.findSchema({"mkldnn::_linear_pointwise", ""});
+    auto b = d.findSchema({"mkldnn::_linear_pointwise", "binary"});
+    auto w = d.findSchema({"mkldnn::_reorder_linear_weight", ""});
+    if (u && b && w) {
+      r.unary = u->typed<LinearFn>();
+      r.binary = b->typed<LinearAddFn>();
+      r.reorder = w->typed<ReorderFn>();
+    }
+    return r;
+  }();
+  return o;
+}
+
+}  // namespace
+
+Linear::Linear(const at::Tensor& weight, const std::optional<at::Tensor>& bias, const Target& t)
+    : weight_(weight.to(t.device, t.dtype).contiguous()),
+      onednn_(t.device.is_cpu() && onednn_supports(t.dtype) && linear_ops().ok()) {
+  if (bias) bias_ = bias->to(t.device, t.dtype).contiguous();
+}
+
+at::Tensor Linear::operator()(const at::Tensor& x, bool gelu, const std::optional<at::Tensor>& add) {
+  TORCH_CHECK(x.dim() == 2 && x.size(1) == weight_.size(1), "Linear: input must be (rows, ",
+              weight_.size(1), "), got ", x.sizes());
+  if (!onednn_) {
+    at::Tensor y = at::linear(x, weight_, bias_);
+    if (gelu) y = at::gelu(y);  // exact (erf) GELU, F.gelu's default
+    if (add) y.add_(*add);
+    return y;
+  }
+  const at::Tensor xc = x.contiguous();
+  auto it = packs_.find(xc.size(0));
+  if (it == packs_.end())
+    it = packs_.emplace(xc.size(0), linear_ops().reorder->call(weight_, xc.size(0))).first;
+  if (add) return linear_ops().binary->call(xc, add->contiguous(), it->second, bias_, "add");
+  return linear_ops().unary->call(xc, it->second, bias_, gelu ? "gelu" : "none",
+                                  c10::List<std::optional<at::Scalar>>(), "none");
+}
+
+LayerNorm::LayerNorm(Weights& w, const std::string& prefix, int64_t channels, const Target& t)
+    : weight(w.at(prefix + ".weight", {channels}).to(t.device, t.dtype)),
+      bias(w.at(prefix + ".bias", {channels}).to(t.device, t.dtype)) {}
+
+at::Tensor LayerNorm::operator()(const at::Tensor& x) const {
+  return at::layer_norm(x, {weight.size(0)}, weight, bias, 1e-5);
+}
+
+AttentionBlock::AttentionBlock(Weights& w, const std::string& p, int64_t c, int64_t hidden,
+                               const Target& t)
+    : norm1(w, p + ".norm1", c, t),
+      norm2(w, p + ".norm2", c, t),
+      qkv(w.at(p + ".qkv.weight", {3 * c, c}), w.at(p + ".qkv.bias", {3 * c}), t),
+      proj(w.at(p + ".proj.weight", {c, c}), w.at(p + ".proj.bias", {c}), t),
+      fc1(w.at(p + ".mlp.fc1.weight", {hidden, c}), w.at(p + ".mlp.fc1.bias", {hidden}), t),
+      fc2(w.at(p + ".mlp.fc2.weight", {c, hidden}), w.at(p + ".mlp.fc2.bias", {c}), t) {}
+
+at::Tensor corner_weight(const at::Tensor& w, int64_t scale) {
+  TORCH_CHECK(scale >= 2 && w.dim() == 4 && w.size(2) == 3 && w.size(3) == 3,
+              "corner_weight: needs a (C, Cin, 3, 3) weight and scale >= 2");
+  // Phase q of an axis: which of the 3 taps land on corner tap 0 (low row a-1) or 1 (row a).
+  at::Tensor a = at::zeros({scale, 2, 3}, w.options());
+  auto acc = a.accessor<double, 3>();
+  acc[0][0][0] = acc[0][0][1] = acc[0][1][2] = 1;  // q = 0: output row s*a - 1
+  acc[1][0][0] = acc[1][1][1] = acc[1][1][2] = 1;  // q = 1: output row s*a
+  for (int64_t q = 2; q < scale; ++q) acc[q][1][0] = acc[q][1][1] = acc[q][1][2] = 1;  // inner
+  at::Tensor c = at::einsum("yud,xve,cide->yxciuv", {a, a, w});  // (s, s, C, Cin, 2, 2)
+  return c.reshape({scale * scale * w.size(0), w.size(1), 2, 2});
+}
+
+}  // namespace priormotion::engine::pm_detail

@@ -1,0 +1,146 @@
+// SPDX-License-Identifier: Apache-2.0
+// Internal to the PriorMotion engine (priormotion_engine.h): the weight reader that enforces a
+// strict state dict, the linear/LayerNorm building blocks and the RVpE / DSpG stages. Not installed.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+#include <c10/core/Device.h>
+
+#include <map>
+#include <optional>
+#include <set>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "engine/packed_conv.h"
+#include "engine/priormotion_engine.h"
+#include "engine/state_dict.h"
+
+namespace priormotion::engine::pm_detail {
+
+// Where and in what the engine runs (EngineOptions, minus what only the frame needs).
+struct Target {
+  at::ScalarType dtype;
+  c10::Device device;
+  bool tf32;
+};
+
+// Reads tensors of a state dict by key and shape (errors name the key), remembering what it read
+// so that the engine can refuse keys the model does not have (strict loading, as ckpt.strict_load).
+class Weights {
+ public:
+  explicit Weights(const StateDict& sd) : sd_(sd) {}
+  const at::Tensor& at(const std::string& key, at::IntArrayRef shape);
+  at::Tensor f64(const std::string& key, at::IntArrayRef shape) { return at(key, shape).to(at::kDouble); }
+  // conv `conv` (+ eval BatchNorm `bn`, eps 1e-5), folded in float64; bn "" = no BN.
+  std::pair<at::Tensor, at::Tensor> fold(const std::string& conv, const std::string& bn,
+                                         at::IntArrayRef wshape);
+  bool used(const std::string& key) const { return used_.count(key) > 0; }
+  void mark(const std::string& key) { used_.insert(key); }
+
+ private:
+  const StateDict& sd_;
+  std::set<std::string> used_;
+};
+
+// y = act(x W^T + b) [+ add] on 2-D x (rows, in). CPU with oneDNN for the dtype: the weight
+// prepacked per row count (mkldnn::_linear_pointwise, GELU and the residual add as post-ops, what
+// frozen/rvpe.PackedLinear runs); elsewhere at::linear, then GELU / add.
+class Linear {
+ public:
+  Linear() = default;
+  Linear(const at::Tensor& weight, const std::optional<at::Tensor>& bias, const Target& t);
+  at::Tensor operator()(const at::Tensor& x, bool gelu = false,
+                        const std::optional<at::Tensor>& add = {});
+  bool onednn() const { return onednn_; }
+
+ private:
+  at::Tensor weight_;
+  std::optional<at::Tensor> bias_;
+  bool onednn_ = false;
+  std::map<int64_t, at::Tensor> packs_;
+};
+
+struct LayerNorm {
+  at::Tensor weight, bias;
+  LayerNorm() = default;
+  LayerNorm(Weights& w, const std::string& prefix, int64_t channels, const Target& t);
+  at::Tensor operator()(const at::Tensor& x) const;  // over the last axis, eps 1e-5
+};
+
+// Pre-norm attention block around one of our attention cores: x + proj(core(qkv(LN1(x)))), then
+// + fc2(GELU(fc1(LN2(.)))) (models/attention.TemporalSelfAttentionBlock / SwinBlock).
+struct AttentionBlock {
+  LayerNorm norm1, norm2;
+  Linear qkv, proj, fc1, fc2;
+  AttentionBlock() = default;
+  AttentionBlock(Weights& w, const std::string& prefix, int64_t channels, int64_t hidden,
+                 const Target& t);
+};
+
+struct RVpEOutput {
+  at::Tensor prior;     // B_prior (B, prior, h, w) channels-last, engine dtype
+  at::Tensor p_moving;  // (B, 1, h, w) engine dtype
+};
+
+class RVpE {
+ public:
+  RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t);
+  // features Bf (B, 32, H, W) channels-last, increments (B, Tf, 2, H, W), class / state logits
+  // (B, 5 | 2, H, W), all in the engine dtype (stage 1's outputs).
+  RVpEOutput operator()(const at::Tensor& features, const at::Tensor& increments,
+                        const at::Tensor& class_logits, const at::Tensor& state_logits);
+  std::vector<std::string> describe() const;
+
+ private:
+  at::Tensor instances(const at::Tensor& m0, const at::Tensor& class_probs,
+                       const at::Tensor& p_moving, at::Tensor& valid);
+  at::Tensor attention_mlp(AttentionBlock& b, const at::Tensor& x2, const at::Tensor& attn);
+
+  PriorMotionConfig cfg_;
+  Target t_;
+  PackedConv lm_conv1_, lm_conv2_, lm_fold_, cs_conv1_, cs_conv2_, bf_down_, integrate_;
+  at::Tensor tok_weight_, tok_bias_;  // motion tokens: Linear(2 -> D) and bias + time embedding
+  AttentionBlock tsa_;
+  Linear ssa_proj_;
+  std::vector<AttentionBlock> ssa_;
+  std::vector<at::Tensor> ssa_bias_;  // relative position bias tables, float32
+  double rho_ = 0.5;
+  // LSTM in float32: input weight (4Hv, In), recurrent weight transposed (Hv, 4Hv), summed biases.
+  at::Tensor lstm_wih_, lstm_whh_t_, lstm_b_;
+  LayerNorm pca_norm_q_, pca_norm_kv_;
+  Linear pca_q_, pca_kv_, pca_out_;
+};
+
+class DSpG {
+ public:
+  DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t);
+  // features Bf (B, 32, H, W), RVpE's prior and p_moving -> (increments (B, Tf, 2, H, W), class
+  // logits (B, 5, H, W), state logits (B, 2, H, W)) in the engine dtype.
+  std::tuple<at::Tensor, at::Tensor, at::Tensor> operator()(const at::Tensor& features,
+                                                            const RVpEOutput& r);
+  std::vector<std::string> describe() const;
+
+ private:
+  struct Branch {
+    PackedConv stem;
+    std::vector<std::pair<PackedConv, PackedConv>> blocks;
+    std::optional<PackedConv> proj;
+  };
+  Branch branch(Weights& w, const std::string& p, int64_t in, int64_t width, int64_t blocks,
+                int64_t out);
+  at::Tensor run_body(Branch& b, const at::Tensor& x);
+
+  PriorMotionConfig cfg_;
+  Target t_;
+  Branch dynamic_, static_;
+  PackedConv mu_, h0_, fsd_base_, fsd_corner_, to_feature_, head1_, head2_;
+  at::Tensor gate_w_, gate_b_, cand_w_, cand_b_;  // SGRU, engine dtype
+  at::Tensor fsd_w2_, fsd_b2_;                    // FSD 1x1 output conv, float32
+};
+
+// fsd_corner_weight (ops/fsd_decode.py) of a (C, Cin, 3, 3) float64 weight for nearest x scale.
+at::Tensor corner_weight(const at::Tensor& w, int64_t scale);
+
+}  // namespace priormotion::engine::pm_detail

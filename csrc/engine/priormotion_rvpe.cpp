@@ -1,0 +1,244 @@
+// SPDX-License-Identifier: Apache-2.0
+// RVpE of the PriorMotion engine, ported from priormotion_rt/models/rvpe.py (and the runtime's
+// frozen/rvpe.py plans). Shapes: B batch, H x W grid, h = H/4, w = W/4, Tf steps, D pattern
+// channels, N = B*h*w cells, Nins instances.
+#include <ATen/TensorOperators.h>
+#include <ATen/ops/addmm.h>
+#include <ATen/ops/arange.h>
+#include <ATen/ops/avg_pool2d.h>
+#include <ATen/ops/cat.h>
+#include <ATen/ops/cumsum.h>
+#include <ATen/ops/floor_divide.h>
+#include <ATen/ops/linear.h>
+#include <ATen/ops/max_pool2d.h>
+#include <ATen/ops/remainder.h>
+#include <ATen/ops/rsub.h>
+#include <ATen/ops/sigmoid.h>
+#include <ATen/ops/softmax.h>
+#include <ATen/ops/sort.h>
+#include <ATen/ops/stack.h>
+#include <ATen/ops/tanh.h>
+#include <ATen/ops/where.h>
+#include <ATen/ops/zeros.h>
+#include <c10/util/Exception.h>
+
+#include <cmath>
+
+#include "engine/priormotion_parts.h"
+#include "ops/ops.h"
+
+namespace priormotion::engine::pm_detail {
+namespace {
+constexpr int64_t kDown = 4;  // rvpe.DOWNSAMPLE: the pattern grid is 1/4 of the BEV grid
+int64_t strided_len(int64_t n) { return (n - 1) / 2 + 1; }  // after a k3 s2 p1 convolution
+}  // namespace
+
+RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg), t_(t) {
+  const int64_t d = cfg.pattern_channels, tf = cfg.out_seq_len;
+  const int64_t c1 = cfg.local_motion_channels[0], c2 = cfg.local_motion_channels[1];
+  const int64_t ncs = cfg.num_classes + cfg.num_states, hv = cfg.instance_hidden;
+  auto conv = [&t](std::pair<at::Tensor, at::Tensor> wb, std::vector<int64_t> stride,
+                   std::vector<int64_t> pad) {
+    return PackedConv(wb.first, wb.second, std::move(stride), std::move(pad), t.dtype, t.device,
+                      t.tf32);
+  };
+  const std::string p = "rvpe.";
+  // LocalMotionEncoder: two Conv3d + BN + ReLU (channels-last-3d; ATen's CPU Conv3d would take
+  // its slow im2col path), then fold_proj. Folding time into channels in (c, t) order and the 1x1
+  // conv is one Conv3d with kernel (t, 1, 1) over the (B, c2, t, h, w) map: no permuting copy.
+  lm_conv1_ = conv(w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3}),
+                   {2, 2, 2}, {1, 1, 1});
+  lm_conv2_ = conv(w.fold(p + "local_motion.conv3d_2", p + "local_motion.bn3d_2", {c2, c1, 3, 3, 3}),
+                   {2, 2, 2}, {1, 1, 1});
+  const int64_t t4 = strided_len(strided_len(tf));
+  auto [fw, fb] = w.fold(p + "local_motion.fold_proj", "", {d, c2 * t4, 1, 1});
+  lm_fold_ = conv({fw.view({d, c2, t4, 1, 1}), fb}, {1, 1, 1}, {0, 0, 0});
+  const int64_t lcs = cfg.local_class_state_channels;
+  cs_conv1_ = conv(w.fold(p + "local_class_state.conv1", p + "local_class_state.bn1", {lcs, ncs, 3, 3}),
+                   {2, 2}, {1, 1});
+  cs_conv2_ = conv(w.fold(p + "local_class_state.conv2", p + "local_class_state.bn2", {d, lcs, 3, 3}),
+                   {2, 2}, {1, 1});
+  // MotionTokenEmbedding: Linear(2 -> D) + time embedding; the bias and the embedding summed once.
+  tok_weight_ = w.at(p + "motion_tokens.proj.weight", {d, 2}).to(t.device, t.dtype);
+  tok_bias_ = (w.f64(p + "motion_tokens.proj.bias", {d}) +
+               w.f64(p + "motion_tokens.time_embedding", {tf, d}))
+                  .to(t.device, t.dtype);
+  tsa_ = AttentionBlock(w, p + "tsa", d, cfg.tsa_mlp_hidden, t);
+  ssa_proj_ = Linear(w.at(p + "ssa_proj.weight", {d, d + ncs, 1, 1}).reshape({d, d + ncs}),
+                     w.at(p + "ssa_proj.bias", {d}), t);
+  const int64_t win = cfg.ssa_window;
+  for (int i = 0; i < 2; ++i) {
+    const std::string b = p + "ssa." + std::to_string(i);
+    ssa_.emplace_back(w, b, d, cfg.ssa_mlp_hidden, t);
+    // float32 tables (the kernels take float32 or qkv's dtype): no bf16 rounding of the bias.
+    ssa_bias_.push_back(w.at(b + ".relative_position_bias", {(2 * win - 1) * (2 * win - 1), cfg.ssa_heads})
+                            .to(t.device, at::kFloat)
+                            .contiguous());
+  }
+  const double logit = w.at(p + "adaptive_weighting.rho_logit", {}).item<double>();
+  rho_ = 1.0 / (1.0 + std::exp(-logit));  // a constant of the checkpoint: no per-frame sigmoid
+  const int64_t nc = cfg.instance_block * cfg.instance_block;
+  const int64_t in = 2 * nc + cfg.num_classes + 2;
+  const std::string l = p + "instances.lstm.";
+  lstm_wih_ = w.at(l + "weight_ih_l0", {4 * hv, in}).to(t.device, at::kFloat).contiguous();
+  lstm_whh_t_ = w.at(l + "weight_hh_l0", {4 * hv, hv}).to(at::kFloat).t().contiguous().to(t.device);
+  lstm_b_ = (w.f64(l + "bias_ih_l0", {4 * hv}) + w.f64(l + "bias_hh_l0", {4 * hv})).to(t.device, at::kFloat);
+  bf_down_ = conv(w.fold(p + "bf_down.0", p + "bf_down.1", {d, cfg.feature_channels, kDown, kDown}),
+                  {kDown, kDown}, {0, 0});
+  pca_norm_q_ = LayerNorm(w, p + "pca.norm_query", d, t);
+  pca_norm_kv_ = LayerNorm(w, p + "pca.norm_context", hv, t);
+  pca_q_ = Linear(w.at(p + "pca.q_proj.weight", {d, d}), w.at(p + "pca.q_proj.bias", {d}), t);
+  pca_kv_ = Linear(w.at(p + "pca.kv_proj.weight", {2 * d, hv}), w.at(p + "pca.kv_proj.bias", {2 * d}), t);
+  pca_out_ = Linear(w.at(p + "pca.out_proj.weight", {d, d}), w.at(p + "pca.out_proj.bias", {d}), t);
+  integrate_ = conv(w.fold(p + "integrate.0", p + "integrate.1", {cfg.prior_channels, 3 * d, 1, 1}),
+                    {1, 1}, {0, 0});
+}
+
+// InstanceEncoder in float32 (a few thousand values): peaks of P(moving) * (1 - P(bg)) at 1/4
+// resolution, the top Nins by a stable sort (ties -> lower index; fixed sizes, no host sync), the
+// LSTM over their Tf-step trajectories. m0 (B, Tf, 2, H, W), probs (B, 5, H, W), p_moving
+// (B, H, W) -> P_V (B, Nins, Hv); `valid` (B, Nins) bool.
+at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
+                           const at::Tensor& p_moving, at::Tensor& valid) {
+  const int64_t b = m0.size(0), tf = m0.size(1), hh = m0.size(3), ww = m0.size(4);
+  const int64_t n_ins = cfg_.num_instances, blk = cfg_.instance_block, ncls = probs.size(1);
+  at::Tensor score =
+      at::max_pool2d((p_moving * at::rsub(probs.select(1, 0), 1)).unsqueeze(1), {kDown, kDown})
+          .squeeze(1);  // (B, h, w)
+  const int64_t w = score.size(2), cells = score.size(1) * w;
+  // select_instances: a peak equals the max of its 3x3 neighbourhood (plateaus keep all cells).
+  at::Tensor peak = score == at::max_pool2d(score.unsqueeze(1), {3, 3}, {1, 1}, {1, 1}).squeeze(1);
+  at::Tensor key = at::where(peak, score, -1.0).reshape({b, cells});
+  at::Tensor order = std::get<1>(at::sort(-key, /*stable=*/true, 1, false));
+  const int64_t n = std::min(n_ins, cells);
+  at::Tensor index = order.slice(1, 0, n);
+  valid = key.gather(1, index) >= cfg_.instance_threshold;
+  if (n < n_ins) {  // tiny grids: invalid entries pointing at cell 0
+    index = at::cat({index, at::zeros({b, n_ins - n}, index.options())}, 1);
+    valid = at::cat({valid, at::zeros({b, n_ins - n}, valid.options())}, 1);
+  }
+  // The central blk x blk cells of each instance's 4x4 footprint at full resolution.
+  const int64_t off = (kDown - blk) / 2, nc = blk * blk;
+  at::Tensor d = at::arange(blk, index.options());
+  at::Tensor rows = ((at::floor_divide(index, w) * kDown + off).view({b, n_ins, 1, 1}) +
+                     d.view({1, 1, blk, 1}))
+                        .expand({b, n_ins, blk, blk})
+                        .reshape({b, n_ins, nc});
+  at::Tensor cols = ((at::remainder(index, w) * kDown + off).view({b, n_ins, 1, 1}) +
+                     d.view({1, 1, 1, blk}))
+                        .expand({b, n_ins, blk, blk})
+                        .reshape({b, n_ins, nc});
+  at::Tensor lin = (rows * ww + cols).reshape({b, 1, n_ins * nc});
+  at::Tensor disp = m0.reshape({b, tf * 2, hh * ww})
+                        .gather(2, lin.expand({b, tf * 2, n_ins * nc}))
+                        .view({b, tf, 2, n_ins, nc})
+                        .permute({0, 3, 1, 4, 2});  // (B, Nins, Tf, nc, 2) metres
+  at::Tensor cp = probs.reshape({b, ncls, hh * ww})
+                      .gather(2, lin.expand({b, ncls, n_ins * nc}))
+                      .view({b, ncls, n_ins, nc})
+                      .mean(-1)
+                      .transpose(1, 2);  // (B, Nins, 5)
+  // Cell centres in metres (x along H, y along W, origin at the grid centre), as the reference.
+  const double cell = cfg_.cell_size, scale = cfg_.position_scale;
+  at::Tensor centre = at::stack({(rows.to(at::kFloat) + 0.5 - hh / 2.0) * cell,
+                                 (cols.to(at::kFloat) + 0.5 - ww / 2.0) * cell},
+                                -1) /
+                      scale;  // (B, Nins, nc, 2)
+  at::Tensor moved = centre.unsqueeze(2) + disp / scale;  // (B, Nins, Tf, nc, 2)
+  at::Tensor x = at::cat({moved.flatten(3), cp.unsqueeze(2).expand({b, n_ins, tf, ncls}),
+                          disp.mean(3)},
+                         -1)
+                     .reshape({b * n_ins, tf, 2 * nc + ncls + 2});
+  // nn.LSTM (one layer, gates i, f, g, o) written out: graph-capturable everywhere, float32.
+  at::Tensor xw = at::linear(x, lstm_wih_, lstm_b_);  // (B*Nins, Tf, 4Hv), both biases
+  const int64_t hv = lstm_whh_t_.size(0);
+  at::Tensor h = at::zeros({b * n_ins, hv}, x.options()), c = at::zeros_like(h);
+  for (int64_t s = 0; s < tf; ++s) {
+    auto g = at::addmm(xw.select(1, s), h, lstm_whh_t_).chunk(4, 1);
+    c = at::sigmoid(g[1]) * c + at::sigmoid(g[0]) * at::tanh(g[2]);
+    h = at::sigmoid(g[3]) * at::tanh(c);
+  }
+  return h.view({b, n_ins, hv});
+}
+
+// x + proj(attn) then + fc2(GELU(fc1(LN2(.)))): both residual adds fused into the linears.
+at::Tensor RVpE::attention_mlp(AttentionBlock& blk, const at::Tensor& x2, const at::Tensor& attn) {
+  at::Tensor y = blk.proj(attn, false, x2);
+  return blk.fc2(blk.fc1(blk.norm2(y), true), false, y);
+}
+
+RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
+                            const at::Tensor& cls_logits, const at::Tensor& state_logits) {
+  const at::ScalarType dt = t_.dtype;
+  const int64_t b = features.size(0), hh = features.size(2), ww = features.size(3);
+  const int64_t tf = cfg_.out_seq_len, d = cfg_.pattern_channels;
+  const int64_t h = hh / kDown, w = ww / kDown, n = b * h * w;
+  const int64_t ncs = cfg_.num_classes + cfg_.num_states;
+  // Probabilities and M0 (cumulative) in float32: cheap, and they feed the float32 instance path.
+  at::Tensor cls_p = at::softmax(cls_logits, 1, at::kFloat);  // (B, 5, H, W)
+  at::Tensor st_p = at::softmax(state_logits, 1, at::kFloat);  // (B, 2, H, W)
+  at::Tensor m0f = at::cumsum(inc, 1, at::kFloat);            // (B, Tf, 2, H, W)
+  at::Tensor m0 = m0f.to(dt);
+  at::Tensor cs = at::cat({cls_p, st_p}, 1);  // (B, 7, H, W)
+
+  // Local branch: F_local = F_M_local + F_CS_local (B, D, h, w).
+  at::Tensor xm = lm_conv2_(lm_conv1_(m0.permute({0, 2, 1, 3, 4}), true), true);  // (B, c2, t, h, w)
+  at::Tensor f_cs = cs_conv2_(cs_conv1_(cs.to(dt), true), true);
+  at::Tensor f_local = lm_fold_(xm, false).select(2, 0) + f_cs;
+
+  // Global branch: TSA over each cell's Tf motion tokens, mean over time.
+  at::Tensor pooled = at::avg_pool2d(m0.reshape({b, tf * 2, hh, ww}), {kDown, kDown});
+  at::Tensor seq = pooled.reshape({b, tf, 2, h * w}).permute({0, 3, 1, 2}).reshape({n, tf, 2});
+  at::Tensor x2 = at::linear(seq, tok_weight_).add_(tok_bias_).view({n * tf, d});
+  at::Tensor qkv = tsa_.qkv(tsa_.norm1(x2)).view({n, tf, 3 * d});
+  at::Tensor attn = ops::window_attention_tsa(qkv, cfg_.tsa_heads).reshape({n * tf, d});
+  at::Tensor f_m_global = attention_mlp(tsa_, x2, attn).view({n, tf, d}).mean(1);  // (B*h*w, D)
+  // SSA: the 1x1 projection of [F_M_global, pooled C0/S0 probabilities] as a linear over cells,
+  // then two Swin blocks on the (B, h, w, D) token map (the second shifted by window / 2).
+  at::Tensor cs_pool = at::avg_pool2d(cs, {kDown, kDown}).to(dt).permute({0, 2, 3, 1}).reshape({n, ncs});
+  at::Tensor xs = ssa_proj_(at::cat({f_m_global, cs_pool}, 1));  // (N, D)
+  for (size_t i = 0; i < ssa_.size(); ++i) {
+    AttentionBlock& blk = ssa_[i];
+    const int64_t shift = i ? cfg_.ssa_window / 2 : 0;
+    at::Tensor q = blk.qkv(blk.norm1(xs)).view({b, h, w, 3 * d});
+    at::Tensor a = ops::window_attention_ssa(q, cfg_.ssa_heads, cfg_.ssa_window, shift, ssa_bias_[i])
+                       .reshape({n, d});
+    xs = attention_mlp(blk, xs, a);
+  }
+  at::Tensor f_global = xs.view({b, h, w, d}).permute({0, 3, 1, 2});  // channels-last view
+  at::Tensor raster = at::add(f_local * (1.0 - rho_), f_global, rho_);  // P_R
+
+  // Vector prior and integration.
+  at::Tensor valid;
+  at::Tensor p_v = instances(m0f, cls_p, st_p.select(1, 1), valid);  // (B, Nins, Hv) float32
+  at::Tensor bf_down = bf_down_(features, true);                    // (B, D, h, w) channels-last
+  const int64_t n_ins = p_v.size(1), hv = p_v.size(2);
+  at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d}))).view({b, h * w, d});
+  at::Tensor kv = pca_kv_(pca_norm_kv_(p_v.to(dt).reshape({b * n_ins, hv}))).view({b, n_ins, 2 * d});
+  at::Tensor pa = ops::window_attention_pca(q, kv.slice(2, 0, d), kv.slice(2, d), cfg_.pca_heads, valid);
+  // Zero (not out_proj's bias) for a sample without valid instances, as the reference.
+  at::Tensor pca = pca_out_(pa.reshape({n, d})).view({b, h, w, d}) *
+                   valid.any(1).to(dt).view({b, 1, 1, 1});
+  at::Tensor prior = integrate_(at::cat({bf_down, raster, pca.permute({0, 3, 1, 2})}, 1), true);
+  at::Tensor p_moving = at::avg_pool2d(st_p.slice(1, 1, 2), {kDown, kDown}).to(dt);
+  return {prior, p_moving};
+}
+
+std::vector<std::string> RVpE::describe() const {
+  const bool cpu = t_.device.is_cpu();
+  std::vector<std::string> r;
+  r.push_back("RVpE local branches (Conv3d x2 + fold as a (t,1,1) Conv3d; 2-D convs x2), bf_down, "
+              "integrate: " + lm_conv1_.describe());
+  r.push_back(std::string("RVpE linears (motion tokens, TSA, SSA, PCA): ") +
+              (tsa_.qkv.onednn() ? "oneDNN prepacked (mkldnn::_linear_pointwise, GELU/residual "
+                                   "post-ops)"
+                                 : (cpu ? "at::linear" : "at::linear (cuBLAS)")) +
+              "; LayerNorm at::layer_norm");
+  r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
+              "float32 bias tables) / _pca");
+  r.push_back("RVpE instances: float32 peak score + stable at::sort top-k (fixed size, no host "
+              "sync) + gathers; LSTM written out (addmm + gates), float32");
+  return r;
+}
+
+}  // namespace priormotion::engine::pm_detail

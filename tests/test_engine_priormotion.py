@@ -1,0 +1,294 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The C++ engine's PriorMotion (csrc/engine/priormotion_engine.h): loads the file
+ckpt.save_priormotion writes without Python, agrees with the float64 reference model and with
+pm.Runtime (fp32 within 1e-4; bf16 within twice the reference model's own bf16 error), refuses bad
+checkpoints and inputs naming the file, key or argument; CUDA cases (graph-captured frames) run where
+a GPU is."""
+import copy
+import threading
+
+import pytest
+import torch
+from torch import nn
+
+import priormotion_rt as pm
+from priormotion_rt import _native
+from priormotion_rt import checkpoint as ckpt
+from priormotion_rt.frozen import supports_packing
+from priormotion_rt.models import MotionNet
+from priormotion_rt.models.priormotion import build_priormotion
+
+from conftest import DEVICES
+
+pytestmark = pytest.mark.skipif(
+    not _native.available() or not hasattr(_native._C, "PriorMotionEngine")
+    or not supports_packing(torch.device("cpu"), torch.float32),
+    reason="extension without the C++ PriorMotion engine, or torch without oneDNN")
+
+THRESHOLD = 0.2  # motion_postprocess's |d_20| threshold (metres)
+FP32_ATOL = 1e-4
+TF32_ATOL = 5e-2
+LOW = {"bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def _engine(*args, **kw):
+    return _native._C.PriorMotionEngine(*args, **kw)
+
+
+@pytest.fixture(scope="module")
+def model():
+    """build_priormotion(seed=3) with non-trivial BatchNorm statistics, and the small-init output
+    layers scaled up so that motion, latent and refined logits matter (and the keep mask is not
+    empty: |d_20| spans the 0.2 m threshold)."""
+    m = build_priormotion(seed=3)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for mod in m.modules():
+            if isinstance(mod, nn.modules.batchnorm._BatchNorm):
+                n = mod.num_features
+                mod.running_mean.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
+                mod.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
+                mod.weight.copy_(torch.rand(n, generator=g) + 0.5)
+        m.motion_pred.conv2.weight.mul_(30)
+        m.dspg.fsd.conv2.weight.mul_(30)
+        m.dspg.fsd.conv2.bias.normal_(0, 0.02, generator=g)
+        m.dspg.latent_head.out.weight.mul_(100)
+        m.dspg.refined_cell_classify.conv2.weight.mul_(30)
+        m.dspg.refined_state_classify.conv2.weight.mul_(30)
+    return m.eval()
+
+
+@pytest.fixture(scope="module")
+def path(model, tmp_path_factory):
+    p = tmp_path_factory.mktemp("pm") / "priormotion.pth"
+    ckpt.save_priormotion(p, model.config.to_dict(), model.state_dict(), init={"seed": 3})
+    return str(p)
+
+
+def _bev(b=1, h=64, w=64, seed=2):
+    return torch.rand(b, 5, h, w, 13, generator=torch.Generator().manual_seed(seed)) < 0.08
+
+
+_REF = {}
+
+
+def _reference(model, bev, dtype=torch.float64, device="cpu"):
+    """(displacement masked, keep, increments, class logits, state logits) of the plain reference
+    model in `dtype` (float64: the truth), on the CPU as float64."""
+    key = (id(model), bev.shape, int(bev.sum()), dtype, device)
+    if key not in _REF:
+        m = copy.deepcopy(model).to(device, dtype)
+        with torch.inference_mode():
+            out = m(bev.to(device))
+            inc, cls, st = out.increments.float(), out.class_logits.float(), out.state_logits.float()
+            disp, keep = pm.ops.motion_postprocess(inc, cls, st)
+        _REF[key] = tuple(t.cpu().double() if t.is_floating_point() else t.cpu()
+                          for t in (disp, keep, out.increments, out.class_logits, out.state_logits))
+    return _REF[key]
+
+
+def _near_decision(ref, tol):
+    """Cells where the float64 reference is within `tol` of a keep-mask decision: |d_20| near the
+    threshold, or a class (bg vs the best other) / state logit margin under tol."""
+    _, _, inc, cls, st = ref
+    d20 = inc.sum(1).norm(dim=1)  # |cumulative displacement at the last step|
+    top2 = cls.topk(2, dim=1).values
+    return ((d20 - THRESHOLD).abs() <= 20 * tol) | ((top2[:, 0] - top2[:, 1]) <= 2 * tol) | \
+        ((st[:, 0] - st[:, 1]).abs() <= 2 * tol)
+
+
+def _tolerances(model, bev, ref, precision, device):
+    """Per output (increments, class logits, state logits): fp32 / tf32 fixed; fp16 / bf16 twice
+    the reference model's own error in that precision plus a small floor."""
+    if precision not in LOW:
+        return (FP32_ATOL if precision == "fp32" else TF32_ATOL,) * 3
+    low = _reference(model, bev, LOW[precision], device)
+    return tuple(2 * (low[i] - ref[i]).abs().max().item() + 1e-3 for i in (2, 3, 4))
+
+
+def _check_frame(frame, ref, tols, exact_mask):
+    disp, keep, inc, cls, st = (t.cpu() for t in frame)
+    assert disp.dtype == torch.float32 and keep.dtype == torch.bool
+    for ours, i, name in ((inc, 2, "increments"), (cls, 3, "class logits"), (st, 4, "state logits")):
+        err = (ours.double() - ref[i]).abs().max().item()
+        assert err <= tols[i - 2], f"{name}: error {err} > {tols[i - 2]}"
+    diff = keep != ref[1]
+    if exact_mask:
+        assert not diff.any()
+    assert not (diff & ~_near_decision(ref, max(tols))).any(), "keep mask differs away from a threshold"
+    both = (~diff)[:, None, None].expand_as(ref[0])
+    assert (disp.double() - ref[0])[both].abs().max() <= 20 * tols[0]
+
+
+def test_the_test_model_exercises_the_mask(model):
+    ref = _reference(model, _bev(2))
+    keep = ref[1]
+    assert 0 < keep.sum() < keep.numel(), "the keep mask should be neither empty nor full"
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_fp32_matches_the_reference_and_the_runtime(model, path, batch):
+    bev = _bev(batch, seed=batch)
+    ref = _reference(model, bev)
+    eng = _engine(path, "fp32")
+    with torch.inference_mode():
+        inc, cls, st = eng.run(bev)
+        frame = eng.run_frame(bev)
+        pred = pm.Runtime(path, precision="fp32").predict_bev(bev)
+    assert inc.shape == (batch, 20, 2, 64, 64) and inc.dtype == torch.float32
+    assert cls.shape == (batch, 5, 64, 64) and st.shape == (batch, 2, 64, 64)
+    assert torch.equal(frame[2], inc) and torch.equal(frame[3], cls) and torch.equal(frame[4], st)
+    _check_frame(frame, ref, (FP32_ATOL,) * 3, exact_mask=True)
+    rt = (pred.displacement, pred.keep_mask, pred.increments, pred.category_logits, pred.state_logits)
+    for a, b in zip(frame, rt):
+        if a.is_floating_point():
+            assert (a - b).abs().max() <= FP32_ATOL
+        else:
+            assert torch.equal(a, b)
+
+
+def test_bf16_error_is_bounded_by_the_reference_models(model, path):
+    if not supports_packing(torch.device("cpu"), torch.bfloat16):
+        pytest.skip("oneDNN lacks bf16 here")
+    bev = _bev(2, seed=4)
+    ref = _reference(model, bev)
+    tols = _tolerances(model, bev, ref, "bf16", "cpu")
+    eng = _engine(path, "bf16")
+    with torch.inference_mode():
+        inc, cls, st = eng.run(bev)
+        frame = eng.run_frame(bev)
+    assert inc.dtype == torch.bfloat16 and frame[2].dtype == torch.float32
+    assert torch.equal(frame[2], inc.float())
+    _check_frame(frame, ref, tols, exact_mask=False)
+
+
+def test_state_dict_constructor_and_threads(model, path):
+    bev = _bev(1, seed=6)
+    a = _engine(path)
+    b = _engine(model.config.to_dict(), model.state_dict())
+    with torch.inference_mode():
+        expected = a.run(bev)
+        got = b.run(bev)
+    assert all(torch.equal(x, y) for x, y in zip(expected, got))
+    results = [None] * 3
+
+    def work(i):
+        with torch.inference_mode():
+            results[i] = a.run_frame(bev)[2]
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert all(torch.equal(r, expected[0]) for r in results)
+
+
+def test_bad_checkpoints_name_the_file_or_key(model, path, tmp_path):
+    with pytest.raises(RuntimeError, match="cannot open the checkpoint file"):
+        _engine(str(tmp_path / "missing.pth"))
+    data = open(path, "rb").read()
+    trunc = tmp_path / "truncated.pth"
+    trunc.write_bytes(data[: len(data) // 2])
+    with pytest.raises(RuntimeError, match="truncated.pth"):
+        _engine(str(trunc))
+    cfg, sd = model.config.to_dict(), model.state_dict()
+
+    def saved(name, config=cfg, state=sd, **kw):
+        p = tmp_path / name
+        ckpt.save_priormotion(p, config, state, **kw)
+        return str(p)
+
+    sd_missing = {k: v for k, v in sd.items() if k != "rvpe.tsa.qkv.weight"}
+    p = saved("missing_key.pth", state=sd_missing)
+    with pytest.raises(RuntimeError, match=r"missing_key.pth.*missing key 'rvpe.tsa.qkv.weight'"):
+        _engine(p)
+    sd_shape = dict(sd, **{"dspg.fsd.conv2.weight": torch.zeros(3, 32, 1, 1)})
+    with pytest.raises(RuntimeError, match="'dspg.fsd.conv2.weight' must have shape"):
+        _engine(saved("shape.pth", state=sd_shape))
+    with pytest.raises(RuntimeError, match="missing key 'stpn.conv_pre_1.weight'"):
+        _engine(saved("no_stage1.pth", state={k: v for k, v in sd.items() if not k.startswith("stpn.")}))
+    with pytest.raises(RuntimeError, match="unexpected keys.*rvpe.extra"):
+        _engine(saved("extra.pth", state=dict(sd, **{"rvpe.extra": torch.zeros(1)})))
+    bad = dict(sd, **{"dspg.h0_conv.bias": torch.full((64,), float("nan"))})
+    with pytest.raises(RuntimeError, match="non-finite values in: dspg.h0_conv.bias"):
+        _engine(saved("nan.pth", state=bad))
+    with pytest.raises(RuntimeError, match="unknown PriorMotion config keys: bogus"):
+        _engine(saved("cfg.pth", config=dict(cfg, bogus=1)))
+    with pytest.raises(RuntimeError, match="config key 'tsa_heads' must be an int"):
+        _engine(saved("cfg2.pth", config=dict(cfg, tsa_heads="4")))
+    with pytest.raises(RuntimeError, match="out_seq_len must be 20"):
+        _engine(saved("cfg3.pth", config=dict(cfg, out_seq_len=10)))
+    with pytest.raises(RuntimeError, match="kind 'priormotion'"):
+        _engine(saved("kind.pth", kind="motionnet"))
+    obj = torch.load(path, weights_only=True)
+    obj["version"] = 2
+    torch.save(obj, tmp_path / "v2.pth")
+    with pytest.raises(RuntimeError, match="v2.pth: format version 2 is not supported"):
+        _engine(str(tmp_path / "v2.pth"))
+    mn = tmp_path / "motionnet.pth"
+    torch.save({"model_state_dict": dict(MotionNet().state_dict())}, mn)
+    with pytest.raises(RuntimeError, match="motionnet.pth: not a PriorMotion checkpoint.*MotionNetEngine"):
+        _engine(str(mn))
+    with pytest.raises(RuntimeError, match="precision must be"):
+        _engine(path, "fp8")
+    with pytest.raises(RuntimeError, match="unknown PriorMotion config keys: nope"):
+        _engine(dict(cfg, nope=True), sd)
+
+
+def test_bad_bev_names_the_argument(path):
+    eng = _engine(path)
+    with torch.inference_mode():
+        with pytest.raises(RuntimeError, match=r"bev must be \(B, 5, H, W, 13\)"):
+            eng.run(torch.zeros(1, 5, 64, 64, 12, dtype=torch.bool))
+        with pytest.raises(RuntimeError, match="multiples of 32 for PriorMotion"):
+            eng.run_frame(torch.zeros(1, 5, 48, 64, 13, dtype=torch.bool))
+        with pytest.raises(RuntimeError, match="at least one sample"):
+            eng.run(torch.zeros(0, 5, 64, 64, 13, dtype=torch.bool))
+        with pytest.raises(RuntimeError, match="NaN or infinite"):
+            eng.run_frame(torch.full((1, 5, 64, 64, 13), float("nan")))
+        with pytest.raises(RuntimeError, match="bool, uint8 or floating"):
+            eng.run(torch.zeros(1, 5, 64, 64, 13, dtype=torch.int32))
+
+
+def test_report_says_what_runs_where(path):
+    rep = "\n".join(_engine(path).report())
+    for part in ("PriorMotion engine on cpu", "stage 1: ", "window_attention_tsa", "sgru_rollout",
+                 "fsd_decode", "motion_postprocess", "oneDNN"):
+        assert part in rep
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("precision", ["fp32", "tf32", "bf16", "fp16"])
+@pytest.mark.parametrize("cuda_graph", [True, False])
+def test_run_frame_on_the_device(model, path, device, precision, cuda_graph):
+    if device == "cpu" and (precision in ("tf32", "fp16") or not cuda_graph):
+        pytest.skip("tf32 is CUDA only, fp16 has no fast CPU path, graphs are CUDA only")
+    if device == "cpu" and precision == "bf16":
+        pytest.skip("the CPU bf16 case is test_bf16_error_is_bounded_by_the_reference_models")
+    bev = _bev(2, seed=9)
+    ref = _reference(model, bev)
+    eng = _engine(path, precision, device, cuda_graph=cuda_graph)
+    tols = _tolerances(model, bev, ref, precision, device)
+    for src in (bev, bev.to(device)):  # host input (pinned staging on CUDA) and device input
+        with torch.inference_mode():
+            frame = eng.run_frame(src)
+            again = eng.run_frame(src)  # on CUDA the second call replays the captured graph
+        assert frame[0].device.type == device
+        assert all(torch.equal(a, b) for a, b in zip(frame, again))
+        _check_frame(frame, ref, tols, exact_mask=precision == "fp32")
+    rep = "\n".join(eng.report())
+    assert ("CUDA graph captured" in rep) == (device == "cuda" and cuda_graph)
+
+
+@pytest.mark.cuda
+def test_cuda_frame_runs_on_the_callers_stream(path):
+    eng = _engine(path, "fp16", "cuda")
+    bev = _bev(1).cuda()
+    with torch.inference_mode():
+        expected = eng.run_frame(bev)[2]
+        s = torch.cuda.Stream()
+        with torch.cuda.stream(s):
+            out = eng.run_frame(bev, copy_outputs=False)[2].clone()
+        s.synchronize()
+    assert torch.equal(out, expected)
