@@ -88,6 +88,23 @@ def timings():
                 print("\n".join(rt.plan.report()))
             if kind == "priormotion":
                 print(rt.graph_log)
+        if kind == "priormotion" and hasattr(pm._native._C, "PriorMotionEngine"):
+            sd = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+            for prec in ("fp16", "bf16"):
+                try:
+                    eng = pm._native._C.PriorMotionEngine(model.config.to_dict(), sd, prec, "cuda")
+                    dbev = bev.cuda()
+                    with torch.inference_mode():
+                        a = eng.run_frame(dbev)
+                        b = pm.Runtime(model, device="cuda", precision=prec).predict_bev(dbev)
+                        med, p90 = cuda_time(lambda: eng.run_frame(dbev), repeats=100, warmup=10)
+                    err = (a[2] - b.increments).abs().max().item()
+                    print(f"priormotion {prec} C++ PriorMotionEngine run_frame (graph): median "
+                          f"{med / 1e3:.3f} ms p90 {p90 / 1e3:.3f} ms; max |increments - runtime| {err:.3g}")
+                    if prec == "fp16":
+                        print("\n".join(eng.report()))
+                except Exception as e:  # noqa: BLE001
+                    print(f"priormotion {prec} C++ PriorMotionEngine failed: {type(e).__name__}: {e}"[:2000])
         ref = model.cuda()
         with torch.inference_mode():
             med, p90 = cuda_time(lambda: ref(bev.cuda()), repeats=20, warmup=3)
