@@ -53,6 +53,12 @@ if(PRIORMOTION_BUILD_TESTS)
   add_test(NAME priormotion_engine_smoke
            COMMAND priormotion_engine_smoke ${CMAKE_CURRENT_BINARY_DIR}/motionnet_random.pth)
   set_tests_properties(priormotion_engine_smoke PROPERTIES SKIP_RETURN_CODE 77)
+  # PriorMotion from a priormotion-rt checkpoint file (ckpt.save_priormotion), skipped when absent.
+  add_executable(priormotion_pm_engine_smoke tests/cpp/priormotion_engine_smoke.cpp)
+  target_link_libraries(priormotion_pm_engine_smoke PRIVATE PriorMotionRT::ops)
+  add_test(NAME priormotion_pm_engine_smoke
+           COMMAND priormotion_pm_engine_smoke ${CMAKE_CURRENT_BINARY_DIR}/priormotion_random.pth)
+  set_tests_properties(priormotion_pm_engine_smoke PROPERTIES SKIP_RETURN_CODE 77)
 endif()
 
 include(GNUInstallDirs)

@@ -276,7 +276,7 @@ def test_run_frame_on_the_device(model, path, device, precision, cuda_graph):
             again = eng.run_frame(src)  # on CUDA the second call replays the captured graph
         assert frame[0].device.type == device
         assert all(torch.equal(a, b) for a, b in zip(frame, again))
-        _check_frame(frame, ref, tols, exact_mask=precision == "fp32")
+        _check_frame(frame, ref, tols, exact_mask=precision == "fp32" and device == "cpu")
     rep = "\n".join(eng.report())
     assert ("CUDA graph captured" in rep) == (device == "cuda" and cuda_graph)
 

@@ -150,7 +150,8 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
                          -1)
                      .reshape({b * n_ins, tf, 2 * nc + ncls + 2});
   // nn.LSTM (one layer, gates i, f, g, o) written out: graph-capturable everywhere, float32.
-  at::Tensor xw = at::linear(x, lstm_wih_, lstm_b_);  // (B*Nins, Tf, 4Hv), both biases
+  at::Tensor xw = at::linear(x.reshape({b * n_ins * tf, x.size(2)}), lstm_wih_, lstm_b_)
+                      .view({b * n_ins, tf, -1});  // (B*Nins, Tf, 4Hv), both biases
   const int64_t hv = lstm_whh_t_.size(0);
   at::Tensor h = at::zeros({b * n_ins, hv}, x.options()), c = at::zeros_like(h);
   for (int64_t s = 0; s < tf; ++s) {
@@ -189,7 +190,12 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   // Global branch: TSA over each cell's Tf motion tokens, mean over time.
   at::Tensor pooled = at::avg_pool2d(m0.reshape({b, tf * 2, hh, ww}), {kDown, kDown});
   at::Tensor seq = pooled.reshape({b, tf, 2, h * w}).permute({0, 3, 1, 2}).reshape({n, tf, 2});
-  at::Tensor x2 = at::linear(seq, tok_weight_).add_(tok_bias_).view({n * tf, d});
+  // One 2-D product: at B = 1 `seq` is a permuted view, on which a 3-D at::linear runs one small
+  // bmm per cell (4096 of them).
+  at::Tensor x2 = at::linear(seq.reshape({n * tf, 2}), tok_weight_)
+                      .view({n, tf, d})
+                      .add_(tok_bias_)
+                      .view({n * tf, d});
   at::Tensor qkv = tsa_.qkv(tsa_.norm1(x2)).view({n, tf, 3 * d});
   at::Tensor attn = ops::window_attention_tsa(qkv, cfg_.tsa_heads).reshape({n * tf, d});
   at::Tensor f_m_global = attention_mlp(tsa_, x2, attn).view({n, tf, d}).mean(1);  // (B*h*w, D)
