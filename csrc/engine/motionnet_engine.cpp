@@ -9,6 +9,7 @@
 #include <ATen/ops/sqrt.h>
 #include <ATen/ops/zeros.h>
 #include <c10/core/StreamGuard.h>
+#include <c10/core/impl/DeviceGuardImplInterface.h>
 #include <c10/util/Exception.h>
 
 #include <array>
@@ -68,6 +69,7 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
     : opt_(std::move(options)),
       phase_decoder_(opt_.phase_decoder.value_or(opt_.dtype == at::kFloat &&
                                                  opt_.device.is_cpu())) {
+  if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
   const at::ScalarType dtype = opt_.dtype;
   const c10::Device dev = opt_.device;
   TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16 || dtype == at::kHalf,
@@ -138,6 +140,12 @@ std::unique_ptr<MotionNetEngine> MotionNetEngine::from_file(const std::string& p
   return from_file(path, EngineOptions{dtype});
 }
 
+c10::Device resolve_device(c10::Device device) {
+  if (!device.is_cuda() || device.has_index()) return device;
+  TORCH_CHECK(cuda_built(), "device ", device, ": this priormotion build has no CUDA kernels");
+  return c10::impl::getDeviceGuardImpl(c10::DeviceType::CUDA)->getDevice();
+}
+
 EngineOptions engine_options(const std::string& precision, const std::string& device) {
   EngineOptions o;
   if (precision == "fp32" || precision == "tf32") o.dtype = at::kFloat;
@@ -146,6 +154,7 @@ EngineOptions engine_options(const std::string& precision, const std::string& de
   else TORCH_CHECK(false, "precision must be 'fp32', 'tf32', 'fp16' or 'bf16', got '", precision, "'");
   o.tf32 = precision == "tf32";
   o.device = c10::Device(device);  // throws with the device string on junk
+  if (o.device.is_cuda()) o.device = resolve_device(o.device);
   TORCH_CHECK(o.device.is_cpu() || o.device.is_cuda(), "device must be cpu or cuda, got '", device, "'");
   TORCH_CHECK(!o.tf32 || o.device.is_cuda(), "precision 'tf32' is a CUDA mode; use fp32 or bf16 on the CPU");
   return o;

@@ -43,6 +43,10 @@ struct EngineOptions {
   double threshold = 0.2;                // motion_postprocess's |d_20| threshold (metres)
 };
 
+// A CUDA device without an index ("cuda") means the current device, as in torch: resolved once,
+// so that inputs on cuda:N compare equal to the engine's device.
+c10::Device resolve_device(c10::Device device);
+
 // "fp32" | "tf32" | "fp16" | "bf16" on "cpu" | "cuda[:N]" (tf32 is CUDA only).
 EngineOptions engine_options(const std::string& precision, const std::string& device);
 

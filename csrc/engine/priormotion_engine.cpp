@@ -8,6 +8,7 @@
 #include <ATen/ops/empty.h>
 #include <ATen/ops/isfinite.h>
 #include <c10/core/StreamGuard.h>
+#include <c10/core/impl/DeviceGuardImplInterface.h>
 #include <c10/util/Exception.h>
 #include <torch/csrc/jit/serialization/pickle.h>
 
@@ -212,7 +213,11 @@ int64_t PriorMotionConfig::grid_multiple() const { return std::lcm<int64_t>(16, 
 PriorMotionEngine::PriorMotionEngine(const PriorMotionConfig& config, const StateDict& sd,
                                      EngineOptions options)
     : cfg_(config), opt_(std::move(options)) {
+  if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
   cfg_.validate();
+  // "cuda" means the current CUDA device: tensors on it say cuda:N, so the engine must too.
+  if (opt_.device.is_cuda() && !opt_.device.has_index() && cuda_built())
+    opt_.device = c10::impl::getDeviceGuardImpl(c10::kCUDA)->getDevice();
   // Stage 1 checks the options (dtype, device, tf32, threshold) and reads the stage-1 keys.
   stage1_ = std::make_unique<MotionNetEngine>(sd, opt_);
   pm_detail::Weights w(sd);
