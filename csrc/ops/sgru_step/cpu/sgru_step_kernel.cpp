@@ -40,11 +40,12 @@
 #if defined(__x86_64__)
 #include <immintrin.h>
 
-#include "common/avx512_load.h"
+#include "ops/sgru_step/cpu/sgru_math_avx512.h"
 #define PRIORMOTION_SGRU_AVX512 1
 #endif
 
 #include "common/onednn.h"
+#include "ops/sgru_step/cpu/winograd_f32.h"
 #include "ops/sgru_step/sgru_step.h"
 
 namespace priormotion {
@@ -113,108 +114,7 @@ void update_rows_scalar(const PassParams& p, int64_t begin, int64_t end) {
 // -Wmaybe-uninitialized reports wherever they inline (GCC bug 105593, fixed in GCC 13).
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-#define PM_AVX512_TARGET "avx512f,avx512bw,avx512vl,avx512dq,avx512bf16,fma"
-#define PM_AVX512 __attribute__((target(PM_AVX512_TARGET)))
-#define PM_AVX512_INLINE __attribute__((target(PM_AVX512_TARGET), always_inline)) inline
-
-// 16 lanes of T <-> fp32. bf16 -> fp32 is exact (a shift); fp32 -> bf16/fp16 rounds to nearest
-// even.
-using avx512::load16;  // common/avx512_load.h
-PM_AVX512_INLINE void store16(float* p, __mmask16 m, __m512 v) { _mm512_mask_storeu_ps(p, m, v); }
-PM_AVX512_INLINE void store16(c10::BFloat16* p, __mmask16 m, __m512 v) {
-  const __m256bh b = _mm512_cvtneps_pbh(v);
-  __m256i raw;
-  std::memcpy(&raw, &b, sizeof(raw));
-  _mm256_mask_storeu_epi16(p, m, raw);
-}
-PM_AVX512_INLINE void store16(c10::Half* p, __mmask16 m, __m512 v) {
-  _mm256_mask_storeu_epi16(p, m, _mm512_cvtps_ph(v, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC));
-}
-
-// For y <= 0: y = n*ln2 + r with |r| <= ln2/2 (Cody-Waite: n*ln2_hi is exact for |n| < 2^9), and
-// q = expm1(r) = r + r^2 P(r), P fitted here (Lawson's iteration) to the minimax relative error of
-// q. Full accuracy (fp32, fp16 data): P of degree 4, 1.3e-8 exact / 9.3e-8 (< 1 ulp) evaluated in
-// fp32. kFast (bf16 data, whose ulp is 2^-8): degree 2, 2.1e-5, two FMAs fewer.
-// y is clamped at -104 (exp underflows to 0 there), which also makes -inf finite; NaN passes
-// through (vmaxps returns its 2nd operand when one is NaN).
-template <bool kFast>
-PM_AVX512_INLINE void exp_reduce(__m512 y, __m512& n, __m512& q) {
-  y = _mm512_max_ps(_mm512_set1_ps(-104.0f), y);
-  n = _mm512_roundscale_ps(_mm512_mul_ps(y, _mm512_set1_ps(1.44269504088896341f)),
-                           _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), y);
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.42860682030941723212e-6f), r);
-  __m512 p;
-  if constexpr (kFast) {
-    p = _mm512_set1_ps(4.160994291e-02f);
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.674961448e-01f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.000165105e-01f));
-  } else {
-    p = _mm512_set1_ps(1.388250967e-03f);
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.366511203e-03f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.166720062e-02f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.666654348e-01f));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.999999702e-01f));
-  }
-  q = _mm512_fmadd_ps(_mm512_mul_ps(r, r), p, r);
-}
-
-// 1/d for d in [1, 2]: vrcp14ps (relative error < 2^-14), refined by one Newton step (< 2^-27
-// before rounding, so within 1 ulp) unless kFast; a fifth of the cost of vdivps either way (these
-// passes are compute-bound).
-template <bool kFast>
-PM_AVX512_INLINE __m512 recip_1_2(__m512 d) {
-  const __m512 r = _mm512_rcp14_ps(d);
-  if constexpr (kFast) return r;
-  return _mm512_fmadd_ps(r, _mm512_fnmadd_ps(d, r, _mm512_set1_ps(1.0f)), r);
-}
-
-PM_AVX512_INLINE __m512 sign_mask() {
-  return _mm512_castsi512_ps(_mm512_set1_epi32(static_cast<int>(0x80000000u)));
-}
-
-// sigmoid(x) with e = exp(-|x|) in (0, 1]: s = 1 / (1 + e) is sigmoid(|x|), and sigmoid(x) = e * s
-// for x < 0 (no 1 - s cancellation, and no overflow for very negative x). Max error 3 ulp of fp32
-// (measured: tests/test_sgru_step.py), 1e-4 relative with kFast; sigmoid(+-inf) = 1, 0 and
-// sigmoid(NaN) = NaN.
-template <bool kFast>
-PM_AVX512_INLINE __m512 sigmoid16(__m512 x) {
-  __m512 n, q;
-  exp_reduce<kFast>(_mm512_or_ps(x, sign_mask()), n, q);  // -|x|
-  const __m512 one = _mm512_set1_ps(1.0f);
-  const __m512 e = _mm512_scalef_ps(_mm512_add_ps(q, one), n);
-  const __m512 s = recip_1_2<kFast>(_mm512_add_ps(one, e));
-  return _mm512_mask_mul_ps(s, _mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_LT_OQ), e, s);
-}
-
-// tanh(x) = sign(x) * -m / (2 + m), m = expm1(-2|x|) = 2^n (1 + q) - 1 in [-1, 0]. For n = 0
-// (|x| < 0.17) m = q with no cancellation, so small arguments keep full relative accuracy
-// (tanh(1e-30) = 1e-30); elsewhere |m| >= 0.29. Max error 3 ulp of fp32 (measured, as above), 1e-4
-// relative with kFast; tanh(+-inf) = +-1, tanh(NaN) = NaN.
-template <bool kFast>
-PM_AVX512_INLINE __m512 tanh16(__m512 x) {
-  __m512 n, q;
-  exp_reduce<kFast>(_mm512_mul_ps(_mm512_andnot_ps(sign_mask(), x), _mm512_set1_ps(-2.0f)), n, q);
-  const __m512 one = _mm512_set1_ps(1.0f);
-  const __m512 p2 = _mm512_scalef_ps(one, n);
-  const __m512 m = _mm512_fmadd_ps(p2, q, _mm512_sub_ps(p2, one));
-  const __m512 t = _mm512_mul_ps(m, recip_1_2<kFast>(_mm512_add_ps(_mm512_set1_ps(2.0f), m)));
-  // t = -tanh|x|. Sign bit from x, the rest from t: vpternlogd "a ? b : c" per bit, a = the mask.
-  return _mm512_castsi512_ps(_mm512_ternarylogic_epi32(_mm512_castps_si512(sign_mask()),
-                                                       _mm512_castps_si512(x),
-                                                       _mm512_castps_si512(t), 0xCA));
-}
-
-// bf16 results carry 8 significant bits: the gate math keeps fp32 but needs only ~1e-4 accuracy.
-template <typename T>
-constexpr bool kFastMath = std::is_same_v<T, c10::BFloat16>;
-
-// relu with torch's NaN rule (relu(NaN) = NaN): vmaxps returns its second operand on NaN.
-PM_AVX512_INLINE __m512 relu16(__m512 x) { return _mm512_max_ps(_mm512_setzero_ps(), x); }
-
-PM_AVX512_INLINE __mmask16 tail_mask(int64_t n) {
-  return n >= 16 ? static_cast<__mmask16>(0xFFFF) : static_cast<__mmask16>((1u << n) - 1u);
-}
+using namespace sgru_avx512;  // sgru_math_avx512.h: sigmoid16, tanh16, relu16, load16, store16
 
 template <typename T>
 PM_AVX512 void gate_rows_avx512(const PassParams& p, int64_t begin, int64_t end) {
@@ -315,14 +215,33 @@ void dispatch_dtype(at::ScalarType t, F&& f) {
 
 const onednn::Ops& mkldnn() { return onednn::ops(); }
 
-// PRIORMOTION_SGRU_CONV=aten forces the at::conv2d path (what a build without oneDNN runs), so
-// that the tests reach it on any machine.
-bool force_aten_conv() {
-  static const bool yes = [] {
-    const char* v = std::getenv("PRIORMOTION_SGRU_CONV");
-    return v != nullptr && std::string(v) == "aten";
-  }();
-  return yes;
+// PRIORMOTION_SGRU_CONV selects the convolutions (read on every call, so that tests can switch it):
+//   unset / "auto"  Winograd where it applies (fp32, see use_winograd), else oneDNN, else ATen
+//   "direct"        oneDNN (ATen where it cannot run the dtype): the path before Winograd
+//   "aten"          at::conv2d (what a build without oneDNN runs), so that tests reach it anywhere
+enum class ConvMode { kAuto, kDirect, kAten };
+ConvMode conv_mode() {
+  const char* v = std::getenv("PRIORMOTION_SGRU_CONV");
+  if (v == nullptr) return ConvMode::kAuto;
+  const std::string s(v);
+  if (s == "aten") return ConvMode::kAten;
+  if (s == "direct") return ConvMode::kDirect;
+  return ConvMode::kAuto;
+}
+bool force_aten_conv() { return conv_mode() == ConvMode::kAten; }
+
+// The Winograd step (winograd_f32.cpp): fp32 activations, the AVX-512 kernels, hid a multiple of
+// 16 in [16, 128], and PRIORMOTION_SGRU_CONV unset or "auto". Any H, W, B (partial tiles are
+// zero-padded and their outside pixels not written). Everything else takes the direct path.
+bool use_winograd(at::ScalarType t, int64_t hid) {
+#ifdef PRIORMOTION_SGRU_AVX512
+  return t == at::kFloat && use_avx512() && sgru_winograd::eligible_hid(hid) &&
+         conv_mode() == ConvMode::kAuto;
+#else
+  (void)t;
+  (void)hid;
+  return false;
+#endif
 }
 
 const std::array<int64_t, 2> kOne{1, 1};
@@ -341,10 +260,13 @@ at::Tensor reorder_weight(const at::Tensor& w, int64_t c0, int64_t c1, at::IntAr
 // tensors carry no version counter and are packed on every call.
 class PackCache {
  public:
-  at::Tensor get(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input) {
-    if (w.is_inference()) return reorder_weight(w, c0, c1, input);
+  // winograd: U = transform_weight(w, c0, c1) (undefined for non-finite weights; input unused),
+  // else the oneDNN reorder for this input size.
+  at::Tensor get(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input,
+                 bool winograd = false) {
+    if (w.is_inference()) return pack(w, c0, c1, input, winograd);
     Key k{w.unsafeGetTensorImpl(), w._version(), w.const_data_ptr(), w.sizes().vec(),
-          w.strides().vec(), w.scalar_type(), c0, c1, input.vec()};
+          w.strides().vec(), w.scalar_type(), c0, c1, input.vec(), winograd};
     std::lock_guard<std::mutex> lock(mu_);
     ++tick_;
     for (size_t i = 0; i < entries_.size();) {
@@ -364,12 +286,17 @@ class PackCache {
         if (entries_[i].last_use < entries_[oldest].last_use) oldest = i;
       entries_.erase(entries_.begin() + static_cast<std::ptrdiff_t>(oldest));
     }
-    at::Tensor packed = reorder_weight(w, c0, c1, input);
+    at::Tensor packed = pack(w, c0, c1, input, winograd);
     entries_.push_back(Entry{Weak(w.getIntrusivePtr()), std::move(k), packed, tick_});
     return packed;
   }
 
  private:
+  static at::Tensor pack(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input,
+                         bool winograd) {
+    if (winograd) return sgru_winograd::transform_weight(w, c0, c1);
+    return reorder_weight(w, c0, c1, input);
+  }
   using Weak = c10::weak_intrusive_ptr<c10::TensorImpl, c10::UndefinedTensorImpl>;
   struct Key {
     const c10::TensorImpl* impl;
@@ -379,10 +306,11 @@ class PackCache {
     at::ScalarType dtype;
     int64_t c0, c1;
     std::vector<int64_t> input;
+    bool winograd;
     bool operator==(const Key& o) const {
       return impl == o.impl && version == o.version && data == o.data && sizes == o.sizes &&
              strides == o.strides && dtype == o.dtype && c0 == o.c0 && c1 == o.c1 &&
-             input == o.input;
+             input == o.input && winograd == o.winograd;
     }
   };
   struct Entry {
@@ -391,8 +319,8 @@ class PackCache {
     at::Tensor packed;
     uint64_t last_use;
   };
-  // 4 packed slices per SGRU; 16 covers a few models and batch sizes at once.
-  static constexpr size_t kCapacity = 16;
+  // 4 packed slices per SGRU (+ 2 Winograd ones); 24 covers a few models and batch sizes at once.
+  static constexpr size_t kCapacity = 24;
   std::mutex mu_;
   std::vector<Entry> entries_;
   uint64_t tick_ = 0;
@@ -457,6 +385,28 @@ void run_step(const at::Tensor& h, const at::Tensor& gz, const at::Tensor& cz, c
   });
 }
 
+// The same step through winograd_f32.cpp (the caller checked use_winograd); u is a (B, hid, H, W)
+// channels-last scratch like rh. False: a non-finite value met the convolutions, dst unspecified,
+// recompute with run_step.
+bool winograd_step(const at::Tensor& h, const at::Tensor& gz, const at::Tensor& cz,
+                   const at::Tensor& ug, const at::Tensor& uc, at::Tensor& rh, at::Tensor& u,
+                   at::Tensor& dst, Candidate act) {
+  const sgru_winograd::StepArgs a{h.size(0),
+                                  h.size(2),
+                                  h.size(3),
+                                  h.size(1),
+                                  h.const_data_ptr<float>(),
+                                  gz.const_data_ptr<float>(),
+                                  cz.const_data_ptr<float>(),
+                                  ug.const_data_ptr<float>(),
+                                  uc.const_data_ptr<float>(),
+                                  rh.mutable_data_ptr<float>(),
+                                  u.mutable_data_ptr<float>(),
+                                  dst.mutable_data_ptr<float>(),
+                                  act};
+  return sgru_winograd::step(a);
+}
+
 // h (B, hid, H, W), gate_z (B, 2*hid, H, W), cand_z (B, hid, H, W), gate_weight (2*hid, hid, 3, 3),
 // cand_weight (hid, hid, 3, 3) -> h_next (B, hid, H, W) in h's dtype and memory format.
 at::Tensor sgru_step_cpu(const at::Tensor& h, const at::Tensor& gate_z, const at::Tensor& cand_z,
@@ -469,12 +419,24 @@ at::Tensor sgru_step_cpu(const at::Tensor& h, const at::Tensor& gate_z, const at
   if (out.numel() == 0) return out;
   const int64_t hid = h.size(1);
   const at::Tensor hc = h.contiguous(kCL);
-  const std::array<int64_t, 4> input{h.size(0), hid, h.size(2), h.size(3)};
-  const Conv3x3 wg = Conv3x3::make(gate_weight, 0, hid, input);
-  const Conv3x3 wc = Conv3x3::make(cand_weight, 0, hid, input);
+  const at::Tensor gzc = gate_z.contiguous(kCL), czc = cand_z.contiguous(kCL);
   at::Tensor rh = at::empty_like(hc, kCL);
   at::Tensor dst = out.is_contiguous(kCL) ? out : at::empty_like(hc, kCL);
-  run_step(hc, gate_z.contiguous(kCL), cand_z.contiguous(kCL), wg, wc, rh, dst, act);
+  bool done = false;
+  if (use_winograd(h.scalar_type(), hid)) {
+    const at::Tensor ug = pack_cache().get(gate_weight, 0, hid, {}, true);
+    const at::Tensor uc = pack_cache().get(cand_weight, 0, hid, {}, true);
+    if (ug.defined() && uc.defined()) {
+      at::Tensor u = at::empty_like(hc, kCL);
+      done = winograd_step(hc, gzc, czc, ug, uc, rh, u, dst, act);
+    }
+  }
+  if (!done) {
+    const std::array<int64_t, 4> input{h.size(0), hid, h.size(2), h.size(3)};
+    const Conv3x3 wg = Conv3x3::make(gate_weight, 0, hid, input);
+    const Conv3x3 wc = Conv3x3::make(cand_weight, 0, hid, input);
+    run_step(hc, gzc, czc, wg, wc, rh, dst, act);
+  }
   if (!dst.is_same(out)) out.copy_(dst);
   return out;
 }
@@ -504,14 +466,28 @@ at::Tensor sgru_rollout_cpu(const at::Tensor& z, const at::Tensor& h0,
   // Step-invariant: the Z0 halves of both convolutions with their biases, once per call.
   const at::Tensor gz = Conv3x3::make(gate_weight, 0, latent, zin).bias(zc, gate_bias);
   const at::Tensor cz = Conv3x3::make(cand_weight, 0, latent, zin).bias(zc, cand_bias);
-  const Conv3x3 wg = Conv3x3::make(gate_weight, latent, latent + hid, hin);
-  const Conv3x3 wc = Conv3x3::make(cand_weight, latent, latent + hid, hin);
+  // The h halves: Winograd-transformed where that path applies (use_winograd), and packed for
+  // oneDNN only when some step needs the direct path (not Winograd, or a non-finite value).
+  at::Tensor ug, uc;
+  if (use_winograd(h0.scalar_type(), hid)) {
+    ug = pack_cache().get(gate_weight, latent, latent + hid, {}, true);
+    uc = pack_cache().get(cand_weight, latent, latent + hid, {}, true);
+  }
+  const bool wino = ug.defined() && uc.defined();
+  std::optional<Conv3x3> wg, wc;
 
   at::Tensor h = h0.contiguous(kCL);
   at::Tensor rh = at::empty_like(h, kCL);
+  at::Tensor u = wino ? at::empty_like(h, kCL) : at::Tensor();
   for (int64_t t = 0; t < steps; ++t) {
     at::Tensor dst = out5.select(0, t).permute({0, 3, 1, 2});  // (B, hid, H, W) NHWC-dense
-    run_step(h, gz, cz, wg, wc, rh, dst, act);
+    if (!(wino && winograd_step(h, gz, cz, ug, uc, rh, u, dst, act))) {
+      if (!wg) {
+        wg = Conv3x3::make(gate_weight, latent, latent + hid, hin);
+        wc = Conv3x3::make(cand_weight, latent, latent + hid, hin);
+      }
+      run_step(h, gz, cz, *wg, *wc, rh, dst, act);
+    }
     h = dst;
   }
   return out;

@@ -1,0 +1,371 @@
+// SPDX-License-Identifier: Apache-2.0
+// The fp32 SGRU step with Winograd F(4x4, 3x3) convolutions, fused with the z terms and the gate math.
+//
+// Why: in fp32 the two direct 3x3 convolutions of a step (906 MFLOP at the design shape) already run
+// near the FMA peak of the 2 cores in oneDNN, so only fewer multiplies make the step faster.
+// F(4x4, 3x3) computes a 4x4 output tile of a 3x3 correlation from a 6x6 input tile d with 36
+// products per (input, output channel) pair instead of 144:
+//   Y = A^T [ (G g G^T) (.) (B^T d B) ] A                          (.) elementwise over the 36 f
+// and summing over input channels k turns the 36 elementwise products into 36 independent GEMMs
+// (tiles x k) . (k x out channels): 4x fewer multiplies than the direct convolution.
+// The matrices are the Toom-Cook construction at the points 0, 1, -1, 1/2, -2 and infinity, derived
+// here from the math: for the linear convolution of a 3-tap filter u with a 4-tap signal v,
+// E_u[j][k] = a_j^k / prod_{l != j}(a_j - a_l), E_v[j][i] = a_j^i (the infinity row picks the top
+// coefficient), C[:, j] = coefficients of prod_{l != j}(x - a_l) (C[:, inf] = of prod_l (x - a_l));
+// correlation is its transpose: A^T = E_v^T, G = E_u, B^T = C^T. The pair (1/2, -2) instead of
+// the common (2, -2) keeps the magnitudes of B^T and A^T small: measured on the design shape with
+// model-like weights, the gate convolution's fp32 error is 2.9e-6 with these points against 7.2e-6
+// with (2, -2) (direct fp32: 3.7e-7), and a whole step's error 0.9e-6 against 2.4e-6.
+//
+// Blocking: tiles (b, ty, tx) in row-major order, kTiles = 16 per block (a quarter of a 64 x 64
+// map's tile rows... one tile row of it). Per block, on one thread:
+//   1. input transform: V[f][t][k] (36 x 16 x hid floats, 147 KB at hid 64)
+//   2. for each f: M[f] (16 x Cout) = V[f] (16 x hid) . U[f] (hid x Cout), U[f] from the weights
+//      transformed once and cached by the caller; U[f] (32 KB for the gate at hid 64) stays in L1
+//      across the block's row blocks, all of U (1.2 MB gate, 0.6 MB candidate) in L2
+//   3. output transform of each tile, fused with the epilogue: + z, then
+//        gate pass:      u = sigmoid(G_u) -> u buffer, rh = sigmoid(G_r) * h -> rh buffer
+//        candidate pass: h' = h + u * (act(C) - h) -> out
+// so V and M (147 + 295 KB) never leave L2 and G/C never exist as whole maps. The candidate pass
+// needs rh of the neighbouring tiles (3x3 halo), so the step is two passes over the blocks
+// (at::parallel_for each, a join between): rh and u (1 MB each at the design shape) stay in L2/L3.
+// GEMM: a register-blocked AVX-512 micro-kernel, 6 tiles x 64 output channels (24 accumulators),
+// the V values broadcast from memory, U rows loaded once per k.
+//
+// Non-finite values: the transforms mix all 36 inputs of a tile, so one inf or NaN would reach the
+// whole 4x4 tile (inf - inf = NaN) instead of its 3x3 neighbourhood. The input transforms check
+// what they load and the output transforms what they produce; on any non-finite value step()
+// returns false and the caller recomputes the step with the direct convolutions, so inf/NaN
+// propagate exactly as in the reference. (Non-finite weights are refused at transform time.)
+#include "ops/sgru_step/cpu/winograd_f32.h"
+
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+
+#include <algorithm>
+#include <array>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <utility>
+#include <vector>
+
+#if defined(__x86_64__)
+#include "ops/sgru_step/cpu/sgru_math_avx512.h"
+#endif
+
+namespace priormotion::sgru_winograd {
+namespace {
+
+constexpr int kM = 4;        // output tile side
+constexpr int kA = 6;        // input tile side, m + r - 1
+constexpr int kF = kA * kA;  // frequencies
+
+// Toom-Cook at 0, 1, -1, 1/2, -2, inf (header comment). All entries of B^T and A^T are exact in
+// fp32; G is applied in float64 once per weight tensor.
+constexpr float kBT[kA][kA] = {{1, -1.5f, -2, 1.5f, 1, 0},   {0, -1, 0.5f, 2.5f, 1, 0},
+                               {0, 1, -2.5f, 0.5f, 1, 0},    {0, -2, -1, 2, 1, 0},
+                               {0, 0.5f, -1, -0.5f, 1, 0},   {0, 1, -1.5f, -2, 1.5f, 1}};
+constexpr double kG[kA][3] = {{1, 0, 0},
+                              {1.0 / 3, 1.0 / 3, 1.0 / 3},
+                              {-1.0 / 3, 1.0 / 3, -1.0 / 3},
+                              {-16.0 / 15, -8.0 / 15, -4.0 / 15},
+                              {1.0 / 15, -2.0 / 15, 4.0 / 15},
+                              {0, 0, 1}};
+constexpr float kAT[kM][kA] = {{1, 1, 1, 1, 1, 0},
+                               {0, 1, -1, 0.5f, -2, 0},
+                               {0, 1, 1, 0.25f, 4, 0},
+                               {0, 1, -1, 0.125f, -8, 1}};
+
+}  // namespace
+
+at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1) {
+  const int64_t N = w.size(0), K = c1 - c0;
+  const at::Tensor wd = w.slice(1, c0, c1).to(at::kDouble).contiguous();  // (N, K, 3, 3)
+  at::Tensor u = at::empty({kF, K, N}, w.options().dtype(at::kFloat));
+  const double* g = wd.const_data_ptr<double>();
+  float* up = u.mutable_data_ptr<float>();
+  bool finite = true;
+  for (int64_t n = 0; n < N; ++n) {
+    for (int64_t k = 0; k < K; ++k) {
+      const double* gw = g + (n * K + k) * 9;
+      double gg[kA][3];  // G g
+      for (int i = 0; i < kA; ++i)
+        for (int b = 0; b < 3; ++b)
+          gg[i][b] = kG[i][0] * gw[b] + kG[i][1] * gw[3 + b] + kG[i][2] * gw[6 + b];
+      for (int i = 0; i < kA; ++i) {
+        for (int j = 0; j < kA; ++j) {
+          const float v =
+              static_cast<float>(gg[i][0] * kG[j][0] + gg[i][1] * kG[j][1] + gg[i][2] * kG[j][2]);
+          finite = finite && std::isfinite(v);
+          up[((i * kA + j) * K + k) * N + n] = v;
+        }
+      }
+    }
+  }
+  return finite ? u : at::Tensor();
+}
+
+#if !defined(__x86_64__)
+bool step(const StepArgs&) { return false; }
+#else
+
+namespace {
+using sgru_step_detail::Candidate;
+using namespace sgru_avx512;
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
+
+constexpr int kTiles = 16;  // tiles per block
+constexpr int kRows = 6;    // micro-kernel rows (tiles) x 4 vectors of output channels
+
+// y = sum_l M[R][l] x[l] with the coefficients known at compile time: zeros skipped, +-1 as add /
+// sub, the first term a multiply (or a copy), the others FMAs.
+template <const auto& Mat, int kCols, int R, int L = 0, bool kStarted = false>
+PM_AVX512_INLINE __m512 comb(const __m512* x, __m512 acc) {
+  if constexpr (L == kCols) {
+    if constexpr (kStarted) return acc;
+    return _mm512_setzero_ps();
+  } else {
+    constexpr float c = Mat[R][L];
+    if constexpr (c == 0.0f) {
+      return comb<Mat, kCols, R, L + 1, kStarted>(x, acc);
+    } else if constexpr (!kStarted) {
+      if constexpr (c == 1.0f) return comb<Mat, kCols, R, L + 1, true>(x, x[L]);
+      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_mul_ps(_mm512_set1_ps(c), x[L]));
+    } else if constexpr (c == 1.0f) {
+      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_add_ps(acc, x[L]));
+    } else if constexpr (c == -1.0f) {
+      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_sub_ps(acc, x[L]));
+    } else {
+      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_fmadd_ps(_mm512_set1_ps(c), x[L], acc));
+    }
+  }
+}
+
+// y[R] = sum_l Mat[R][l] x[l] for every row R of Mat.
+template <const auto& Mat, int kCols, int... R>
+PM_AVX512_INLINE void apply(const __m512* x, __m512* y, std::integer_sequence<int, R...>) {
+  ((y[R] = comb<Mat, kCols, R>(x, _mm512_setzero_ps())), ...);
+}
+template <const auto& Mat, int kRowsOf, int kCols>
+PM_AVX512_INLINE void apply(const __m512* x, __m512* y) {
+  apply<Mat, kCols>(x, y, std::make_integer_sequence<int, kRowsOf>{});
+}
+
+// inf, -inf, quiet or signalling NaN.
+PM_AVX512_INLINE __mmask16 non_finite(__m512 v) { return _mm512_fpclass_ps_mask(v, 0x99); }
+
+struct Geometry {
+  int64_t H, W, tiles_y, tiles_x, tiles;
+};
+
+// V[f * vstride + k] (k in [0, K)) = (B^T d B)[f] of the 6 x 6 input tile whose top-left pixel is
+// (y0, x0) of image img (H x W x K, dense NHWC), zeros outside the image. Returns whether it loaded
+// a non-finite value.
+PM_AVX512 bool input_tile(const float* img, const Geometry& g, int64_t K, int64_t y0, int64_t x0,
+                          float* v, int64_t vstride) {
+  bool col_ok[kA];
+  for (int j = 0; j < kA; ++j) col_ok[j] = x0 + j >= 0 && x0 + j < g.W;
+  __mmask16 bad = 0;
+  for (int64_t kk = 0; kk < K; kk += 16) {
+    __m512 t[kA][kA];  // t[i] = (d B) row i
+    for (int i = 0; i < kA; ++i) {
+      __m512 d[kA];
+      const int64_t y = y0 + i;
+      const bool row_ok = y >= 0 && y < g.H;
+      const float* row = img + (y * g.W + x0) * K + kk;
+      for (int j = 0; j < kA; ++j) {
+        if (row_ok && col_ok[j]) {
+          d[j] = _mm512_loadu_ps(row + j * K);
+          bad |= non_finite(d[j]);
+        } else {
+          d[j] = _mm512_setzero_ps();
+        }
+      }
+      apply<kBT, kA, kA>(d, t[i]);
+    }
+    for (int j = 0; j < kA; ++j) {
+      __m512 col[kA], o[kA];
+      for (int i = 0; i < kA; ++i) col[i] = t[i][j];
+      apply<kBT, kA, kA>(col, o);
+      for (int i = 0; i < kA; ++i) _mm512_storeu_ps(v + (i * kA + j) * vstride + kk, o[i]);
+    }
+  }
+  return bad != 0;
+}
+
+// C (R x 16 NV) = A (R x K, row stride lda) . B (K x 16 NV, row stride ldb).
+template <int R, int NV>
+PM_AVX512 void gemm_kernel(const float* __restrict a, int64_t lda, const float* __restrict b,
+                           int64_t ldb, float* __restrict c, int64_t ldc, int64_t K) {
+  __m512 acc[R][NV];
+#pragma GCC unroll 8
+  for (int r = 0; r < R; ++r)
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+#pragma GCC unroll 2
+  for (int64_t k = 0; k < K; ++k) {
+    __m512 bv[NV];
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) bv[v] = _mm512_loadu_ps(b + k * ldb + 16 * v);
+#pragma GCC unroll 8
+    for (int r = 0; r < R; ++r) {
+      const __m512 av = _mm512_set1_ps(a[r * lda + k]);
+#pragma GCC unroll 4
+      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(av, bv[v], acc[r][v]);
+    }
+  }
+#pragma GCC unroll 8
+  for (int r = 0; r < R; ++r)
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) _mm512_storeu_ps(c + r * ldc + 16 * v, acc[r][v]);
+}
+
+using GemmFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t);
+
+template <int R, int... V>
+constexpr std::array<GemmFn, sizeof...(V)> gemm_row(std::integer_sequence<int, V...>) {
+  return {&gemm_kernel<R, V + 1>...};
+}
+template <int... R>
+constexpr std::array<std::array<GemmFn, 4>, sizeof...(R)> gemm_table(
+    std::integer_sequence<int, R...>) {
+  return {gemm_row<R + 1>(std::make_integer_sequence<int, 4>{})...};
+}
+// kGemm[R - 1][NV - 1]
+constexpr auto kGemm = gemm_table(std::make_integer_sequence<int, kRows>{});
+
+// M[f] (nt x N) = V[f] (nt x K) . U[f] (K x N) for the 36 f of a block.
+void block_gemm(const float* V, int64_t vstride, const float* U, float* M, int64_t mstride,
+                int64_t nt, int64_t K, int64_t N) {
+  for (int f = 0; f < kF; ++f) {
+    const float* a = V + f * vstride;
+    const float* b = U + f * K * N;
+    float* c = M + f * mstride;
+    for (int64_t n0 = 0; n0 < N; n0 += 64) {
+      const int64_t nv = std::min<int64_t>(4, (N - n0) / 16);
+      for (int64_t r0 = 0; r0 < nt; r0 += kRows) {
+        const int64_t r = std::min<int64_t>(kRows, nt - r0);
+        kGemm[r - 1][nv - 1](a + r0 * K, K, b + n0, N, c + r0 * N + n0, N, K);
+      }
+    }
+  }
+}
+
+// Output transform of one tile and 16 output channels: y = A^T m A from m[f] = M[f * mstride].
+// Returns whether any of the 16 outputs is not finite.
+PM_AVX512_INLINE bool output_transform(const float* m, int64_t mstride, __m512 (&y)[kM][kM]) {
+  __m512 s[kA][kM];  // s[i] = (m A) row i
+  for (int i = 0; i < kA; ++i) {
+    __m512 row[kA];
+    for (int j = 0; j < kA; ++j) row[j] = _mm512_loadu_ps(m + (i * kA + j) * mstride);
+    apply<kAT, kM, kA>(row, s[i]);
+  }
+  __mmask16 bad = 0;
+  for (int jj = 0; jj < kM; ++jj) {
+    __m512 col[kA], o[kM];
+    for (int i = 0; i < kA; ++i) col[i] = s[i][jj];
+    apply<kAT, kM, kA>(col, o);
+    for (int ii = 0; ii < kM; ++ii) {
+      y[ii][jj] = o[ii];
+      bad |= non_finite(o[ii]);
+    }
+  }
+  return bad != 0;
+}
+
+// Output transforms and epilogue of one tile (top-left output pixel (b, oy, ox)), all N channels.
+// kGate: N = 2 hid, G = gate_z + y; u = sigmoid(G[:hid]) -> a.u, rh = sigmoid(G[hid:]) h -> a.rh.
+// Otherwise N = hid, C = cand_z + y; out = h + u (act(C) - h).
+template <bool kGate, Candidate kAct>
+PM_AVX512 bool output_tile(const StepArgs& a, const Geometry& g, const float* m, int64_t mstride,
+                           int64_t b, int64_t oy, int64_t ox) {
+  const int64_t hid = a.hid, N = kGate ? 2 * hid : hid;
+  const int rows = static_cast<int>(std::min<int64_t>(kM, g.H - oy));
+  const int cols = static_cast<int>(std::min<int64_t>(kM, g.W - ox));
+  bool bad = false;
+  for (int64_t c = 0; c < N; c += 16) {
+    __m512 y[kM][kM];
+    bad |= output_transform(m + c, mstride, y);
+    for (int ii = 0; ii < rows; ++ii) {
+      for (int jj = 0; jj < cols; ++jj) {
+        const int64_t p = (b * g.H + oy + ii) * g.W + ox + jj;
+        if constexpr (kGate) {
+          const __m512 s = sigmoid16<false>(
+              _mm512_add_ps(_mm512_loadu_ps(a.gate_z + p * 2 * hid + c), y[ii][jj]));
+          if (c < hid)
+            _mm512_storeu_ps(a.u + p * hid + c, s);
+          else
+            _mm512_storeu_ps(a.rh + p * hid + c - hid,
+                             _mm512_mul_ps(s, _mm512_loadu_ps(a.h + p * hid + c - hid)));
+        } else {
+          const __m512 x = _mm512_add_ps(_mm512_loadu_ps(a.cand_z + p * hid + c), y[ii][jj]);
+          const __m512 cv = kAct == Candidate::kTanh ? tanh16<false>(x) : relu16(x);
+          const __m512 hv = _mm512_loadu_ps(a.h + p * hid + c);
+          const __m512 uv = _mm512_loadu_ps(a.u + p * hid + c);
+          _mm512_storeu_ps(a.out + p * hid + c, _mm512_fmadd_ps(uv, _mm512_sub_ps(cv, hv), hv));
+        }
+      }
+    }
+  }
+  return bad;
+}
+
+// Per-thread scratch of V and M, 64-byte aligned, kept between calls.
+float* scratch(size_t floats) {
+  thread_local std::vector<float> buf;
+  if (buf.size() < floats + 16) buf.resize(floats + 16);
+  const uintptr_t p = reinterpret_cast<uintptr_t>(buf.data());
+  return reinterpret_cast<float*>((p + 63) & ~uintptr_t{63});
+}
+
+// One pass over all blocks: the gate convolution (kGate, input h) or the candidate one (input rh).
+template <bool kGate, Candidate kAct>
+bool pass(const StepArgs& a, const Geometry& g) {
+  const int64_t K = a.hid, N = kGate ? 2 * a.hid : a.hid;
+  const float* src = kGate ? a.h : a.rh;
+  const float* U = kGate ? a.ug : a.uc;
+  // +16 floats: the 36 slices of a block are not 4 KiB apart (L1 set conflicts on the stores).
+  const int64_t vstride = kTiles * K + 16, mstride = kTiles * N + 16;
+  const int64_t blocks = (g.tiles + kTiles - 1) / kTiles;
+  std::atomic<bool> bad{false};
+  at::parallel_for(0, blocks, 1, [&](int64_t b0, int64_t b1) {
+    float* V = scratch(static_cast<size_t>(kF * (vstride + mstride)));
+    float* M = V + kF * vstride;
+    bool local_bad = false;
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      const int64_t t0 = blk * kTiles, nt = std::min<int64_t>(kTiles, g.tiles - t0);
+      for (int64_t s = 0; s < nt; ++s) {
+        const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
+                      b = t / (g.tiles_x * g.tiles_y);
+        local_bad |= input_tile(src + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1,
+                                V + s * K, vstride);
+      }
+      block_gemm(V, vstride, U, M, mstride, nt, K, N);
+      for (int64_t s = 0; s < nt; ++s) {
+        const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
+                      b = t / (g.tiles_x * g.tiles_y);
+        local_bad |= output_tile<kGate, kAct>(a, g, M + s * N, mstride, b, ty * kM, tx * kM);
+      }
+    }
+    if (local_bad) bad.store(true, std::memory_order_relaxed);
+  });
+  return !bad.load();
+}
+
+#pragma GCC diagnostic pop
+}  // namespace
+
+bool step(const StepArgs& a) {
+  TORCH_CHECK(eligible_hid(a.hid), "sgru_step: Winograd path called with hid = ", a.hid);
+  Geometry g{a.height, a.width, (a.height + kM - 1) / kM, (a.width + kM - 1) / kM, 0};
+  g.tiles = a.batch * g.tiles_y * g.tiles_x;
+  if (g.tiles == 0) return true;
+  if (!pass<true, Candidate::kTanh>(a, g)) return false;
+  if (a.act == Candidate::kTanh) return pass<false, Candidate::kTanh>(a, g);
+  return pass<false, Candidate::kRelu>(a, g);
+}
+#endif  // __x86_64__
+
+}  // namespace priormotion::sgru_winograd
