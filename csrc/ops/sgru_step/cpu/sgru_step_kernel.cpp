@@ -219,28 +219,38 @@ const onednn::Ops& mkldnn() { return onednn::ops(); }
 //   unset / "auto"  Winograd where it applies (fp32, see use_winograd), else oneDNN, else ATen
 //   "direct"        oneDNN (ATen where it cannot run the dtype): the path before Winograd
 //   "aten"          at::conv2d (what a build without oneDNN runs), so that tests reach it anywhere
-enum class ConvMode { kAuto, kDirect, kAten };
+//   "winograd2" / "winograd4"  the Winograd tile size instead of the default (tests, benchmarks)
+enum class ConvMode { kAuto, kDirect, kAten, kWinograd2, kWinograd4 };
 ConvMode conv_mode() {
   const char* v = std::getenv("PRIORMOTION_SGRU_CONV");
   if (v == nullptr) return ConvMode::kAuto;
   const std::string s(v);
   if (s == "aten") return ConvMode::kAten;
   if (s == "direct") return ConvMode::kDirect;
+  if (s == "winograd2") return ConvMode::kWinograd2;
+  if (s == "winograd4") return ConvMode::kWinograd4;
   return ConvMode::kAuto;
 }
+using sgru_winograd::Tile;
+constexpr Tile kDefaultTile = Tile::k4;
 bool force_aten_conv() { return conv_mode() == ConvMode::kAten; }
 
 // The Winograd step (winograd_f32.cpp): fp32 activations, the AVX-512 kernels, hid a multiple of
 // 16 in [16, 128], and PRIORMOTION_SGRU_CONV unset or "auto". Any H, W, B (partial tiles are
 // zero-padded and their outside pixels not written). Everything else takes the direct path.
-bool use_winograd(at::ScalarType t, int64_t hid) {
+std::optional<Tile> use_winograd(at::ScalarType t, int64_t hid) {
 #ifdef PRIORMOTION_SGRU_AVX512
-  return t == at::kFloat && use_avx512() && sgru_winograd::eligible_hid(hid) &&
-         conv_mode() == ConvMode::kAuto;
+  if (t != at::kFloat || !use_avx512() || !sgru_winograd::eligible_hid(hid)) return std::nullopt;
+  switch (conv_mode()) {
+    case ConvMode::kAuto: return kDefaultTile;
+    case ConvMode::kWinograd2: return Tile::k2;
+    case ConvMode::kWinograd4: return Tile::k4;
+    default: return std::nullopt;
+  }
 #else
   (void)t;
   (void)hid;
-  return false;
+  return std::nullopt;
 #endif
 }
 
@@ -260,10 +270,10 @@ at::Tensor reorder_weight(const at::Tensor& w, int64_t c0, int64_t c1, at::IntAr
 // tensors carry no version counter and are packed on every call.
 class PackCache {
  public:
-  // winograd: U = transform_weight(w, c0, c1) (undefined for non-finite weights; input unused),
-  // else the oneDNN reorder for this input size.
+  // winograd (a tile size, 0 = none): U = transform_weight(w, c0, c1, tile) (undefined for
+  // non-finite weights; input unused), else the oneDNN reorder for this input size.
   at::Tensor get(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input,
-                 bool winograd = false) {
+                 int winograd = 0) {
     if (w.is_inference()) return pack(w, c0, c1, input, winograd);
     Key k{w.unsafeGetTensorImpl(), w._version(), w.const_data_ptr(), w.sizes().vec(),
           w.strides().vec(), w.scalar_type(), c0, c1, input.vec(), winograd};
@@ -293,8 +303,8 @@ class PackCache {
 
  private:
   static at::Tensor pack(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input,
-                         bool winograd) {
-    if (winograd) return sgru_winograd::transform_weight(w, c0, c1);
+                         int winograd) {
+    if (winograd) return sgru_winograd::transform_weight(w, c0, c1, static_cast<Tile>(winograd));
     return reorder_weight(w, c0, c1, input);
   }
   using Weak = c10::weak_intrusive_ptr<c10::TensorImpl, c10::UndefinedTensorImpl>;
@@ -306,7 +316,7 @@ class PackCache {
     at::ScalarType dtype;
     int64_t c0, c1;
     std::vector<int64_t> input;
-    bool winograd;
+    int winograd;
     bool operator==(const Key& o) const {
       return impl == o.impl && version == o.version && data == o.data && sizes == o.sizes &&
              strides == o.strides && dtype == o.dtype && c0 == o.c0 && c1 == o.c1 &&
@@ -385,12 +395,17 @@ void run_step(const at::Tensor& h, const at::Tensor& gz, const at::Tensor& cz, c
   });
 }
 
-// The same step through winograd_f32.cpp (the caller checked use_winograd); u is a (B, hid, H, W)
-// channels-last scratch like rh. False: a non-finite value met the convolutions, dst unspecified,
-// recompute with run_step.
+// The same step through winograd_f32.cpp (the caller checked use_winograd). False: a non-finite
+// value met the convolutions, dst unspecified, recompute with run_step.
+//
+// Its rh and u scratch (2 x 1 MB at the design shape) is kept per calling thread between calls:
+// fresh tensors of that size cost ~500 page faults a step (glibc hands them back to the kernel).
 bool winograd_step(const at::Tensor& h, const at::Tensor& gz, const at::Tensor& cz,
-                   const at::Tensor& ug, const at::Tensor& uc, at::Tensor& rh, at::Tensor& u,
-                   at::Tensor& dst, Candidate act) {
+                   const at::Tensor& ug, const at::Tensor& uc, Tile tile, at::Tensor& dst,
+                   Candidate act) {
+  thread_local std::vector<float> scratch;
+  const size_t n = static_cast<size_t>(h.numel());
+  if (scratch.size() < 2 * n) scratch.resize(2 * n);
   const sgru_winograd::StepArgs a{h.size(0),
                                   h.size(2),
                                   h.size(3),
@@ -400,10 +415,11 @@ bool winograd_step(const at::Tensor& h, const at::Tensor& gz, const at::Tensor& 
                                   cz.const_data_ptr<float>(),
                                   ug.const_data_ptr<float>(),
                                   uc.const_data_ptr<float>(),
-                                  rh.mutable_data_ptr<float>(),
-                                  u.mutable_data_ptr<float>(),
+                                  scratch.data(),
+                                  scratch.data() + n,
                                   dst.mutable_data_ptr<float>(),
-                                  act};
+                                  act,
+                                  tile};
   return sgru_winograd::step(a);
 }
 
@@ -420,21 +436,19 @@ at::Tensor sgru_step_cpu(const at::Tensor& h, const at::Tensor& gate_z, const at
   const int64_t hid = h.size(1);
   const at::Tensor hc = h.contiguous(kCL);
   const at::Tensor gzc = gate_z.contiguous(kCL), czc = cand_z.contiguous(kCL);
-  at::Tensor rh = at::empty_like(hc, kCL);
   at::Tensor dst = out.is_contiguous(kCL) ? out : at::empty_like(hc, kCL);
   bool done = false;
-  if (use_winograd(h.scalar_type(), hid)) {
-    const at::Tensor ug = pack_cache().get(gate_weight, 0, hid, {}, true);
-    const at::Tensor uc = pack_cache().get(cand_weight, 0, hid, {}, true);
-    if (ug.defined() && uc.defined()) {
-      at::Tensor u = at::empty_like(hc, kCL);
-      done = winograd_step(hc, gzc, czc, ug, uc, rh, u, dst, act);
-    }
+  if (const std::optional<Tile> tile = use_winograd(h.scalar_type(), hid)) {
+    const int kind = static_cast<int>(*tile);
+    const at::Tensor ug = pack_cache().get(gate_weight, 0, hid, {}, kind);
+    const at::Tensor uc = pack_cache().get(cand_weight, 0, hid, {}, kind);
+    if (ug.defined() && uc.defined()) done = winograd_step(hc, gzc, czc, ug, uc, *tile, dst, act);
   }
   if (!done) {
     const std::array<int64_t, 4> input{h.size(0), hid, h.size(2), h.size(3)};
     const Conv3x3 wg = Conv3x3::make(gate_weight, 0, hid, input);
     const Conv3x3 wc = Conv3x3::make(cand_weight, 0, hid, input);
+    at::Tensor rh = at::empty_like(hc, kCL);
     run_step(hc, gzc, czc, wg, wc, rh, dst, act);
   }
   if (!dst.is_same(out)) out.copy_(dst);
@@ -469,19 +483,19 @@ at::Tensor sgru_rollout_cpu(const at::Tensor& z, const at::Tensor& h0,
   // The h halves: Winograd-transformed where that path applies (use_winograd), and packed for
   // oneDNN only when some step needs the direct path (not Winograd, or a non-finite value).
   at::Tensor ug, uc;
-  if (use_winograd(h0.scalar_type(), hid)) {
-    ug = pack_cache().get(gate_weight, latent, latent + hid, {}, true);
-    uc = pack_cache().get(cand_weight, latent, latent + hid, {}, true);
+  const std::optional<Tile> tile = use_winograd(h0.scalar_type(), hid);
+  if (tile) {
+    ug = pack_cache().get(gate_weight, latent, latent + hid, {}, static_cast<int>(*tile));
+    uc = pack_cache().get(cand_weight, latent, latent + hid, {}, static_cast<int>(*tile));
   }
   const bool wino = ug.defined() && uc.defined();
   std::optional<Conv3x3> wg, wc;
 
   at::Tensor h = h0.contiguous(kCL);
   at::Tensor rh = at::empty_like(h, kCL);
-  at::Tensor u = wino ? at::empty_like(h, kCL) : at::Tensor();
   for (int64_t t = 0; t < steps; ++t) {
     at::Tensor dst = out5.select(0, t).permute({0, 3, 1, 2});  // (B, hid, H, W) NHWC-dense
-    if (!(wino && winograd_step(h, gz, cz, ug, uc, rh, u, dst, act))) {
+    if (!(wino && winograd_step(h, gz, cz, ug, uc, *tile, dst, act))) {
       if (!wg) {
         wg = Conv3x3::make(gate_weight, latent, latent + hid, hin);
         wc = Conv3x3::make(cand_weight, latent, latent + hid, hin);

@@ -57,32 +57,38 @@
 namespace priormotion::sgru_winograd {
 namespace {
 
-constexpr int kM = 4;        // output tile side
-constexpr int kA = 6;        // input tile side, m + r - 1
-constexpr int kF = kA * kA;  // frequencies
+// The two tile sizes (winograd_f32.h: Tile). Toom-Cook at the points listed (header comment); the
+// entries of B^T and A^T are exact in fp32, G is applied in float64 once per weight tensor.
+// kTiles: tiles per block, so that a block's V and M stay in L2 (about 150 + 300 KB at hid 64).
+struct F4 {  // F(4x4, 3x3): 0, 1, -1, 1/2, -2, inf
+  static constexpr int kM = 4, kA = 6, kF = 36, kTiles = 16;
+  static constexpr float BT[6][6] = {{1, -1.5f, -2, 1.5f, 1, 0}, {0, -1, 0.5f, 2.5f, 1, 0},
+                                     {0, 1, -2.5f, 0.5f, 1, 0},  {0, -2, -1, 2, 1, 0},
+                                     {0, 0.5f, -1, -0.5f, 1, 0}, {0, 1, -1.5f, -2, 1.5f, 1}};
+  static constexpr double G[6][3] = {{1, 0, 0},
+                                     {1.0 / 3, 1.0 / 3, 1.0 / 3},
+                                     {-1.0 / 3, 1.0 / 3, -1.0 / 3},
+                                     {-16.0 / 15, -8.0 / 15, -4.0 / 15},
+                                     {1.0 / 15, -2.0 / 15, 4.0 / 15},
+                                     {0, 0, 1}};
+  static constexpr float AT[4][6] = {{1, 1, 1, 1, 1, 0},
+                                     {0, 1, -1, 0.5f, -2, 0},
+                                     {0, 1, 1, 0.25f, 4, 0},
+                                     {0, 1, -1, 0.125f, -8, 1}};
+};
+struct F2 {  // F(2x2, 3x3): 0, 1, -1, inf (row 0 of B^T and G negated, which cancels)
+  static constexpr int kM = 2, kA = 4, kF = 16, kTiles = 24;
+  static constexpr float BT[4][4] = {{1, 0, -1, 0}, {0, 1, 1, 0}, {0, -1, 1, 0}, {0, -1, 0, 1}};
+  static constexpr double G[4][3] = {{1, 0, 0}, {0.5, 0.5, 0.5}, {0.5, -0.5, 0.5}, {0, 0, 1}};
+  static constexpr float AT[2][4] = {{1, 1, 1, 0}, {0, 1, -1, 1}};
+};
 
-// Toom-Cook at 0, 1, -1, 1/2, -2, inf (header comment). All entries of B^T and A^T are exact in
-// fp32; G is applied in float64 once per weight tensor.
-constexpr float kBT[kA][kA] = {{1, -1.5f, -2, 1.5f, 1, 0},   {0, -1, 0.5f, 2.5f, 1, 0},
-                               {0, 1, -2.5f, 0.5f, 1, 0},    {0, -2, -1, 2, 1, 0},
-                               {0, 0.5f, -1, -0.5f, 1, 0},   {0, 1, -1.5f, -2, 1.5f, 1}};
-constexpr double kG[kA][3] = {{1, 0, 0},
-                              {1.0 / 3, 1.0 / 3, 1.0 / 3},
-                              {-1.0 / 3, 1.0 / 3, -1.0 / 3},
-                              {-16.0 / 15, -8.0 / 15, -4.0 / 15},
-                              {1.0 / 15, -2.0 / 15, 4.0 / 15},
-                              {0, 0, 1}};
-constexpr float kAT[kM][kA] = {{1, 1, 1, 1, 1, 0},
-                               {0, 1, -1, 0.5f, -2, 0},
-                               {0, 1, 1, 0.25f, 4, 0},
-                               {0, 1, -1, 0.125f, -8, 1}};
-
-}  // namespace
-
-at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1) {
+template <typename S>
+at::Tensor transform_weight_with(const at::Tensor& w, int64_t c0, int64_t c1) {
+  constexpr int kA = S::kA;
   const int64_t N = w.size(0), K = c1 - c0;
   const at::Tensor wd = w.slice(1, c0, c1).to(at::kDouble).contiguous();  // (N, K, 3, 3)
-  at::Tensor u = at::empty({kF, K, N}, w.options().dtype(at::kFloat));
+  at::Tensor u = at::empty({S::kF, K, N}, w.options().dtype(at::kFloat));
   const double* g = wd.const_data_ptr<double>();
   float* up = u.mutable_data_ptr<float>();
   bool finite = true;
@@ -92,11 +98,11 @@ at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1) {
       double gg[kA][3];  // G g
       for (int i = 0; i < kA; ++i)
         for (int b = 0; b < 3; ++b)
-          gg[i][b] = kG[i][0] * gw[b] + kG[i][1] * gw[3 + b] + kG[i][2] * gw[6 + b];
+          gg[i][b] = S::G[i][0] * gw[b] + S::G[i][1] * gw[3 + b] + S::G[i][2] * gw[6 + b];
       for (int i = 0; i < kA; ++i) {
         for (int j = 0; j < kA; ++j) {
-          const float v =
-              static_cast<float>(gg[i][0] * kG[j][0] + gg[i][1] * kG[j][1] + gg[i][2] * kG[j][2]);
+          const float v = static_cast<float>(gg[i][0] * S::G[j][0] + gg[i][1] * S::G[j][1] +
+                                             gg[i][2] * S::G[j][2]);
           finite = finite && std::isfinite(v);
           up[((i * kA + j) * K + k) * N + n] = v;
         }
@@ -104,6 +110,13 @@ at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1) {
     }
   }
   return finite ? u : at::Tensor();
+}
+
+}  // namespace
+
+at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1, Tile tile) {
+  return tile == Tile::k4 ? transform_weight_with<F4>(w, c0, c1)
+                          : transform_weight_with<F2>(w, c0, c1);
 }
 
 #if !defined(__x86_64__)
@@ -116,8 +129,7 @@ using namespace sgru_avx512;
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 
-constexpr int kTiles = 16;  // tiles per block
-constexpr int kRows = 6;    // micro-kernel rows (tiles) x 4 vectors of output channels
+constexpr int kRows = 6;  // micro-kernel rows (tiles) x 4 vectors of output channels
 
 // y = sum_l M[R][l] x[l] with the coefficients known at compile time: zeros skipped, +-1 as add /
 // sub, the first term a multiply (or a copy), the others FMAs.
@@ -160,18 +172,21 @@ struct Geometry {
   int64_t H, W, tiles_y, tiles_x, tiles;
 };
 
-// V[f * vstride + k] (k in [0, K)) = (B^T d B)[f] of the 6 x 6 input tile whose top-left pixel is
-// (y0, x0) of image img (H x W x K, dense NHWC), zeros outside the image. Returns whether it loaded
-// a non-finite value.
+// V[f * vstride + k] (k in [0, K)) = (B^T d B)[f] of the kA x kA input tile whose top-left pixel
+// is (y0, x0) of image img (H x W x K, dense NHWC), zeros outside the image. Returns whether it
+// loaded a non-finite value. The intermediate d B goes through a small stack buffer: its kA^2
+// vectors do not fit the 32 registers, and explicit stores are cheaper than the compiler's spills.
+template <typename S>
 PM_AVX512 bool input_tile(const float* img, const Geometry& g, int64_t K, int64_t y0, int64_t x0,
                           float* v, int64_t vstride) {
+  constexpr int kA = S::kA;
+  alignas(64) float t[kA][kA][16];  // t[i] = (d B) row i, 16 channels
   bool col_ok[kA];
   for (int j = 0; j < kA; ++j) col_ok[j] = x0 + j >= 0 && x0 + j < g.W;
   __mmask16 bad = 0;
   for (int64_t kk = 0; kk < K; kk += 16) {
-    __m512 t[kA][kA];  // t[i] = (d B) row i
     for (int i = 0; i < kA; ++i) {
-      __m512 d[kA];
+      __m512 d[kA], o[kA];
       const int64_t y = y0 + i;
       const bool row_ok = y >= 0 && y < g.H;
       const float* row = img + (y * g.W + x0) * K + kk;
@@ -183,12 +198,13 @@ PM_AVX512 bool input_tile(const float* img, const Geometry& g, int64_t K, int64_
           d[j] = _mm512_setzero_ps();
         }
       }
-      apply<kBT, kA, kA>(d, t[i]);
+      apply<S::BT, kA, kA>(d, o);
+      for (int j = 0; j < kA; ++j) _mm512_store_ps(t[i][j], o[j]);
     }
     for (int j = 0; j < kA; ++j) {
       __m512 col[kA], o[kA];
-      for (int i = 0; i < kA; ++i) col[i] = t[i][j];
-      apply<kBT, kA, kA>(col, o);
+      for (int i = 0; i < kA; ++i) col[i] = _mm512_load_ps(t[i][j]);
+      apply<S::BT, kA, kA>(col, o);
       for (int i = 0; i < kA; ++i) _mm512_storeu_ps(v + (i * kA + j) * vstride + kk, o[i]);
     }
   }
@@ -237,9 +253,10 @@ constexpr std::array<std::array<GemmFn, 4>, sizeof...(R)> gemm_table(
 constexpr auto kGemm = gemm_table(std::make_integer_sequence<int, kRows>{});
 
 // M[f] (nt x N) = V[f] (nt x K) . U[f] (K x N) for the 36 f of a block.
+template <typename S>
 void block_gemm(const float* V, int64_t vstride, const float* U, float* M, int64_t mstride,
                 int64_t nt, int64_t K, int64_t N) {
-  for (int f = 0; f < kF; ++f) {
+  for (int f = 0; f < S::kF; ++f) {
     const float* a = V + f * vstride;
     const float* b = U + f * K * N;
     float* c = M + f * mstride;
@@ -253,54 +270,50 @@ void block_gemm(const float* V, int64_t vstride, const float* U, float* M, int64
   }
 }
 
-// Output transform of one tile and 16 output channels: y = A^T m A from m[f] = M[f * mstride].
-// Returns whether any of the 16 outputs is not finite.
-PM_AVX512_INLINE bool output_transform(const float* m, int64_t mstride, __m512 (&y)[kM][kM]) {
-  __m512 s[kA][kM];  // s[i] = (m A) row i
-  for (int i = 0; i < kA; ++i) {
-    __m512 row[kA];
-    for (int j = 0; j < kA; ++j) row[j] = _mm512_loadu_ps(m + (i * kA + j) * mstride);
-    apply<kAT, kM, kA>(row, s[i]);
-  }
-  __mmask16 bad = 0;
-  for (int jj = 0; jj < kM; ++jj) {
-    __m512 col[kA], o[kM];
-    for (int i = 0; i < kA; ++i) col[i] = s[i][jj];
-    apply<kAT, kM, kA>(col, o);
-    for (int ii = 0; ii < kM; ++ii) {
-      y[ii][jj] = o[ii];
-      bad |= non_finite(o[ii]);
-    }
-  }
-  return bad != 0;
-}
-
-// Output transforms and epilogue of one tile (top-left output pixel (b, oy, ox)), all N channels.
-// kGate: N = 2 hid, G = gate_z + y; u = sigmoid(G[:hid]) -> a.u, rh = sigmoid(G[hid:]) h -> a.rh.
-// Otherwise N = hid, C = cand_z + y; out = h + u (act(C) - h).
-template <bool kGate, Candidate kAct>
-PM_AVX512 bool output_tile(const StepArgs& a, const Geometry& g, const float* m, int64_t mstride,
+// Output transforms and epilogue of one tile (top-left output pixel (b, oy, ox)), output channels
+// [c0, c1). y = A^T m A from m[f] = M[f * mstride] per 16 channels (m A through a stack buffer, as
+// in input_tile), then per valid pixel with G or C = z + y:
+//   kPart 0 (gate, channels [0, hid)):      u = sigmoid(G) -> a.u
+//   kPart 1 (gate, channels [hid, 2 hid)):  rh = sigmoid(G) h -> a.rh
+//   kPart 2 (candidate, [0, hid)):           out = h + u (act(C) - h)
+// Returns whether any of the transform's outputs (all 16 pixels, inside the image or not) is not
+// finite.
+template <typename S, int kPart, Candidate kAct>
+PM_AVX512 bool output_part(const StepArgs& a, const Geometry& g, const float* m, int64_t mstride,
                            int64_t b, int64_t oy, int64_t ox) {
-  const int64_t hid = a.hid, N = kGate ? 2 * hid : hid;
+  constexpr int kA = S::kA, kM = S::kM;
+  const int64_t hid = a.hid;
   const int rows = static_cast<int>(std::min<int64_t>(kM, g.H - oy));
   const int cols = static_cast<int>(std::min<int64_t>(kM, g.W - ox));
-  bool bad = false;
-  for (int64_t c = 0; c < N; c += 16) {
-    __m512 y[kM][kM];
-    bad |= output_transform(m + c, mstride, y);
-    for (int ii = 0; ii < rows; ++ii) {
-      for (int jj = 0; jj < cols; ++jj) {
+  const int64_t c0 = kPart == 1 ? hid : 0;
+  alignas(64) float t[kA][kM][16];  // t[i] = (m A) row i
+  __mmask16 bad = 0;
+  for (int64_t c = 0; c < hid; c += 16) {
+    const float* mc = m + c0 + c;
+    for (int i = 0; i < kA; ++i) {
+      __m512 row[kA], o[kM];
+      for (int j = 0; j < kA; ++j) row[j] = _mm512_loadu_ps(mc + (i * kA + j) * mstride);
+      apply<S::AT, kM, kA>(row, o);
+      for (int jj = 0; jj < kM; ++jj) _mm512_store_ps(t[i][jj], o[jj]);
+    }
+    for (int jj = 0; jj < kM; ++jj) {
+      __m512 col[kA], y[kM];
+      for (int i = 0; i < kA; ++i) col[i] = _mm512_load_ps(t[i][jj]);
+      apply<S::AT, kM, kA>(col, y);
+      for (int ii = 0; ii < kM; ++ii) bad |= non_finite(y[ii]);
+      if (jj >= cols) continue;
+      for (int ii = 0; ii < rows; ++ii) {
         const int64_t p = (b * g.H + oy + ii) * g.W + ox + jj;
-        if constexpr (kGate) {
+        if constexpr (kPart < 2) {
           const __m512 s = sigmoid16<false>(
-              _mm512_add_ps(_mm512_loadu_ps(a.gate_z + p * 2 * hid + c), y[ii][jj]));
-          if (c < hid)
+              _mm512_add_ps(_mm512_loadu_ps(a.gate_z + p * 2 * hid + c0 + c), y[ii]));
+          if constexpr (kPart == 0)
             _mm512_storeu_ps(a.u + p * hid + c, s);
           else
-            _mm512_storeu_ps(a.rh + p * hid + c - hid,
-                             _mm512_mul_ps(s, _mm512_loadu_ps(a.h + p * hid + c - hid)));
+            _mm512_storeu_ps(a.rh + p * hid + c,
+                             _mm512_mul_ps(s, _mm512_loadu_ps(a.h + p * hid + c)));
         } else {
-          const __m512 x = _mm512_add_ps(_mm512_loadu_ps(a.cand_z + p * hid + c), y[ii][jj]);
+          const __m512 x = _mm512_add_ps(_mm512_loadu_ps(a.cand_z + p * hid + c), y[ii]);
           const __m512 cv = kAct == Candidate::kTanh ? tanh16<false>(x) : relu16(x);
           const __m512 hv = _mm512_loadu_ps(a.h + p * hid + c);
           const __m512 uv = _mm512_loadu_ps(a.u + p * hid + c);
@@ -309,7 +322,17 @@ PM_AVX512 bool output_tile(const StepArgs& a, const Geometry& g, const float* m,
       }
     }
   }
-  return bad;
+  return bad != 0;
+}
+
+template <typename S, bool kGate, Candidate kAct>
+bool output_tile(const StepArgs& a, const Geometry& g, const float* m, int64_t mstride, int64_t b,
+                 int64_t oy, int64_t ox) {
+  if constexpr (kGate) {
+    const bool bad_u = output_part<S, 0, kAct>(a, g, m, mstride, b, oy, ox);
+    return output_part<S, 1, kAct>(a, g, m, mstride, b, oy, ox) || bad_u;
+  }
+  return output_part<S, 2, kAct>(a, g, m, mstride, b, oy, ox);
 }
 
 // Per-thread scratch of V and M, 64-byte aligned, kept between calls.
@@ -321,8 +344,9 @@ float* scratch(size_t floats) {
 }
 
 // One pass over all blocks: the gate convolution (kGate, input h) or the candidate one (input rh).
-template <bool kGate, Candidate kAct>
+template <typename S, bool kGate, Candidate kAct>
 bool pass(const StepArgs& a, const Geometry& g) {
+  constexpr int kM = S::kM, kF = S::kF, kTiles = S::kTiles;
   const int64_t K = a.hid, N = kGate ? 2 * a.hid : a.hid;
   const float* src = kGate ? a.h : a.rh;
   const float* U = kGate ? a.ug : a.uc;
@@ -339,14 +363,14 @@ bool pass(const StepArgs& a, const Geometry& g) {
       for (int64_t s = 0; s < nt; ++s) {
         const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
                       b = t / (g.tiles_x * g.tiles_y);
-        local_bad |= input_tile(src + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1,
+        local_bad |= input_tile<S>(src + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1,
                                 V + s * K, vstride);
       }
-      block_gemm(V, vstride, U, M, mstride, nt, K, N);
+      block_gemm<S>(V, vstride, U, M, mstride, nt, K, N);
       for (int64_t s = 0; s < nt; ++s) {
         const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
                       b = t / (g.tiles_x * g.tiles_y);
-        local_bad |= output_tile<kGate, kAct>(a, g, M + s * N, mstride, b, ty * kM, tx * kM);
+        local_bad |= output_tile<S, kGate, kAct>(a, g, M + s * N, mstride, b, ty * kM, tx * kM);
       }
     }
     if (local_bad) bad.store(true, std::memory_order_relaxed);
@@ -354,17 +378,23 @@ bool pass(const StepArgs& a, const Geometry& g) {
   return !bad.load();
 }
 
+template <typename S>
+bool step_with(const StepArgs& a) {
+  constexpr int kM = S::kM;
+  Geometry g{a.height, a.width, (a.height + kM - 1) / kM, (a.width + kM - 1) / kM, 0};
+  g.tiles = a.batch * g.tiles_y * g.tiles_x;
+  if (g.tiles == 0) return true;
+  if (!pass<S, true, Candidate::kTanh>(a, g)) return false;
+  if (a.act == Candidate::kTanh) return pass<S, false, Candidate::kTanh>(a, g);
+  return pass<S, false, Candidate::kRelu>(a, g);
+}
+
 #pragma GCC diagnostic pop
 }  // namespace
 
 bool step(const StepArgs& a) {
   TORCH_CHECK(eligible_hid(a.hid), "sgru_step: Winograd path called with hid = ", a.hid);
-  Geometry g{a.height, a.width, (a.height + kM - 1) / kM, (a.width + kM - 1) / kM, 0};
-  g.tiles = a.batch * g.tiles_y * g.tiles_x;
-  if (g.tiles == 0) return true;
-  if (!pass<true, Candidate::kTanh>(a, g)) return false;
-  if (a.act == Candidate::kTanh) return pass<false, Candidate::kTanh>(a, g);
-  return pass<false, Candidate::kRelu>(a, g);
+  return a.tile == Tile::k4 ? step_with<F4>(a) : step_with<F2>(a);
 }
 #endif  // __x86_64__
 

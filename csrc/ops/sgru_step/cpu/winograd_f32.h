@@ -16,14 +16,19 @@ namespace priormotion::sgru_winograd {
 // transformed tiles and one frequency's weights stay in L2 / L1 (see winograd_f32.cpp).
 inline bool eligible_hid(int64_t hid) { return hid % 16 == 0 && hid >= 16 && hid <= 128; }
 
-// w (Cout, Cin_total, 3, 3) float32, input channels [c0, c1) -> U (36, c1 - c0, Cout) float32:
-// U[f][k][n] = (G w[n][c0+k] G^T)[f], computed in float64 and rounded once. Undefined tensor when
-// a weight or a transformed weight is not finite (the caller then uses the direct path).
-at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1);
+// Output tile side: F(2x2, 3x3) (2.25x fewer multiplies than direct, about its rounding error) or
+// F(4x4, 3x3) (4x fewer, several times its error).
+enum class Tile { k2 = 2, k4 = 4 };
+
+// w (Cout, Cin_total, 3, 3) float32, input channels [c0, c1) -> U (F, c1 - c0, Cout) float32 with
+// F = (tile + 2)^2 frequencies: U[f][k][n] = (G w[n][c0+k] G^T)[f], computed in float64 and rounded
+// once. Undefined tensor when a transformed weight is not finite (the caller then uses the direct
+// path).
+at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1, Tile tile);
 
 // One step on dense NHWC float32 buffers (P = B*H*W pixels):
-//   h (P, hid), gate_z (P, 2*hid), cand_z (P, hid), ug = transform_weight(gate) (36, hid, 2*hid),
-//   uc = transform_weight(cand) (36, hid, hid); scratch rh (P, hid) and u (P, hid); out (P, hid).
+//   h (P, hid), gate_z (P, 2*hid), cand_z (P, hid), ug = transform_weight(gate, tile) (F, hid,
+//   2*hid), uc = transform_weight(cand, tile) (F, hid, hid); scratch rh and u (P, hid); out (P, hid).
 // Returns false (out unspecified) when a non-finite value entered or left a convolution: the
 // Winograd transforms spread inf/NaN over whole tiles, so the caller recomputes that step with
 // the direct convolutions, whose inf/NaN propagation is the reference's.
@@ -38,6 +43,7 @@ struct StepArgs {
   float* u;
   float* out;
   sgru_step_detail::Candidate act;
+  Tile tile;
 };
 bool step(const StepArgs& a);
 
