@@ -231,6 +231,139 @@ def test_weight_cache_follows_in_place_updates_and_new_tensors():
 
 
 # ------------------------------------------------------------------------------------------------
+# The fp32 Winograd path (CPU, AVX-512, hid a multiple of 16 in [16, 128]; the default there) against
+# float64 and against the direct oneDNN path. PRIORMOTION_SGRU_CONV is read on every call:
+# "direct" = oneDNN direct convolutions, "winograd4" = F(4x4, 3x3) (the default, "auto"),
+# "winograd2" = F(2x2, 3x3).
+# Measured max |error| vs float64 of one step (2 cores, Sapphire Rapids), design shape B=1, hid 64,
+# 64 x 64, model-like inputs (make_model_like below; tanh / relu):
+#   eager fp32 1.6e-7 / 1.9e-7, direct 3.1e-7 / 2.7e-7, F(2x2) 1.9e-7 / 1.7e-7, F(4x4) 7.2e-7 / 7.4e-7;
+#   with 2x the init weights (make_sgru's):   F(4x4) 2.4e-6 / 2.5e-6 (20-step rollout: 2.4e-6 / 2.5e-6)
+#   with make()'s larger test weights and |h| up to 4: F(4x4) 9.5e-6 / 1.7e-5, F(2x2) 1.3e-6 / 1.8e-6,
+# so the design-shape test uses the model-like inputs and step_atol stays 2e-5 for every path.
+WINOGRAD = pytest.mark.skipif(torch.backends.cpu.get_cpu_capability() != "AVX512",
+                              reason="the Winograd path needs ATen's AVX-512 capability")
+
+
+def make_model_like(b, hid, h, w, seed=0):
+    """Inputs of the magnitudes an SGRU sees: weights uniform in +-2/sqrt(fan_in) (twice PyTorch's
+    conv init, as make_sgru), fan_in = 9 * (hid + hid/2 latent channels); |h| <= 1; z terms ~0.5."""
+    g = torch.Generator().manual_seed(seed)
+    bound = 2 * (9 * (hid + hid // 2)) ** -0.5
+    return [(0.5 * torch.randn(b, hid, h, w, generator=g)).clamp(-1, 1),
+            0.5 * torch.randn(b, 2 * hid, h, w, generator=g),
+            0.5 * torch.randn(b, hid, h, w, generator=g),
+            bound * (2 * torch.rand(2 * hid, hid, 3, 3, generator=g) - 1),
+            bound * (2 * torch.rand(hid, hid, 3, 3, generator=g) - 1)]
+
+
+def step_with(monkeypatch, mode, args, candidate="tanh"):
+    monkeypatch.setenv("PRIORMOTION_SGRU_CONV", mode)
+    return sgru_step(*args, candidate, backend="native")
+
+
+@WINOGRAD
+@pytest.mark.parametrize("mode", ["auto", "winograd2"])
+@pytest.mark.parametrize("candidate", ["tanh", "relu"])
+@pytest.mark.parametrize("shape", [(1, 64, 64, 64), (2, 16, 13, 11), (1, 32, 6, 5), (3, 96, 7, 9),
+                                   (1, 16, 1, 1), (2, 64, 4, 8), (1, 128, 3, 10)],
+                         ids=lambda s: "x".join(map(str, s)))
+def test_winograd_matches_float64_and_the_direct_path(monkeypatch, mode, candidate, shape):
+    """Design shape, H and W not multiples of the tile (partial tiles, 1 x 1), B > 1, hid 16..128:
+    each path within step_atol of float64, so within twice that of each other; and the two paths
+    differ (the Winograd one did run)."""
+    b, hid, hh, ww = shape
+    args = (make_model_like if shape == (1, 64, 64, 64) else make)(b, hid, hh, ww)
+    wino = step_with(monkeypatch, mode, args, candidate)
+    direct = step_with(monkeypatch, "direct", args, candidate)
+    assert_close_to_fp64(wino, args, candidate)
+    assert_close_to_fp64(direct, args, candidate)
+    assert (wino - direct).abs().max() <= 2 * TOL[torch.float32]["step_atol"]
+    assert not torch.equal(wino, direct)
+
+
+@WINOGRAD
+@pytest.mark.parametrize("hid", [5, 24, 144])
+def test_hid_outside_the_winograd_range_takes_the_direct_path(monkeypatch, hid):
+    args = make(1, hid, 6, 7)
+    assert torch.equal(step_with(monkeypatch, "auto", args), step_with(monkeypatch, "direct", args))
+
+
+@WINOGRAD
+@pytest.mark.parametrize("mode", ["auto", "winograd2"])
+def test_winograd_layouts_and_non_contiguous_inputs(monkeypatch, mode):
+    h, gz, cz, wg, wc = make(2, 32, 9, 10)
+    monkeypatch.setenv("PRIORMOTION_SGRU_CONV", mode)
+    base = sgru_step(*[t.contiguous(memory_format=CL) for t in (h, gz, cz)], wg, wc,
+                     backend="native")
+    assert_close_to_fp64(base, [h, gz, cz, wg, wc], "tanh")
+    h_nc = torch.cat([h, h], 1)[:, 32:]
+    gz_nc = gz.transpose(2, 3).contiguous().transpose(2, 3)
+    cz_nc = torch.cat([cz, cz], 3)[..., :10]
+    wg_nc = wg.permute(1, 0, 2, 3).contiguous().permute(1, 0, 2, 3)
+    wc_nc = wc.transpose(2, 3).contiguous().transpose(2, 3)
+    out = sgru_step(h_nc, gz_nc, cz_nc, wg_nc, wc_nc, backend="native")
+    assert out.is_contiguous() and torch.equal(out, base)
+    odd = [_misaligned_channels_last(t) for t in (h, gz, cz)]
+    assert torch.equal(sgru_step(*odd, wg, wc, backend="native"), base)
+
+
+@WINOGRAD
+@pytest.mark.parametrize("where", ["h", "h_inf", "gate_z_r", "weight"])
+def test_winograd_non_finite_values_fall_back_to_the_direct_path(monkeypatch, where):
+    """The Winograd transforms would smear inf/NaN over whole tiles: a non-finite value in a
+    convolution's input (h; rh through a NaN reset-gate input) or weights must give exactly the
+    direct path's result, whose NaN/inf pattern is the reference's."""
+    args = make(1, 16, 9, 10)
+    if where == "h":
+        args[0][0, 2, 4, 5] = float("nan")
+    elif where == "h_inf":
+        args[0][0, 7, 0, 9] = float("inf")
+    elif where == "gate_z_r":
+        args[1][0, 16 + 3, 6, 2] = float("nan")  # r of channel 3: rh NaN there
+    else:
+        args[3][5, 2, 1, 1] = float("inf")
+    out = step_with(monkeypatch, "auto", args)
+    direct = step_with(monkeypatch, "direct", args)
+    ref = sgru_step_reference(*args)
+    torch.testing.assert_close(out, direct, rtol=0, atol=0, equal_nan=True)
+    assert torch.equal(out.isnan(), ref.isnan())
+    assert out.isnan().any() == (where != "weight")  # inf weights: +-inf gates, no NaN
+
+
+@WINOGRAD
+@pytest.mark.parametrize("mode", ["auto", "winograd2"])
+@pytest.mark.parametrize("candidate", ["tanh", "relu"])
+def test_winograd_rollout_matches_float64(monkeypatch, mode, candidate):
+    monkeypatch.setenv("PRIORMOTION_SGRU_CONV", mode)
+    m = make_sgru(16, 64, 10, candidate)
+    g = torch.Generator().manual_seed(3)
+    z, h0 = torch.randn(2, 16, 11, 9, generator=g), torch.randn(2, 64, 11, 9, generator=g)
+    with torch.no_grad():
+        out = sgru_forward(m, z, h0, backend="native")
+        exact = make_sgru(16, 64, 10, candidate).double()(z.double(), h0.double())
+        monkeypatch.setenv("PRIORMOTION_SGRU_CONV", "direct")
+        direct = sgru_forward(m, z, h0, backend="native")
+    tol = TOL[torch.float32]["rollout_atol"]
+    assert (out.double() - exact).abs().max().item() <= tol
+    assert (direct.double() - exact).abs().max().item() <= tol
+    assert not torch.equal(out, direct)
+
+
+@WINOGRAD
+def test_winograd_empty_inputs(monkeypatch):
+    monkeypatch.setenv("PRIORMOTION_SGRU_CONV", "auto")
+    for b, hh, ww in [(0, 5, 7), (2, 0, 7), (2, 5, 0)]:
+        args = make(b, 32, hh, ww)
+        assert sgru_step(*args, backend="native").shape == (b, 32, hh, ww)
+        m = make_sgru(4, 32, 2, "tanh")
+        with torch.no_grad():
+            r = sgru_forward(m, torch.randn(b, 4, hh, ww), torch.randn(b, 32, hh, ww),
+                             backend="native")
+        assert r.shape == (b, 2, 32, hh, ww)
+
+
+# ------------------------------------------------------------------------------------------------
 # Rollout
 
 def make_sgru(latent, hid, steps, candidate, seed=0):
