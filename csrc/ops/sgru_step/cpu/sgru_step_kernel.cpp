@@ -1,20 +1,37 @@
 // SPDX-License-Identifier: Apache-2.0
 // CPU kernels of sgru_step and sgru_rollout.
 //
-// One step, all activations channels-last (NHWC), P = B*H*W pixels:
+// Two paths compute one step (all activations channels-last (NHWC), P = B*H*W pixels):
+//
+// Winograd (winograd_f32.cpp), fp32 only: both convolutions as F(4x4, 3x3) Winograd, 4x fewer
+// multiplies, with the input transform, per-frequency GEMMs (our AVX-512 micro-kernel) and output
+// transform fused per block of tiles, and the z add and gate math in the output transforms; two
+// passes (gate, then candidate, because of rh's 3x3 halo). Taken, deterministically, when
+//   h is float32, ATen's CPU capability is AVX512 and the CPU has the extensions of use_avx512(),
+//   hid % 16 == 0 and 16 <= hid <= 128, and PRIORMOTION_SGRU_CONV is unset or "auto"
+//   ("winograd2" selects F(2x2, 3x3): 2.25x fewer multiplies, about the direct path's error);
+// any B, H, W (partial tiles zero-padded). A step whose convolution inputs, outputs or transformed
+// weights hold inf/NaN is recomputed by the direct path (inf/NaN then propagate as in the
+// reference). Error vs float64 at the design shape with model-like inputs: 7e-7 (direct: 3e-7);
+// see tests/test_sgru_step.py for more.
+//
+// Direct (everything else: bf16, fp16, other hid, no AVX-512, PRIORMOTION_SGRU_CONV=direct|aten):
 //   G  = gate_z + conv3x3(h, gate_weight)    oneDNN, the add fused as a binary post-op  (P, 2*hid)
 //   rh = sigmoid(G[:, hid:]) * h              gate pass (ours)                           (P, hid)
 //   C  = cand_z + conv3x3(rh, cand_weight)    oneDNN, add fused                          (P, hid)
 //   h' = h + u * (act(C) - h), u = sigmoid(G[:, :hid])          update pass (ours)      (P, hid)
 // u is recomputed from G in the update pass instead of being stored: the gate pass then writes
 // hid values per pixel instead of 2*hid, and a sigmoid costs less than a store + reload.
-// Convolution weights are reordered once into oneDNN's blocked layout and cached per weight tensor
-// (PackCache), so a model's weights are packed once, not per step or per frame.
+// Convolution weights are reordered once into oneDNN's blocked layout (or Winograd-transformed)
+// and cached per weight tensor (PackCache), so a model's weights are packed once, not per step or
+// per frame.
 // Where the time goes at the design shape (B=1, hid=64, 64 x 64, 2 cores of a Sapphire Rapids
-// class Xeon, best of many runs): bf16 0.35 ms in the AMX convolutions (2.5 TFLOP/s) + ~0.06 ms of
-// ATen/ideep call overhead + ~0.15 ms in the two passes (compute-bound on the exp/reciprocal
-// math); fp32 2.8 ms in the convolutions (~260 GFLOP/s, near the 2-core FMA peak) + ~0.25 ms in
-// the passes.
+// class Xeon): fp32 (Winograd) ~1.2 ms, of which ~2/3 in the GEMMs (near the FMA peak, 226 of the
+// direct path's 906 MFLOP), ~1/4 in the output transforms with the gate math and ~1/12 in the input
+// transforms (one-thread perf profile); before it, fp32 direct took 3.3 ms, 2.8 of them in the
+// oneDNN convolutions at ~260-320 GFLOP/s. bf16 (direct): 0.35 ms in the AMX convolutions
+// (2.5 TFLOP/s) + ~0.06 ms of ATen/ideep call overhead + ~0.15 ms in the two passes
+// (compute-bound on the exp/reciprocal math).
 #include <ATen/Parallel.h>
 #include <ATen/Version.h>
 #include <ATen/core/List.h>

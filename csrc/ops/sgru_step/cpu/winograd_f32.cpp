@@ -1,28 +1,31 @@
 // SPDX-License-Identifier: Apache-2.0
-// The fp32 SGRU step with Winograd F(4x4, 3x3) convolutions, fused with the z terms and the gate math.
+// The fp32 SGRU step with Winograd convolutions, fused with the z terms and the gate math.
 //
 // Why: in fp32 the two direct 3x3 convolutions of a step (906 MFLOP at the design shape) already run
 // near the FMA peak of the 2 cores in oneDNN, so only fewer multiplies make the step faster.
-// F(4x4, 3x3) computes a 4x4 output tile of a 3x3 correlation from a 6x6 input tile d with 36
-// products per (input, output channel) pair instead of 144:
-//   Y = A^T [ (G g G^T) (.) (B^T d B) ] A                          (.) elementwise over the 36 f
-// and summing over input channels k turns the 36 elementwise products into 36 independent GEMMs
-// (tiles x k) . (k x out channels): 4x fewer multiplies than the direct convolution.
-// The matrices are the Toom-Cook construction at the points 0, 1, -1, 1/2, -2 and infinity, derived
-// here from the math: for the linear convolution of a 3-tap filter u with a 4-tap signal v,
+// F(m x m, 3x3) computes an m x m output tile of a 3x3 correlation from an a x a input tile d
+// (a = m + 2) with a^2 products per (input, output channel) pair instead of 9 m^2:
+//   Y = A^T [ (G g G^T) (.) (B^T d B) ] A                          (.) elementwise over the a^2 f
+// and summing over input channels k turns the a^2 elementwise products into a^2 independent GEMMs
+// (tiles x k) . (k x out channels). F(4x4, 3x3) (the default): 36 products for 16 outputs, 4x fewer
+// multiplies than direct; F(2x2, 3x3): 16 for 4, 2.25x fewer.
+// The matrices are the Toom-Cook construction, derived here from the math: for the linear
+// convolution of a 3-tap filter u with an m-tap signal v at points a_j (and infinity),
 // E_u[j][k] = a_j^k / prod_{l != j}(a_j - a_l), E_v[j][i] = a_j^i (the infinity row picks the top
 // coefficient), C[:, j] = coefficients of prod_{l != j}(x - a_l) (C[:, inf] = of prod_l (x - a_l));
-// correlation is its transpose: A^T = E_v^T, G = E_u, B^T = C^T. The pair (1/2, -2) instead of
-// the common (2, -2) keeps the magnitudes of B^T and A^T small: measured on the design shape with
-// model-like weights, the gate convolution's fp32 error is 2.9e-6 with these points against 7.2e-6
-// with (2, -2) (direct fp32: 3.7e-7), and a whole step's error 0.9e-6 against 2.4e-6.
+// correlation is its transpose: A^T = E_v^T, G = E_u, B^T = C^T. F(2x2): points 0, 1, -1;
+// F(4x4): 0, 1, -1, 1/2, -2. The pair (1/2, -2) instead of the common (2, -2) keeps the magnitudes
+// of B^T and A^T small: in an fp32 model of the algorithm at the design shape with model-like
+// weights, the gate convolution's error was 2.9e-6 with these points against 7.2e-6 with (2, -2)
+// (direct fp32: 3.7e-7), a whole step's 0.9e-6 against 2.4e-6. The measured errors of this kernel
+// are in tests/test_sgru_step.py (F(4x4): 7e-7 a step on model-like inputs; F(2x2) ~ direct).
 //
-// Blocking: tiles (b, ty, tx) in row-major order, kTiles = 16 per block (a quarter of a 64 x 64
-// map's tile rows... one tile row of it). Per block, on one thread:
-//   1. input transform: V[f][t][k] (36 x 16 x hid floats, 147 KB at hid 64)
-//   2. for each f: M[f] (16 x Cout) = V[f] (16 x hid) . U[f] (hid x Cout), U[f] from the weights
+// Blocking: tiles (b, ty, tx) in row-major order, kTiles per block (16 for F(4x4): one tile row of
+// a 64 x 64 map; 24 for F(2x2)). Per block, on one thread:
+//   1. input transform: V[f][t][k] (36 x 16 x hid floats for F(4x4), 147 KB at hid 64)
+//   2. for each f: M[f] (tiles x Cout) = V[f] (tiles x hid) . U[f] (hid x Cout), U the weights
 //      transformed once and cached by the caller; U[f] (32 KB for the gate at hid 64) stays in L1
-//      across the block's row blocks, all of U (1.2 MB gate, 0.6 MB candidate) in L2
+//      across the block's row blocks, all of U (1.2 MB gate, 0.6 MB candidate for F(4x4)) in L2
 //   3. output transform of each tile, fused with the epilogue: + z, then
 //        gate pass:      u = sigmoid(G_u) -> u buffer, rh = sigmoid(G_r) * h -> rh buffer
 //        candidate pass: h' = h + u * (act(C) - h) -> out
@@ -30,13 +33,16 @@
 // needs rh of the neighbouring tiles (3x3 halo), so the step is two passes over the blocks
 // (at::parallel_for each, a join between): rh and u (1 MB each at the design shape) stay in L2/L3.
 // GEMM: a register-blocked AVX-512 micro-kernel, 6 tiles x 64 output channels (24 accumulators),
-// the V values broadcast from memory, U rows loaded once per k.
+// the V values broadcast from memory, U rows loaded once per k; it runs near the FMA peak (about
+// the rate of oneDNN's direct convolution), so the 4x fewer multiplies are ~4x less GEMM time.
+// Where the time goes (F(4x4), design shape, one thread, perf): the GEMMs ~65 %, the output
+// transforms with the gate math ~25 %, the input transforms ~8 %.
 //
-// Non-finite values: the transforms mix all 36 inputs of a tile, so one inf or NaN would reach the
-// whole 4x4 tile (inf - inf = NaN) instead of its 3x3 neighbourhood. The input transforms check
+// Non-finite values: the transforms mix all inputs of a tile, so one inf or NaN would reach the
+// whole tile (inf - inf = NaN) instead of its 3x3 neighbourhood. The input transforms check
 // what they load and the output transforms what they produce; on any non-finite value step()
 // returns false and the caller recomputes the step with the direct convolutions, so inf/NaN
-// propagate exactly as in the reference. (Non-finite weights are refused at transform time.)
+// propagate exactly as in the reference. (Non-finite transformed weights are refused up front.)
 #include "ops/sgru_step/cpu/winograd_f32.h"
 
 #include <ATen/Parallel.h>
