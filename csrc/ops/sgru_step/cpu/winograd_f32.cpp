@@ -360,11 +360,16 @@ bool pass(const StepArgs& a, const Geometry& g) {
   const int64_t vstride = kTiles * K + 16, mstride = kTiles * N + 16;
   const int64_t blocks = (g.tiles + kTiles - 1) / kTiles;
   std::atomic<bool> bad{false};
-  at::parallel_for(0, blocks, 1, [&](int64_t b0, int64_t b1) {
+  // Blocks are handed out one at a time from a shared counter rather than in fixed ranges: on a
+  // shared host a thread that loses its core for a while then costs the pass only the blocks it
+  // holds, not half of them (the join at the end of the pass waits for the slowest thread).
+  std::atomic<int64_t> next{0};
+  const int64_t workers = std::min<int64_t>(at::get_num_threads(), blocks);
+  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
     float* V = scratch(static_cast<size_t>(kF * (vstride + mstride)));
     float* M = V + kF * vstride;
     bool local_bad = false;
-    for (int64_t blk = b0; blk < b1; ++blk) {
+    for (int64_t blk; (blk = next.fetch_add(1, std::memory_order_relaxed)) < blocks;) {
       const int64_t t0 = blk * kTiles, nt = std::min<int64_t>(kTiles, g.tiles - t0);
       for (int64_t s = 0; s < nt; ++s) {
         const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
