@@ -39,9 +39,9 @@
 // transforms with the gate math ~25 %, the input transforms ~8 %.
 //
 // Non-finite values: the transforms mix all inputs of a tile, so one inf or NaN would reach the
-// whole tile (inf - inf = NaN) instead of its 3x3 neighbourhood. The input transforms check
-// what they load and the output transforms what they produce; on any non-finite value step()
-// returns false and the caller recomputes the step with the direct convolutions, so inf/NaN
+// whole tile (inf - inf = NaN) instead of its 3x3 neighbourhood. The output transforms check
+// what they produce (a non-finite input always makes some of it non-finite); on any non-finite
+// value step() returns false and the caller recomputes the step with the direct convolutions, so inf/NaN
 // propagate exactly as in the reference. (Non-finite transformed weights are refused up front.)
 #include "ops/sgru_step/cpu/winograd_f32.h"
 
@@ -179,17 +179,18 @@ struct Geometry {
 };
 
 // V[f * vstride + k] (k in [0, K)) = (B^T d B)[f] of the kA x kA input tile whose top-left pixel
-// is (y0, x0) of image img (H x W x K, dense NHWC), zeros outside the image. Returns whether it
-// loaded a non-finite value. The intermediate d B goes through a small stack buffer: its kA^2
-// vectors do not fit the 32 registers, and explicit stores are cheaper than the compiler's spills.
+// is (y0, x0) of image img (H x W x K, dense NHWC), zeros outside the image. The intermediate d B
+// goes through a small stack buffer: its kA^2 vectors do not fit the 32 registers, and explicit
+// stores are cheaper than the compiler's spills. No non-finite check here: an inf/NaN input makes
+// V, hence M, non-finite for every output channel (inf * 0 and inf - inf are NaN, every input of a
+// tile has a nonzero coefficient in some f and every f in some output), which output_part sees.
 template <typename S>
-PM_AVX512 bool input_tile(const float* img, const Geometry& g, int64_t K, int64_t y0, int64_t x0,
+PM_AVX512 void input_tile(const float* img, const Geometry& g, int64_t K, int64_t y0, int64_t x0,
                           float* v, int64_t vstride) {
   constexpr int kA = S::kA;
   alignas(64) float t[kA][kA][16];  // t[i] = (d B) row i, 16 channels
   bool col_ok[kA];
   for (int j = 0; j < kA; ++j) col_ok[j] = x0 + j >= 0 && x0 + j < g.W;
-  __mmask16 bad = 0;
   for (int64_t kk = 0; kk < K; kk += 16) {
     for (int i = 0; i < kA; ++i) {
       __m512 d[kA], o[kA];
@@ -197,12 +198,7 @@ PM_AVX512 bool input_tile(const float* img, const Geometry& g, int64_t K, int64_
       const bool row_ok = y >= 0 && y < g.H;
       const float* row = img + (y * g.W + x0) * K + kk;
       for (int j = 0; j < kA; ++j) {
-        if (row_ok && col_ok[j]) {
-          d[j] = _mm512_loadu_ps(row + j * K);
-          bad |= non_finite(d[j]);
-        } else {
-          d[j] = _mm512_setzero_ps();
-        }
+        d[j] = row_ok && col_ok[j] ? _mm512_loadu_ps(row + j * K) : _mm512_setzero_ps();
       }
       apply<S::BT, kA, kA>(d, o);
       for (int j = 0; j < kA; ++j) _mm512_store_ps(t[i][j], o[j]);
@@ -214,7 +210,6 @@ PM_AVX512 bool input_tile(const float* img, const Geometry& g, int64_t K, int64_
       for (int i = 0; i < kA; ++i) _mm512_storeu_ps(v + (i * kA + j) * vstride + kk, o[i]);
     }
   }
-  return bad != 0;
 }
 
 // C (R x 16 NV) = A (R x K, row stride lda) . B (K x 16 NV, row stride ldb).
@@ -282,8 +277,8 @@ void block_gemm(const float* V, int64_t vstride, const float* U, float* M, int64
 //   kPart 0 (gate, channels [0, hid)):      u = sigmoid(G) -> a.u
 //   kPart 1 (gate, channels [hid, 2 hid)):  rh = sigmoid(G) h -> a.rh
 //   kPart 2 (candidate, [0, hid)):           out = h + u (act(C) - h)
-// Returns whether any of the transform's outputs (all 16 pixels, inside the image or not) is not
-// finite.
+// Returns whether any of the transform's outputs (all m^2 pixels, inside the image or not) is not
+// finite: the one check of the pass for inf/NaN inputs, weights or overflow (see input_tile).
 template <typename S, int kPart, Candidate kAct>
 PM_AVX512 bool output_part(const StepArgs& a, const Geometry& g, const float* m, int64_t mstride,
                            int64_t b, int64_t oy, int64_t ox) {
@@ -374,7 +369,7 @@ bool pass(const StepArgs& a, const Geometry& g) {
       for (int64_t s = 0; s < nt; ++s) {
         const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
                       b = t / (g.tiles_x * g.tiles_y);
-        local_bad |= input_tile<S>(src + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1,
+        input_tile<S>(src + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1,
                                 V + s * K, vstride);
       }
       block_gemm<S>(V, vstride, U, M, mstride, nt, K, N);
