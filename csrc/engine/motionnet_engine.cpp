@@ -223,6 +223,7 @@ at::Tensor MotionNetEngine::features_locked(const at::Tensor& bev_in) {
 
 at::Tensor MotionNetEngine::features(const at::Tensor& bev) {
   std::lock_guard<std::mutex> lock(mutex_);
+  CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
   return features_locked(bev);
 }
 
@@ -236,12 +237,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> MotionNetEngine::heads_locked(
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> MotionNetEngine::run(const at::Tensor& bev) {
   std::lock_guard<std::mutex> lock(mutex_);
+  CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
   return heads_locked(features_locked(bev));
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> MotionNetEngine::run_with_features(
     const at::Tensor& bev) {
   std::lock_guard<std::mutex> lock(mutex_);
+  CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
   at::Tensor feats = features_locked(bev);
   auto [inc, cls, state] = heads_locked(feats);
   return {feats, inc, cls, state};
@@ -269,6 +272,7 @@ std::string shape_key(const at::Tensor& t) {
 Frame MotionNetEngine::run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream,
                                  bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
+  CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
   check_bev(bev, true);
   std::optional<c10::StreamGuard> on_stream;
   if (stream) {
@@ -322,6 +326,7 @@ Frame MotionNetEngine::run_frame(const at::Tensor& bev, std::optional<c10::Strea
 
 std::vector<std::string> MotionNetEngine::report() {
   std::lock_guard<std::mutex> lock(mutex_);
+  CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
   std::vector<std::string> r;
   std::ostringstream head;
   head << "MotionNet engine on " << opt_.device << ", " << opt_.dtype << (opt_.tf32 ? " (TF32)" : "")

@@ -41,6 +41,7 @@ struct EngineOptions {
   std::optional<bool> phase_decoder;     // the fp32 decoder trick; default: fp32 on the CPU only
   bool cuda_graph = true;                // run_frame on CUDA: one graph per input shape and dtype
   double threshold = 0.2;                // motion_postprocess's |d_20| threshold (metres)
+  bool cudnn_benchmark = true;           // CUDA: cuDNN benchmark mode during the engine's calls
 };
 
 // A CUDA device without an index ("cuda") means the current device, as in torch: resolved once,

@@ -22,6 +22,16 @@ using onednn::ops;
 
 bool onednn_supports(at::ScalarType t) { return ops().supports(t); }
 
+CudnnBenchmarkScope::CudnnBenchmarkScope(bool on) : active_(on) {
+  if (!active_) return;
+  old_ = at::globalContext().benchmarkCuDNN();
+  at::globalContext().setBenchmarkCuDNN(true);
+}
+
+CudnnBenchmarkScope::~CudnnBenchmarkScope() {
+  if (active_) at::globalContext().setBenchmarkCuDNN(old_);
+}
+
 PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>& bias,
                        std::vector<int64_t> stride, std::vector<int64_t> padding,
                        at::ScalarType dtype, c10::Device device, bool tf32)

@@ -51,6 +51,21 @@ class PackedConv {
   std::map<std::vector<int64_t>, at::Tensor> packs_;
 };
 
+// cuDNN benchmark mode for the duration of an engine call on CUDA: cuDNN times the candidate
+// algorithms of each new convolution shape once and keeps the fastest (its heuristics picked
+// algorithms 2x slower for fp32 MotionNet on an H100). The flag is ATen's process-wide one and is
+// restored on exit; `on` = false leaves it alone.
+class CudnnBenchmarkScope {
+ public:
+  explicit CudnnBenchmarkScope(bool on);
+  ~CudnnBenchmarkScope();
+  CudnnBenchmarkScope(const CudnnBenchmarkScope&) = delete;
+  CudnnBenchmarkScope& operator=(const CudnnBenchmarkScope&) = delete;
+
+ private:
+  bool active_, old_ = false;
+};
+
 // Whether oneDNN prepacked convolutions serve this dtype on this build and CPU.
 bool onednn_supports(at::ScalarType dtype);
 
