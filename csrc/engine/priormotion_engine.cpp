@@ -8,7 +8,6 @@
 #include <ATen/ops/empty.h>
 #include <ATen/ops/isfinite.h>
 #include <c10/core/StreamGuard.h>
-#include <c10/core/impl/DeviceGuardImplInterface.h>
 #include <c10/util/Exception.h>
 #include <torch/csrc/jit/serialization/pickle.h>
 
@@ -73,6 +72,21 @@ class CublasTf32Guard {
 
  private:
   bool active_, old_ = false;
+};
+
+// cuDNN picks its algorithms by benchmarking while a frame graph warms up (as the Python runtime's
+// graph-captured frames do): each convolution shape is searched once, before the capture, which
+// then finds it in the benchmark cache, so the graph holds no search and no host sync. Eager CUDA
+// calls keep ATen's setting (a search would synchronise).
+class CudnnBenchmarkGuard {
+ public:
+  CudnnBenchmarkGuard() : old_(at::globalContext().benchmarkCuDNN()) {
+    at::globalContext().setBenchmarkCuDNN(true);
+  }
+  ~CudnnBenchmarkGuard() { at::globalContext().setBenchmarkCuDNN(old_); }
+
+ private:
+  bool old_;
 };
 
 std::string shape_key(const at::Tensor& t) {
@@ -215,9 +229,6 @@ PriorMotionEngine::PriorMotionEngine(const PriorMotionConfig& config, const Stat
     : cfg_(config), opt_(std::move(options)) {
   if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
   cfg_.validate();
-  // "cuda" means the current CUDA device: tensors on it say cuda:N, so the engine must too.
-  if (opt_.device.is_cuda() && !opt_.device.has_index() && cuda_built())
-    opt_.device = c10::impl::getDeviceGuardImpl(c10::kCUDA)->getDevice();
   // Stage 1 checks the options (dtype, device, tf32, threshold) and reads the stage-1 keys.
   stage1_ = std::make_unique<MotionNetEngine>(sd, opt_);
   pm_detail::Weights w(sd);
@@ -358,6 +369,7 @@ Frame PriorMotionEngine::run_frame(const at::Tensor& bev, std::optional<c10::Str
     g.input = at::empty(bev.sizes(), bev.options().device(opt_.device));
     to_device(g.input, bev);
     at::Tensor input = g.input;
+    CudnnBenchmarkGuard benchmark;
     g.graph = std::make_unique<CudaGraphRunner>(
         [this, input] {
           Frame f = frame_locked(input);
@@ -366,7 +378,8 @@ Frame PriorMotionEngine::run_frame(const at::Tensor& bev, std::optional<c10::Str
         },
         opt_.device, /*warmup=*/2);
     graph_log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> STPN -> " +
-                         "RVpE -> DSpG rollout -> motion_postprocess, one replay per frame)");
+                         "RVpE -> DSpG rollout -> motion_postprocess, one replay per frame; cuDNN " +
+                         "algorithms benchmarked during the warm-up)");
     it = graphs_.emplace(key, std::move(g)).first;
   } else {
     to_device(it->second.input, bev);

@@ -12,7 +12,9 @@
 //   run(bev)       -> (increments, class logits, state logits) in the engine's dtype.
 //   run_frame(bev) -> Frame (float32, motion_postprocess'ed like MotionNetEngine::run_frame); on
 //                  CUDA with options.cuda_graph one captured graph per input shape/dtype, replayed
-//                  on the caller's stream (`stream`, else the current one).
+//                  on the caller's stream (`stream`, else the current one); cuDNN algorithms are
+//                  benchmarked during the graph's warm-up (before the capture), as the Python
+//                  runtime's captured frames do.
 // No host synchronisation anywhere in a CUDA frame: no .item(), no data-dependent shapes (instance
 // selection is a fixed-size sort + gather), no per-frame CPU tensors (every constant is on the
 // device from the constructor). H and W must be multiples of lcm(16, 4 * ssa_window) (32).

@@ -10,6 +10,7 @@
 #include <ATen/ops/cumsum.h>
 #include <ATen/ops/floor_divide.h>
 #include <ATen/ops/linear.h>
+#include <ATen/ops/lstm_cell.h>
 #include <ATen/ops/max_pool2d.h>
 #include <ATen/ops/remainder.h>
 #include <ATen/ops/rsub.h>
@@ -83,6 +84,9 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   lstm_wih_ = w.at(l + "weight_ih_l0", {4 * hv, in}).to(t.device, at::kFloat).contiguous();
   lstm_whh_t_ = w.at(l + "weight_hh_l0", {4 * hv, hv}).to(at::kFloat).t().contiguous().to(t.device);
   lstm_b_ = (w.f64(l + "bias_ih_l0", {4 * hv}) + w.f64(l + "bias_hh_l0", {4 * hv})).to(t.device, at::kFloat);
+  lstm_whh_ = w.at(l + "weight_hh_l0", {4 * hv, hv}).to(t.device, at::kFloat).contiguous();
+  lstm_bih_ = w.at(l + "bias_ih_l0", {4 * hv}).to(t.device, at::kFloat);
+  lstm_bhh_ = w.at(l + "bias_hh_l0", {4 * hv}).to(t.device, at::kFloat);
   bf_down_ = conv(w.fold(p + "bf_down.0", p + "bf_down.1", {d, cfg.feature_channels, kDown, kDown}),
                   {kDown, kDown}, {0, 0});
   pca_norm_q_ = LayerNorm(w, p + "pca.norm_query", d, t);
@@ -149,11 +153,18 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
                           disp.mean(3)},
                          -1)
                      .reshape({b * n_ins, tf, 2 * nc + ncls + 2});
-  // nn.LSTM (one layer, gates i, f, g, o) written out: graph-capturable everywhere, float32.
-  at::Tensor xw = at::linear(x.reshape({b * n_ins * tf, x.size(2)}), lstm_wih_, lstm_b_)
-                      .view({b * n_ins, tf, -1});  // (B*Nins, Tf, 4Hv), both biases
+  // nn.LSTM (one layer, gates i, f, g, o), float32, step by step (graph-capturable). On CUDA
+  // at::lstm_cell: two products and ATen's fused gate kernel per step (3 launches, not ~10).
   const int64_t hv = lstm_whh_t_.size(0);
   at::Tensor h = at::zeros({b * n_ins, hv}, x.options()), c = at::zeros_like(h);
+  if (x.is_cuda()) {
+    for (int64_t s = 0; s < tf; ++s)
+      std::tie(h, c) = at::lstm_cell(x.select(1, s), {h, c}, lstm_wih_, lstm_whh_, lstm_bih_, lstm_bhh_);
+    return h.view({b, n_ins, hv});
+  }
+  // CPU: the input product of all steps at once (both biases), then addmm + gate math per step.
+  at::Tensor xw = at::linear(x.reshape({b * n_ins * tf, x.size(2)}), lstm_wih_, lstm_b_)
+                      .view({b * n_ins, tf, -1});  // (B*Nins, Tf, 4Hv)
   for (int64_t s = 0; s < tf; ++s) {
     auto g = at::addmm(xw.select(1, s), h, lstm_whh_t_).chunk(4, 1);
     c = at::sigmoid(g[1]) * c + at::sigmoid(g[0]) * at::tanh(g[2]);
