@@ -147,6 +147,42 @@ def test_fp32_matches_the_reference_and_the_runtime(model, path, batch):
             assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("h, w", [(32, 64), (64, 32)])
+def test_non_square_grids_and_dense_inputs(model, path, h, w):
+    """Row/column arithmetic of the instance cells on H != W; uint8 counts and float grids take
+    stage 1's dense first convolution."""
+    bev = _bev(1, h, w, seed=h)
+    ref = _reference(model, bev)
+    eng = _engine(path)
+    with torch.inference_mode():
+        for grid in (bev, bev.to(torch.uint8) * 2, bev.float()):
+            r = ref if grid.dtype == torch.bool else _reference(model, grid)
+            _check_frame(eng.run_frame(grid), r, (FP32_ATOL,) * 3, exact_mask=False)
+
+
+def test_other_config(tmp_path):
+    """A config away from the defaults: more instances than pattern cells (padded, invalid),
+    1x1 instance blocks, 4x4 windows (16x16 grids), ReLU candidate, equal branch widths (no static
+    projection), one block each, other head counts."""
+    from priormotion_rt.models.priormotion import PriorMotionConfig
+    cfg = PriorMotionConfig(num_instances=80, instance_block=1, ssa_window=4, sgru_candidate="relu",
+                            dynamic_channels=96, static_channels=96, dynamic_blocks=1,
+                            static_blocks=1, tsa_heads=2, pca_heads=8, local_motion_channels=(4, 8),
+                            prior_channels=64, hidden_channels=32)
+    m = build_priormotion(seed=5, config=cfg).eval()
+    with torch.no_grad():
+        m.dspg.fsd.conv2.weight.mul_(30)
+        m.dspg.latent_head.out.weight.mul_(100)
+    p = tmp_path / "other.pth"
+    ckpt.save_priormotion(p, cfg.to_dict(), m.state_dict())
+    eng = _engine(str(p))
+    assert eng.grid_multiple == 16
+    bev = _bev(2, 16, 48, seed=7)
+    ref = _reference(m, bev)
+    with torch.inference_mode():
+        _check_frame(eng.run_frame(bev), ref, (FP32_ATOL,) * 3, exact_mask=False)
+
+
 def test_bf16_error_is_bounded_by_the_reference_models(model, path):
     if not supports_packing(torch.device("cpu"), torch.bfloat16):
         pytest.skip("oneDNN lacks bf16 here")
