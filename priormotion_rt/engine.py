@@ -65,3 +65,39 @@ class CppMotionNetPlan:
     def report(self) -> list[str]:
         """What runs where (library routine or our kernel, per layer group; captured graphs)."""
         return list(self._engine.report())
+
+
+def priormotion_available(device: str | torch.device = "cpu") -> bool:
+    """Whether the loaded extension has the C++ PriorMotion engine for `device`."""
+    return available(device) and hasattr(_native._C, "PriorMotionEngine")
+
+
+class CppPriorMotionPlan:
+    """The C++ engine's PriorMotion (csrc/engine/priormotion_engine.h), deterministic inference
+    (samples = 0, use_prior = True: Z0 is the prior mean), built from a PriorMotion module.
+
+    frame(bev) -> (displacement, keep_mask, increments, class logits, state logits), float32; on
+    CUDA one CUDA-graph replay per frame (captured on the first frame of each shape).
+    """
+
+    def __init__(self, model: torch.nn.Module, dtype: torch.dtype, device: str | torch.device = "cpu",
+                 tf32: bool = False, cuda_graph: bool = True, threshold: float = 0.2):
+        self.device = torch.device(device)
+        if not priormotion_available(self.device):
+            raise RuntimeError(f"the loaded priormotion_rt._C has no C++ PriorMotion engine for "
+                               f"{self.device} (rebuild the extension; PRIORMOTION_CUDA=1 for CUDA)")
+        if dtype not in _PRECISION:
+            raise ValueError(f"dtype must be one of {list(_PRECISION)}, got {dtype}")
+        if self.device.type == "cuda" and self.device.index is None:
+            self.device = torch.device("cuda", torch.cuda.current_device())
+        sd = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+        self.dtype = dtype
+        precision = "tf32" if tf32 else _PRECISION[dtype]
+        self._engine = _native._C.PriorMotionEngine(model.config.to_dict(), sd, precision,
+                                                    str(self.device), cuda_graph, float(threshold))
+
+    def frame(self, bev: torch.Tensor, copy_outputs: bool = True):
+        return self._engine.run_frame(bev, copy_outputs)
+
+    def report(self) -> list[str]:
+        return list(self._engine.report())

@@ -25,7 +25,7 @@ import torch
 from priormotion_rt import checkpoint as ckpt
 from priormotion_rt import engine
 from priormotion_rt.cuda_graph import GraphedFrame, PinnedStaging
-from priormotion_rt.engine import CppMotionNetPlan
+from priormotion_rt.engine import CppMotionNetPlan, CppPriorMotionPlan
 from priormotion_rt.frozen import (FrozenFSD, FrozenLocalMotion, FrozenMotionNet,
                                    FrozenPatternBranch, FrozenTSA, supports_packing)
 from priormotion_rt.models.motionnet import NUM_FUTURE_STEPS, MotionNet
@@ -156,6 +156,13 @@ class Runtime:
                 local_plan = FrozenLocalMotion(model.rvpe.local_motion, self.dtype, self.device)
                 branch_plans = [FrozenPatternBranch(b, self.dtype, self.device)
                                 for b in (model.dspg.dynamic_branch, model.dspg.static_branch)]
+        # PriorMotion's default frame (samples = 0, use_prior) as one C++ engine call (CPU and CUDA:
+        # measured faster than the Python path, bench/results); other modes keep the Python path.
+        self.pm_engine = None
+        if (native_kernels and self.kind == ckpt.KIND_PRIORMOTION and engine.priormotion_available(self.device)
+                and (cuda or supports_packing(self.device, self.dtype))):
+            self.pm_engine = CppPriorMotionPlan(model, self.dtype, self.device,
+                                                tf32=precision == "tf32", cuda_graph=cuda_graph)
         self.model = model.to(self.device, self.dtype)
         if self.kind == ckpt.KIND_PRIORMOTION:
             self.model.stage1_plan, self.model.dspg.fsd_plan = self.plan, fsd_plan
@@ -253,6 +260,15 @@ class Runtime:
         bev = self._check_bev(bev)
         b, _, h, w, _ = bev.shape
         hyp = None
+        if use_prior and self.pm_engine is not None:
+            if samples > 0:  # the hypotheses from the Python path; the Z0 = mu outputs below from the
+                # engine, so that they do not depend on whether hypotheses were asked for
+                with timer("hypotheses"):
+                    hyp = self.model(bev, samples=samples, seed=seed).hypotheses.float()
+            with timer("frame"):  # model + post-processing in one engine call (CUDA: one replay)
+                disp, keep, inc, cls, state = self.pm_engine.frame(bev)
+            self.last_timings = timings
+            return Prediction(disp, inc, cls, state, keep, hyp, dict(timings))
         if samples == 0 and self.device.type == "cuda":
             with timer("frame"):  # model + post-processing in one replay (or one engine call)
                 out = self._graphed_frame(bev, use_prior) if self.cuda_graph else None

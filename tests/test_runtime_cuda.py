@@ -66,7 +66,11 @@ def test_cuda_runtime_within_the_table(kind, precision):
     for got, want in zip((p.increments, p.category_logits, p.state_logits), ref):
         assert got.device.type == "cuda" and got.dtype == torch.float32
         assert (got.double().cpu() - want).abs().max().item() <= tol, (precision, tol)
-    if kind == "priormotion":
+    if kind == "priormotion":  # the default frame runs whole in the C++ PriorMotionEngine
+        assert isinstance(rt.pm_engine, engine.CppPriorMotionPlan)
+        assert any("CUDA graph captured" in line for line in rt.pm_engine.report())
+        nop = rt.predict_bev(bev, use_prior=False)  # the Python path, graph-captured by GraphedFrame
+        assert nop.increments.shape == p.increments.shape
         assert any("captured" in line for line in rt.graph_log), rt.graph_log
     else:
         assert isinstance(rt.plan, engine.CppMotionNetPlan)
