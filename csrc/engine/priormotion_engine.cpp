@@ -253,6 +253,14 @@ PriorMotionEngine::PriorMotionEngine(const PriorMotionConfig& config, const Stat
 
 PriorMotionEngine::~PriorMotionEngine() = default;
 
+std::string checkpoint_kind(const std::string& path) {
+  const c10::IValue top = read_pickle(path);
+  TORCH_CHECK(top.isGenericDict(), path, ": expected a dict (a checkpoint), got ", top.tagKind());
+  const auto format = get(top.toGenericDict(), "format");
+  const bool ours = format && format->isString() && format->toStringRef() == kFormat;
+  return ours ? "priormotion" : "motionnet";
+}
+
 std::unique_ptr<PriorMotionEngine> PriorMotionEngine::from_file(const std::string& path,
                                                                 EngineOptions options) {
   const c10::IValue top = read_pickle(path);

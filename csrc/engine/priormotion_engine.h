@@ -83,6 +83,11 @@ class RVpE;
 class DSpG;
 }  // namespace pm_detail
 
+// "priormotion" for a file ckpt.save_priormotion wrote (format "priormotion-rt", kind priormotion),
+// "motionnet" for any other dict (an official MotionNet training dict or a state dict: the
+// MotionNet engine checks it); errors name the file when it is not a readable torch.save dict.
+std::string checkpoint_kind(const std::string& path);
+
 class PriorMotionEngine {
  public:
   // The whole PriorMotion state dict (stage-1 keys stpn.*, cell_classify.*, motion_pred.*,

@@ -1,11 +1,15 @@
 // SPDX-License-Identifier: Apache-2.0
-// A C++ host: raw LiDAR sweeps -> MotionNet predictions with the PriorMotion-RT engine, no Python.
+// A C++ host: raw LiDAR sweeps -> MotionNet or PriorMotion predictions with the PriorMotion-RT
+// engines, no Python.
 //
-//   cpp_host <motionnet.pth> <out.pt> <sweep0> <sweep1> <sweep2> <sweep3> <sweep4> [fp32|bf16]
+//   cpp_host <checkpoint.pth> <out.pt> <sweep0> ... <sweep4> [fp32|bf16|fp16|tf32] [cpu|cuda]
 //
+// The checkpoint is an official MotionNet file (or a MotionNet state dict) or a PriorMotion file of
+// this project (`priormotion-rt init-priormotion`); engine::checkpoint_kind tells them apart.
 // Sweeps are nuScenes .pcd.bin files (float32 x 5 per point: x, y, z, intensity, ring), oldest
 // first, already in the current frame. Steps: voxel_scatter (MotionNet's binning) -> the engine's
-// MotionNet CPU plan -> motion_postprocess. out.pt holds a tuple (torch.load(path, weights_only=True)):
+// run_frame (model + motion_postprocess; on CUDA one CUDA-graph replay, the grid copied through
+// pinned staging). out.pt holds a tuple (torch.load(path, weights_only=True)):
 // (displacement, keep_mask, increments, class_logits, state_logits), float32 but the bool mask.
 // A tuple, not a dict: libtorch tags a typed dict with a global that weights_only loading refuses.
 #include <ATen/ATen.h>
@@ -19,6 +23,7 @@
 #include <vector>
 
 #include "engine/motionnet_engine.h"
+#include "engine/priormotion_engine.h"
 #include "ops/ops.h"
 
 namespace {
@@ -39,14 +44,20 @@ at::Tensor read_pcd_bin(const std::string& path) {
 
 int main(int argc, char** argv) {
   if (argc < 8) {
-    std::cerr << "usage: cpp_host <motionnet.pth> <out.pt> <sweep0> ... <sweep4> [fp32|bf16]\n";
+    std::cerr << "usage: cpp_host <checkpoint.pth> <out.pt> <sweep0> ... <sweep4> "
+                 "[fp32|bf16|fp16|tf32] [cpu|cuda]\n";
     return 2;
   }
+  namespace eng = priormotion::engine;
   try {
     const std::string precision = argc > 8 ? argv[8] : "fp32";
-    TORCH_CHECK(precision == "fp32" || precision == "bf16", "precision must be fp32 or bf16");
-    auto engine = priormotion::engine::MotionNetEngine::from_file(
-        argv[1], precision == "fp32" ? at::kFloat : at::kBFloat16);
+    const std::string device = argc > 9 ? argv[9] : "cpu";
+    const eng::EngineOptions options = eng::engine_options(precision, device);
+    const std::string kind = eng::checkpoint_kind(argv[1]);
+    std::unique_ptr<eng::MotionNetEngine> motionnet;
+    std::unique_ptr<eng::PriorMotionEngine> priormotion;
+    if (kind == "priormotion") priormotion = eng::PriorMotionEngine::from_file(argv[1], options);
+    else motionnet = eng::MotionNetEngine::from_file(argv[1], options);
     std::vector<at::Tensor> sweeps;
     for (int i = 3; i < 8; ++i) sweeps.push_back(read_pcd_bin(argv[i]));
 
@@ -57,20 +68,19 @@ int main(int argc, char** argv) {
                                                      {-32.0, 32.0, -32.0, 32.0, -3.0, 2.0},
                                                      at::kByte, "bev")
                          .unsqueeze(0);  // (1, 5, 256, 256, 13)
-    auto [inc, cls, state] = engine->run(bev);
-    auto [disp, keep] = priormotion::ops::motion_postprocess(inc.to(at::kFloat), cls.to(at::kFloat),
-                                                             state.to(at::kFloat), 0.2);
+    const eng::Frame f = priormotion ? priormotion->run_frame(bev) : motionnet->run_frame(bev);
+    auto host = [](const at::Tensor& t) { return t.to(at::kCPU).contiguous(); };
+    const c10::IValue out = c10::ivalue::Tuple::create(
+        {host(f.displacement), host(f.keep_mask), host(f.increments), host(f.class_logits),
+         host(f.state_logits)});  // .to(kCPU) waits for the GPU
     const double ms =
         std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
-
-    const c10::IValue out = c10::ivalue::Tuple::create(
-        {disp, keep, inc.to(at::kFloat).contiguous(), cls.to(at::kFloat).contiguous(),
-         state.to(at::kFloat).contiguous()});
     const std::vector<char> bytes = torch::jit::pickle_save(out);
     std::ofstream(argv[2], std::ios::binary).write(bytes.data(), bytes.size());
-    std::cout << "cpp_host: " << precision << ", " << bev.sum().item<int64_t>()
-              << " occupied voxels, " << keep.sum().item<int64_t>() << " moving cells kept, "
-              << ms << " ms (voxelize + model + post-processing)\n";
+    std::cout << "cpp_host: " << kind << " " << precision << " on " << device << ", "
+              << bev.sum().item<int64_t>() << " occupied voxels, "
+              << f.keep_mask.sum().item<int64_t>() << " moving cells kept, " << ms
+              << " ms (voxelize + model + post-processing, first frame)\n";
   } catch (const c10::Error& e) {
     std::cerr << "cpp_host: " << e.what_without_backtrace() << "\n";
     return 1;
