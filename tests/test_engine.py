@@ -118,10 +118,19 @@ def test_bad_checkpoints_name_the_file_or_key(net, tmp_path):
     truncated.write_bytes(truncated.read_bytes()[:100_000])
     with pytest.raises(RuntimeError, match="truncated.pth"):
         _engine(str(truncated))
-    ordered = tmp_path / "ordered.pth"  # an OrderedDict state_dict saved as is
-    torch.save(net.state_dict(), ordered)
-    with pytest.raises(RuntimeError, match="OrderedDict"):
-        _engine(str(ordered))
+    bev0 = _bev(1, 32, 32)
+    want = _engine(net.state_dict()).run(bev0)
+    ordered = tmp_path / "ordered.pth"  # an OrderedDict state_dict saved as is (libtorch cannot
+    torch.save(net.state_dict(), ordered)  # rebuild it: read through engine/pickle_fixup.h)
+    nested = tmp_path / "nested.pth"  # a training dict holding the OrderedDict
+    torch.save({"model_state_dict": net.state_dict(), "epoch": 3}, nested)
+    with torch.inference_mode():
+        for f in (ordered, nested):
+            assert all(torch.equal(a, b) for a, b in zip(_engine(str(f)).run(bev0), want))
+    cut = tmp_path / "ordered_cut.pth"  # truncated inside the zip: an error naming the file
+    cut.write_bytes(ordered.read_bytes()[:200_000])
+    with pytest.raises(RuntimeError, match="ordered_cut.pth"):
+        _engine(str(cut))
     plain = tmp_path / "plain.pth"
     torch.save({"model_state_dict": {f"module.{k}": v for k, v in net.state_dict().items()}}, plain)
     bev = _bev(1, 32, 32)

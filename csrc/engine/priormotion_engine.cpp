@@ -42,19 +42,7 @@ std::optional<c10::IValue> get(const c10::impl::GenericDict& d, const std::strin
 }
 
 // The unpickled top-level object of a torch.save'd zip file; errors name the file.
-c10::IValue read_pickle(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  TORCH_CHECK(f.good(), path, ": cannot open the checkpoint file");
-  std::vector<char> data((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-  TORCH_CHECK(data.size() >= 4 && data[0] == 'P' && data[1] == 'K', path,
-              ": not a torch.save zip archive (", data.size(), " bytes; legacy or truncated?)");
-  try {
-    return torch::jit::pickle_load(data);
-  } catch (const c10::Error& e) {
-    TORCH_CHECK(false, path, ": could not unpickle the checkpoint (truncated or corrupt?): ",
-                e.what_without_backtrace());
-  }
-}
+c10::IValue read_pickle(const std::string& path) { return read_torch_save(path); }
 
 // cuBLAS TF32 is a process-wide flag of ATen's: on CUDA the engine's own precision holds for its
 // float32 matmuls (the linears of an fp32/tf32 engine, the float32 LSTM of every engine): TF32

@@ -1,6 +1,8 @@
 // SPDX-License-Identifier: Apache-2.0
 #include "engine/state_dict.h"
 
+#include "engine/pickle_fixup.h"
+
 #include <c10/util/Exception.h>
 #include <torch/csrc/jit/serialization/pickle.h>
 
@@ -26,26 +28,36 @@ c10::impl::GenericDict weights_dict(const c10::IValue& top, const std::string& p
 
 }  // namespace
 
-StateDict load_state_dict(const std::string& path) {
+c10::IValue read_torch_save(const std::string& path) {
   std::ifstream f(path, std::ios::binary);
   TORCH_CHECK(f.good(), path, ": cannot open the checkpoint file");
   std::vector<char> data((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
   TORCH_CHECK(data.size() >= 4 && data[0] == 'P' && data[1] == 'K', path,
               ": not a torch.save zip archive (", data.size(), " bytes; legacy or truncated?)");
-  c10::IValue top;
   try {
-    top = torch::jit::pickle_load(data);
+    return torch::jit::pickle_load(data);
   } catch (const c10::Error& e) {
     const std::string what = e.what_without_backtrace();
-    // libtorch's unpickler cannot build a Python OrderedDict (what nn.Module.state_dict() returns)
-    // from files saved by recent torch (pytorch/pytorch#100741); say so instead of its assert.
-    TORCH_CHECK(what.find("Expected GenericDict but got None") == std::string::npos, path,
+    // libtorch's unpickler cannot build a Python OrderedDict (what nn.Module.state_dict() returns,
+    // pytorch/pytorch#100741): read those through our fix-up of the pickle (engine/pickle_fixup.h).
+    const bool ordered = what.find("Expected GenericDict but got None") != std::string::npos;
+    TORCH_CHECK(ordered, path, ": could not unpickle the checkpoint (truncated or corrupt?): ", what);
+    std::string fixup_error;
+    try {
+      return load_pickle_with_fixups(path);
+    } catch (const c10::Error& e2) {
+      fixup_error = e2.what_without_backtrace();
+    }
+    TORCH_CHECK(false, path,
                 ": the checkpoint holds a Python OrderedDict (a state_dict() saved as is), which "
-                "libtorch's unpickler cannot read; re-save it as a plain dict "
-                "(torch.save({'model_state_dict': dict(sd)}, path)) or load it with the Python "
-                "runtime, which reads both");
-    TORCH_CHECK(false, path, ": could not unpickle the checkpoint: ", what);
+                "libtorch's unpickler cannot read, and the fix-up failed (", fixup_error,
+                "); re-save it as a plain dict (torch.save({'model_state_dict': dict(sd)}, path)) "
+                "or load it with the Python runtime, which reads both");
   }
+}
+
+StateDict load_state_dict(const std::string& path) {
+  const c10::IValue top = read_torch_save(path);
   StateDict sd;
   for (const auto& kv : weights_dict(top, path)) {
     if (!kv.key().isString() || !kv.value().isTensor()) continue;
