@@ -795,6 +795,14 @@ def _markdown_path(arg: str, env: dict) -> Path:
     return Path(arg)
 
 
+def _append_markdown(where: str, rows: list[dict], env: dict, command: str, goal_precision) -> None:
+    path = _markdown_path(where, env)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as f:
+        f.write("\n" + markdown(rows, env, command, goal_precision))
+    print(f"appended to {path}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
@@ -835,12 +843,7 @@ def main(argv=None) -> int:
         rows, env = read_records(args.report)
         report(rows, env, args.goal_precision)
         if args.markdown:
-            env = env or environment()
-            path = _markdown_path(args.markdown, env)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with open(path, "a") as f:
-                f.write("\n" + markdown(rows, env, command, args.goal_precision))
-            print(f"appended to {path}")
+            _append_markdown(args.markdown, rows, env or environment(), command, args.goal_precision)
         return 0
 
     dev = torch.device(args.device)
@@ -882,11 +885,7 @@ def main(argv=None) -> int:
     if args.json:
         print(f"wrote {write_json(rows)} records to {args.json}")
     if args.markdown:
-        path = _markdown_path(args.markdown, env)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "a") as f:
-            f.write("\n" + markdown(rows, env, command, args.goal_precision))
-        print(f"appended to {path}")
+        _append_markdown(args.markdown, rows, env, command, args.goal_precision)
     return 0
 
 

@@ -18,6 +18,16 @@ pytestmark = pytest.mark.skipif(not HOST or not Path(HOST).exists(),
                                 reason="PRIORMOTION_CPP_HOST (the built examples/cpp_host binary) not set")
 
 
+def _sweep_files(sweeps, folder):
+    """The sweeps as nuScenes .pcd.bin files (float32 x 5), the host's input."""
+    files = []
+    for i, s in enumerate(sweeps):
+        f = folder / f"sweep{i}.pcd.bin"
+        s.astype("float32").tofile(f)
+        files.append(str(f))
+    return files
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_cpp_host_equals_the_python_runtime(tmp_path, precision):
     torch.manual_seed(0)
@@ -26,11 +36,7 @@ def test_cpp_host_equals_the_python_runtime(tmp_path, precision):
     torch.save({"model_state_dict": {f"module.{k}": v for k, v in MotionNet().state_dict().items()}},
                ckpt)
     sweeps = load_sample()
-    files = []
-    for i, s in enumerate(sweeps):
-        f = tmp_path / f"sweep{i}.pcd.bin"
-        s.astype("float32").tofile(f)
-        files.append(str(f))
+    files = _sweep_files(sweeps, tmp_path)
     out = tmp_path / "out.pt"
     run = subprocess.run([HOST, str(ckpt), str(out), *files, precision], capture_output=True,
                          text=True, timeout=300)
@@ -54,11 +60,7 @@ def test_cpp_host_runs_a_priormotion_checkpoint(tmp_path, precision):
     ckpt = tmp_path / "priormotion.pth"
     ckpt_io.save_priormotion(ckpt, model.config.to_dict(), model.state_dict())
     sweeps = load_sample()
-    files = []
-    for i, s in enumerate(sweeps):
-        f = tmp_path / f"sweep{i}.pcd.bin"
-        s.astype("float32").tofile(f)
-        files.append(str(f))
+    files = _sweep_files(sweeps, tmp_path)
     out = tmp_path / "out.pt"
     run = subprocess.run([HOST, str(ckpt), str(out), *files, precision], capture_output=True,
                          text=True, timeout=600)

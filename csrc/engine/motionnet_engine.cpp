@@ -4,11 +4,8 @@
 #include <ATen/TensorOperators.h>
 #include <ATen/ops/cat.h>
 #include <ATen/ops/einsum.h>
-#include <ATen/ops/empty.h>
-#include <ATen/ops/isfinite.h>
 #include <ATen/ops/sqrt.h>
 #include <ATen/ops/zeros.h>
-#include <c10/core/StreamGuard.h>
 #include <c10/core/impl/DeviceGuardImplInterface.h>
 #include <c10/util/Exception.h>
 
@@ -261,67 +258,14 @@ Frame MotionNetEngine::frame_locked(const at::Tensor& bev) {
   return f;
 }
 
-namespace {
-std::string shape_key(const at::Tensor& t) {
-  std::ostringstream k;
-  k << t.sizes() << " " << t.scalar_type();
-  return k.str();
-}
-}  // namespace
-
 Frame MotionNetEngine::run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream,
                                  bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
   CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
   check_bev(bev, true);
-  std::optional<c10::StreamGuard> on_stream;
-  if (stream) {
-    TORCH_CHECK(stream->device() == opt_.device, "stream is on ", stream->device(),
-                " but the engine runs on ", opt_.device);
-    on_stream.emplace(*stream);
-  }
-  if (bev.device().is_cpu() && bev.is_floating_point())  // host data: checked without a GPU sync
-    TORCH_CHECK(at::isfinite(bev).all().item<bool>(), "bev contains NaN or infinite values");
-  if (!opt_.device.is_cuda()) return frame_locked(bev);
-  auto to_device = [this](at::Tensor& dst, const at::Tensor& src) {
-    if (src.device().is_cpu()) {
-      if (!staging_) staging_ = std::make_unique<PinnedStaging>();
-      staging_->copy(dst, src);
-    } else {
-      dst.copy_(src, /*non_blocking=*/true);
-    }
-  };
-  if (!opt_.cuda_graph) {
-    at::Tensor x = bev;
-    if (bev.device().is_cpu()) {
-      x = at::empty(bev.sizes(), bev.options().device(opt_.device));
-      to_device(x, bev);
-    }
-    return frame_locked(x);
-  }
-  const std::string key = shape_key(bev);
-  auto it = graphs_.find(key);
-  if (it == graphs_.end()) {
-    Graphed g;
-    g.input = at::empty(bev.sizes(), bev.options().device(opt_.device));
-    to_device(g.input, bev);
-    at::Tensor input = g.input;
-    g.graph = std::make_unique<CudaGraphRunner>(
-        [this, input] {
-          Frame f = frame_locked(input);
-          return std::vector<at::Tensor>{f.displacement, f.keep_mask, f.increments,
-                                         f.class_logits, f.state_logits};
-        },
-        opt_.device, /*warmup=*/2);
-    graph_log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> " +
-                         "STPN -> heads -> motion_postprocess, one replay per frame)");
-    it = graphs_.emplace(key, std::move(g)).first;
-  } else {
-    to_device(it->second.input, bev);
-  }
-  const std::vector<at::Tensor>& o = it->second.graph->replay();
-  auto out = [&](size_t i) { return copy_outputs ? o[i].clone() : o[i]; };
-  return Frame{out(0), out(1), out(2), out(3), out(4)};
+  return frames_.run(opt_, bev, stream, copy_outputs,
+                     [this](const at::Tensor& x) { return frame_locked(x); },
+                     "STPN -> heads -> motion_postprocess");
 }
 
 std::vector<std::string> MotionNetEngine::report() {
@@ -351,7 +295,7 @@ std::vector<std::string> MotionNetEngine::report() {
                     "half fused with the residual add"
                   : "decoder up/max/cat: priormotion::upsample_concat, then the conv");
   r.push_back("post-processing (run_frame): priormotion::motion_postprocess");
-  r.insert(r.end(), graph_log_.begin(), graph_log_.end());
+  r.insert(r.end(), frames_.log().begin(), frames_.log().end());
   return r;
 }
 

@@ -20,6 +20,7 @@
 #include <c10/core/Device.h>
 #include <c10/core/Stream.h>
 
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -58,6 +59,30 @@ struct Frame {
   at::Tensor increments;    // (B, 20, 2, H, W) per-step motion
   at::Tensor class_logits;  // (B, 5, H, W)
   at::Tensor state_logits;  // (B, 2, H, W)
+};
+
+// The run_frame plumbing both engines share, after their own bev checks: the caller's stream, the
+// NaN/inf check of host data (no GPU sync), and on CUDA host input through pinned staging and, with
+// options.cuda_graph, one captured CUDA graph per input shape and dtype (cuDNN benchmark mode, per
+// options.cudnn_benchmark, during its warm-up and capture, so the graph holds the benchmarked
+// algorithms). Not thread-safe by itself: the owning engine's mutex serialises it.
+class FrameRunner {
+ public:
+  using Body = std::function<Frame(const at::Tensor& bev)>;  // bev on the engine's device
+  // `pipeline` names what the frame runs, for the log.
+  Frame run(const EngineOptions& opt, const at::Tensor& bev, std::optional<c10::Stream> stream,
+            bool copy_outputs, const Body& body, const std::string& pipeline);
+  const std::vector<std::string>& log() const { return log_; }
+
+ private:
+  void to_device(at::Tensor& dst, const at::Tensor& src);
+  struct Graphed {
+    at::Tensor input;
+    std::unique_ptr<CudaGraphRunner> graph;
+  };
+  std::map<std::string, Graphed> graphs_;  // by input shape and dtype
+  std::unique_ptr<PinnedStaging> staging_;
+  std::vector<std::string> log_;
 };
 
 class MotionNetEngine {
@@ -100,14 +125,7 @@ class MotionNetEngine {
   PackedConv temporal1_, temporal2_, head1_, head2_;
   at::Tensor pre1_weight_, pre1_bias_;  // float32, for occupancy_conv
   std::vector<int64_t> head_splits_;    // classes, 2 * steps, states
-  // CUDA frames: per (shape, dtype) of the input, its device buffer and the captured graph.
-  struct Graphed {
-    at::Tensor input;
-    std::unique_ptr<CudaGraphRunner> graph;
-  };
-  std::map<std::string, Graphed> graphs_;
-  std::unique_ptr<PinnedStaging> staging_;
-  std::vector<std::string> graph_log_;
+  FrameRunner frames_;
   std::mutex mutex_;
 };
 

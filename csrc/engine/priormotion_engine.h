@@ -122,13 +122,7 @@ class PriorMotionEngine {
   std::unique_ptr<MotionNetEngine> stage1_;
   std::unique_ptr<pm_detail::RVpE> rvpe_;
   std::unique_ptr<pm_detail::DSpG> dspg_;
-  struct Graphed {
-    at::Tensor input;
-    std::unique_ptr<CudaGraphRunner> graph;
-  };
-  std::map<std::string, Graphed> graphs_;
-  std::unique_ptr<PinnedStaging> staging_;
-  std::vector<std::string> graph_log_;
+  FrameRunner frames_;
   std::mutex mutex_;
 };
 

@@ -1,0 +1,72 @@
+// SPDX-License-Identifier: Apache-2.0
+// FrameRunner (declared in engine/motionnet_engine.h): what MotionNetEngine::run_frame and
+// PriorMotionEngine::run_frame share.
+#include <ATen/ops/empty.h>
+#include <ATen/ops/isfinite.h>
+#include <c10/core/StreamGuard.h>
+#include <c10/util/Exception.h>
+
+#include <sstream>
+
+#include "engine/motionnet_engine.h"
+
+namespace priormotion::engine {
+
+void FrameRunner::to_device(at::Tensor& dst, const at::Tensor& src) {
+  if (src.device().is_cpu()) {
+    if (!staging_) staging_ = std::make_unique<PinnedStaging>();
+    staging_->copy(dst, src);
+  } else {
+    dst.copy_(src, /*non_blocking=*/true);
+  }
+}
+
+Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
+                       std::optional<c10::Stream> stream, bool copy_outputs, const Body& body,
+                       const std::string& pipeline) {
+  std::optional<c10::StreamGuard> on_stream;
+  if (stream) {
+    TORCH_CHECK(stream->device() == opt.device, "stream is on ", stream->device(),
+                " but the engine runs on ", opt.device);
+    on_stream.emplace(*stream);
+  }
+  if (bev.device().is_cpu() && bev.is_floating_point())  // host data: checked without a GPU sync
+    TORCH_CHECK(at::isfinite(bev).all().item<bool>(), "bev contains NaN or infinite values");
+  if (!opt.device.is_cuda()) return body(bev);
+  if (!opt.cuda_graph) {
+    at::Tensor x = bev;
+    if (bev.device().is_cpu()) {
+      x = at::empty(bev.sizes(), bev.options().device(opt.device));
+      to_device(x, bev);
+    }
+    return body(x);
+  }
+  std::ostringstream k;
+  k << bev.sizes() << " " << bev.scalar_type();
+  const std::string key = k.str();
+  auto it = graphs_.find(key);
+  if (it == graphs_.end()) {
+    Graphed g;
+    g.input = at::empty(bev.sizes(), bev.options().device(opt.device));
+    to_device(g.input, bev);
+    CudnnBenchmarkScope benchmark(opt.cudnn_benchmark);  // each shape searched before the capture
+    g.graph = std::make_unique<CudaGraphRunner>(
+        [body, input = g.input] {
+          Frame f = body(input);
+          return std::vector<at::Tensor>{f.displacement, f.keep_mask, f.increments,
+                                         f.class_logits, f.state_logits};
+        },
+        opt.device, /*warmup=*/2);
+    log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> " + pipeline +
+                   ", one replay per frame" +
+                   (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up)" : ")"));
+    it = graphs_.emplace(key, std::move(g)).first;
+  } else {
+    to_device(it->second.input, bev);
+  }
+  const std::vector<at::Tensor>& o = it->second.graph->replay();
+  auto out = [&](size_t i) { return copy_outputs ? o[i].clone() : o[i]; };
+  return Frame{out(0), out(1), out(2), out(3), out(4)};
+}
+
+}  // namespace priormotion::engine
