@@ -21,6 +21,20 @@ _PRECISION = {torch.float32: "fp32", torch.bfloat16: "bf16", torch.float16: "fp1
 STAGE1_PREFIXES = ("stpn", "cell_classify", "motion_pred", "state_classify")
 
 
+class _PointFrames:
+    """Raw-point entries both plans share (csrc/engine/point_staging.h): samples are B lists of 5
+    float32 (N, >=3) tensors on the CPU or the engine's device, transforms None or (B, 5, 4, 4)."""
+
+    def voxelize(self, samples, transforms=None) -> torch.Tensor:
+        """-> the (B, 5, 256, 256, 13) uint8 grid on the engine's device (queued, not waited for)."""
+        return self._engine.voxelize(samples, transforms)
+
+    def run_points(self, samples, transforms=None, copy_outputs: bool = True):
+        """voxelize + frame in one call: -> (displacement, keep_mask, increments, class logits,
+        state logits), float32; on CUDA one pinned copy, the voxel scatter and one graph replay."""
+        return self._engine.run_points(samples, transforms, copy_outputs)
+
+
 def available(device: str | torch.device = "cpu") -> bool:
     """Whether the loaded extension has the C++ MotionNet engine for `device`."""
     if not (_native.available() and hasattr(_native._C, "MotionNetEngine")):
@@ -28,7 +42,7 @@ def available(device: str | torch.device = "cpu") -> bool:
     return torch.device(device).type == "cpu" or bool(_native._C.build_info()["with_cuda"])
 
 
-class CppMotionNetPlan:
+class CppMotionNetPlan(_PointFrames):
     """The C++ engine's MotionNet plan, built from a MotionNet/PriorMotion module or a state dict
     (stage-1 keys: stpn.*, cell_classify.*, motion_pred.*, state_classify.*).
 
@@ -72,7 +86,7 @@ def priormotion_available(device: str | torch.device = "cpu") -> bool:
     return available(device) and hasattr(_native._C, "PriorMotionEngine")
 
 
-class CppPriorMotionPlan:
+class CppPriorMotionPlan(_PointFrames):
     """The C++ engine's PriorMotion (csrc/engine/priormotion_engine.h), deterministic inference
     (samples = 0, use_prior = True: Z0 is the prior mean), built from a PriorMotion module.
 

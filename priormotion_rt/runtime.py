@@ -30,6 +30,7 @@ from priormotion_rt.frozen import (FrozenFSD, FrozenLocalMotion, FrozenMotionNet
                                    FrozenPatternBranch, FrozenTSA, supports_packing)
 from priormotion_rt.models.motionnet import NUM_FUTURE_STEPS, MotionNet
 from priormotion_rt.ops import motion_postprocess, voxelize
+from priormotion_rt.ops.voxel_scatter import check_sweeps
 
 PRECISIONS = {"fp32": torch.float32, "tf32": torch.float32, "fp16": torch.float16,
               "bf16": torch.bfloat16}
@@ -293,6 +294,39 @@ class Runtime:
         return Prediction(disp, inc, cls, state, keep, None if hyp is None else hyp.float(),
                           dict(timings))
 
+    def _points_engine(self, samples: int):
+        """The C++ engine plan that runs CUDA frames from raw points whole, or None. On CUDA the
+        Python way (per sweep: convert, pin, copy, launch) costs about as much as the MotionNet
+        graph itself; the engine packs every sweep into one pinned copy and voxelizes on the
+        device in the same call. The CPU (where the model dominates) and the Python-path modes
+        voxelize first, then run predict_bev's path."""
+        if self.device.type != "cuda" or samples:
+            return None
+        if self.kind == ckpt.KIND_MOTIONNET:
+            return self.plan if isinstance(self.plan, CppMotionNetPlan) else None
+        return self.pm_engine
+
+    def _predict_points(self, eng, samples_sweeps: Sequence[Sequence[Any]], transforms: Any) -> Prediction:
+        staged = [check_sweeps(list(sw), None if transforms is None else transforms[i])
+                  for i, sw in enumerate(samples_sweeps)]
+        pts = [[p if p.device.type == "cpu" else p.to(self.device) for p in sweeps]
+               for sweeps, _ in staged]
+        tf = None if transforms is None else torch.stack([t for _, t in staged])
+        timings: dict[str, float] = {}
+        timer = _Timer(self.device, timings, self.profile)
+        with self._flags():
+            if self.profile:  # the two halves, each synchronised: stage times
+                with timer("voxelize"):
+                    grid = eng.voxelize(pts, tf)
+                with timer("frame"):
+                    out = eng.frame(grid)
+            else:
+                with timer("voxelize+frame"):  # one engine call
+                    out = eng.run_points(pts, tf)
+        disp, keep, inc, cls, state = out
+        self.last_timings = timings
+        return Prediction(disp, inc, cls, state, keep, None, dict(timings))
+
     def _stage(self, sweeps: list, sample: int) -> list:
         """On CUDA, host point arrays through pinned buffers (one set per batch slot)."""
         if self._staging is None:
@@ -315,8 +349,11 @@ class Runtime:
         for i, sweeps in enumerate(samples_sweeps):
             if isinstance(sweeps, (str, bytes)) or not hasattr(sweeps, "__len__") or len(sweeps) != 5:
                 raise ValueError(f"samples_sweeps[{i}] must hold 5 point arrays (oldest first)")
+        eng = self._points_engine(samples)
         timings: dict[str, float] = {}
         with torch.inference_mode():
+            if eng is not None:
+                return self._predict_points(eng, samples_sweeps, transforms)
             with _Timer(self.device, timings, self.profile)("voxelize"):
                 grid = torch.stack([voxelize(self._stage(list(sw), i),
                                              None if transforms is None else transforms[i],
@@ -332,8 +369,11 @@ class Runtime:
             raise TypeError("sweeps must be a sequence of 5 point arrays, oldest first")
         if len(sweeps) != 5:
             raise ValueError(f"sweeps must hold 5 point arrays (oldest first), got {len(sweeps)}")
+        eng = self._points_engine(samples)
         timings: dict[str, float] = {}
         with torch.inference_mode():
+            if eng is not None:
+                return self._predict_points(eng, [sweeps], None if transforms is None else [transforms])
             with _Timer(self.device, timings, self.profile)("voxelize"):
                 grid = voxelize(self._stage(list(sweeps), 0), transforms, device=self.device)
             return self._run(grid[None], samples, seed, True, timings)

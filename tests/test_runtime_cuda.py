@@ -85,18 +85,39 @@ def test_graph_replay_equals_eager(kind):
     assert torch.equal(a.increments, b.increments) and torch.equal(a.keep_mask, b.keep_mask)
 
 
-def test_points_through_pinned_staging_match_the_grid():
+@pytest.mark.parametrize("kind", ["motionnet", "priormotion"])
+def test_points_through_the_engine_match_the_grid(kind):
+    """predict/predict_many from raw points (the engine's run_points: one pinned copy, voxel scatter
+    on the device, the graph replay) equal predict_bev of pm.voxelize's grid, with poses, frame
+    after frame (the pinned buffer is reused), and with profile's per-stage timings."""
     rng = np.random.default_rng(0)
     sweeps = [np.c_[rng.uniform(-30, 30, (2000, 2)), rng.uniform(-2, 1, (2000, 1))].astype(np.float32)
               for _ in range(5)]
-    rt = pm.Runtime(_model("motionnet"), device="cuda", precision="fp16")
-    grid = pm.voxelize(sweeps)[None]
-    want = rt.predict_bev(grid)
-    for _ in range(3):  # the staging buffers are reused
+    tf = np.tile(np.eye(4), (5, 1, 1))
+    tf[:, 0, 3] = np.linspace(-1.5, 0, 5)
+    rt = pm.Runtime(_model(kind), device="cuda", precision="fp16")
+    want = rt.predict_bev(pm.voxelize(sweeps)[None])
+    want_tf = rt.predict_bev(pm.voxelize(sweeps, tf)[None])
+    for _ in range(3):
         got = rt.predict(sweeps)
+        assert set(got.timings_ms) == {"voxelize+frame"}
         assert torch.equal(got.displacement, want.displacement)
-    many = rt.predict_many([sweeps, sweeps])
-    assert many.displacement.shape[0] == 2 and torch.equal(many.displacement[1], want.displacement[0])
+        assert torch.equal(got.increments, want.increments)
+        assert torch.equal(rt.predict(sweeps, tf).increments, want_tf.increments)
+    many = rt.predict_many([sweeps, sweeps], transforms=[np.eye(4)[None].repeat(5, 0), tf])
+    assert many.displacement.shape[0] == 2
+    assert torch.equal(many.increments[0], want.increments[0])
+    assert torch.equal(many.increments[1], want_tf.increments[0])
+    on_device = rt.predict([torch.from_numpy(s).cuda() for s in sweeps])
+    assert torch.equal(on_device.increments, want.increments)
+    rt.profile = True
+    prof = rt.predict(sweeps)
+    assert set(prof.timings_ms) == {"voxelize", "frame"}
+    assert torch.equal(prof.increments, want.increments)
+    with pytest.raises(ValueError, match="transforms must be finite"):
+        rt.predict(sweeps, np.full((5, 4, 4), np.nan))
+    with pytest.raises(ValueError, match=r"sweeps\[2\] must be \(N, >=3\)"):
+        rt.predict(sweeps[:2] + [sweeps[2][:, :2]] + sweeps[3:])
 
 
 def test_frame_on_the_callers_stream_and_profile_timings():

@@ -21,6 +21,22 @@ void FrameRunner::to_device(at::Tensor& dst, const at::Tensor& src) {
   }
 }
 
+at::Tensor FrameRunner::voxelize(const EngineOptions& opt, const std::vector<Sweeps>& samples,
+                                 const std::optional<at::Tensor>& transforms,
+                                 std::optional<c10::Stream> stream) {
+  for (size_t b = 0; b < samples.size(); ++b)
+    TORCH_CHECK(samples[b].size() == 5, "each sample must hold 5 sweeps (oldest first), samples[",
+                b, "] holds ", samples[b].size());
+  std::optional<c10::StreamGuard> on_stream;
+  if (stream) {
+    TORCH_CHECK(stream->device() == opt.device, "stream is on ", stream->device(),
+                " but the engine runs on ", opt.device);
+    on_stream.emplace(*stream);
+  }
+  if (!points_) points_ = std::make_unique<PointStaging>();
+  return points_->voxelize(samples, transforms, opt.device);
+}
+
 Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
                        std::optional<c10::Stream> stream, bool copy_outputs, const Body& body,
                        const std::string& pipeline) {

@@ -268,6 +268,25 @@ Frame MotionNetEngine::run_frame(const at::Tensor& bev, std::optional<c10::Strea
                      "STPN -> heads -> motion_postprocess");
 }
 
+at::Tensor MotionNetEngine::voxelize(const std::vector<Sweeps>& samples,
+                                     const std::optional<at::Tensor>& transforms,
+                                     std::optional<c10::Stream> stream) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  return frames_.voxelize(opt_, samples, transforms, stream);
+}
+
+Frame MotionNetEngine::run_points(const std::vector<Sweeps>& samples,
+                                  const std::optional<at::Tensor>& transforms,
+                                  std::optional<c10::Stream> stream, bool copy_outputs) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
+  const at::Tensor bev = frames_.voxelize(opt_, samples, transforms, stream);
+  check_bev(bev, true);
+  return frames_.run(opt_, bev, stream, copy_outputs,
+                     [this](const at::Tensor& x) { return frame_locked(x); },
+                     "STPN -> heads -> motion_postprocess");
+}
+
 std::vector<std::string> MotionNetEngine::report() {
   std::lock_guard<std::mutex> lock(mutex_);
   CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);

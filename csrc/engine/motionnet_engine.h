@@ -11,6 +11,9 @@
 //                  (options.cuda_graph) the frame of each input shape/dtype is captured once in a CUDA
 //                  graph and replayed on the caller's stream (`stream`, else the current one); nothing
 //                  waits for the GPU.
+//   run_points(samples) raw points (B samples of 5 sweeps) -> the same Frame: engine/point_staging.h
+//                  packs the host points into one pinned copy and voxelizes on the device, then
+//                  run_frame; voxelize(samples) is the first half alone.
 // Thread-safety: every entry holds the engine's mutex (pack caches and graphs fill on first use), so
 // threads sharing one engine are serialised; several engines in one process are independent. Use
 // one engine per thread to run in parallel.
@@ -31,6 +34,7 @@
 
 #include "engine/cuda_graph.h"
 #include "engine/packed_conv.h"
+#include "engine/point_staging.h"
 #include "engine/state_dict.h"
 
 namespace priormotion::engine {
@@ -72,6 +76,10 @@ class FrameRunner {
   // `pipeline` names what the frame runs, for the log.
   Frame run(const EngineOptions& opt, const at::Tensor& bev, std::optional<c10::Stream> stream,
             bool copy_outputs, const Body& body, const std::string& pipeline);
+  // Raw points -> the (B, 5, 256, 256, 13) uint8 grid on the engine's device (PointStaging: one
+  // pinned pack and copy, voxel_scatter per sample), queued on the caller's stream.
+  at::Tensor voxelize(const EngineOptions& opt, const std::vector<Sweeps>& samples,
+                      const std::optional<at::Tensor>& transforms, std::optional<c10::Stream> stream);
   const std::vector<std::string>& log() const { return log_; }
 
  private:
@@ -82,6 +90,7 @@ class FrameRunner {
   };
   std::map<std::string, Graphed> graphs_;  // by input shape and dtype
   std::unique_ptr<PinnedStaging> staging_;
+  std::unique_ptr<PointStaging> points_;
   std::vector<std::string> log_;
 };
 
@@ -102,6 +111,15 @@ class MotionNetEngine {
   // run_frame of this engine (any thread); true (default) returns fresh tensors.
   Frame run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream = {},
                   bool copy_outputs = true);
+  // Raw points of B samples, 5 sweeps each (engine/point_staging.h; transforms (B, 5, 4, 4) or
+  // none) -> the (B, 5, 256, 256, 13) uint8 grid that run_frame takes, on the engine's device.
+  at::Tensor voxelize(const std::vector<Sweeps>& samples,
+                      const std::optional<at::Tensor>& transforms = std::nullopt,
+                      std::optional<c10::Stream> stream = {});
+  // voxelize + run_frame in one call: raw points -> Frame (what a frame loop calls).
+  Frame run_points(const std::vector<Sweeps>& samples,
+                   const std::optional<at::Tensor>& transforms = std::nullopt,
+                   std::optional<c10::Stream> stream = {}, bool copy_outputs = true);
 
   at::ScalarType dtype() const { return opt_.dtype; }
   c10::Device device() const { return opt_.device; }

@@ -316,6 +316,25 @@ Frame PriorMotionEngine::run_frame(const at::Tensor& bev, std::optional<c10::Str
                      "STPN -> RVpE -> DSpG rollout -> motion_postprocess");
 }
 
+at::Tensor PriorMotionEngine::voxelize(const std::vector<Sweeps>& samples,
+                                       const std::optional<at::Tensor>& transforms,
+                                       std::optional<c10::Stream> stream) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  return frames_.voxelize(opt_, samples, transforms, stream);
+}
+
+Frame PriorMotionEngine::run_points(const std::vector<Sweeps>& samples,
+                                    const std::optional<at::Tensor>& transforms,
+                                    std::optional<c10::Stream> stream, bool copy_outputs) {
+  std::lock_guard<std::mutex> lock(mutex_);
+  const at::Tensor bev = frames_.voxelize(opt_, samples, transforms, stream);
+  check_bev(bev);
+  CublasTf32Guard tf32(opt_);
+  return frames_.run(opt_, bev, stream, copy_outputs,
+                     [this](const at::Tensor& x) { return frame_locked(x); },
+                     "STPN -> RVpE -> DSpG rollout -> motion_postprocess");
+}
+
 std::vector<std::string> PriorMotionEngine::report() {
   std::lock_guard<std::mutex> lock(mutex_);
   std::vector<std::string> r;

@@ -15,6 +15,7 @@
 //                  on the caller's stream (`stream`, else the current one); cuDNN algorithms are
 //                  benchmarked during the graph's warm-up (before the capture), as the Python
 //                  runtime's captured frames do.
+//   run_points(samples) raw points (B samples of 5 sweeps) -> Frame, as MotionNetEngine's.
 // No host synchronisation anywhere in a CUDA frame: no .item(), no data-dependent shapes (instance
 // selection is a fixed-size sort + gather), no per-frame CPU tensors (every constant is on the
 // device from the constructor). H and W must be multiples of lcm(16, 4 * ssa_window) (32).
@@ -105,6 +106,13 @@ class PriorMotionEngine {
   // copy_outputs=false returns the graph's own buffers on CUDA: valid until the next run_frame.
   Frame run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream = {},
                   bool copy_outputs = true);
+  // Raw points, as MotionNetEngine::voxelize / run_points (engine/point_staging.h).
+  at::Tensor voxelize(const std::vector<Sweeps>& samples,
+                      const std::optional<at::Tensor>& transforms = std::nullopt,
+                      std::optional<c10::Stream> stream = {});
+  Frame run_points(const std::vector<Sweeps>& samples,
+                   const std::optional<at::Tensor>& transforms = std::nullopt,
+                   std::optional<c10::Stream> stream = {}, bool copy_outputs = true);
   std::vector<std::string> report();
 
   const PriorMotionConfig& config() const { return cfg_; }

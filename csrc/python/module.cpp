@@ -9,6 +9,7 @@
 #include <string>
 
 #include "engine/motionnet_engine.h"
+#include "python/frame_bindings.h"
 
 void bind_priormotion_engine(pybind11::module_& m);  // priormotion_binding.cpp
 
@@ -57,7 +58,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     o.threshold = threshold;
     return o;
   };
-  pybind11::class_<MotionNetEngine>(
+  auto engine = pybind11::class_<MotionNetEngine>(
       m, "MotionNetEngine",
       "The C++ engine's frozen MotionNet plan (csrc/engine/motionnet_engine.h) on the CPU or a CUDA "
       "device. run(bev) -> (increments (B, 20, 2, H, W), class logits, state logits); "
@@ -90,21 +91,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
            pybind11::call_guard<pybind11::gil_scoped_release>())
       .def("run_with_features", &MotionNetEngine::run_with_features, pybind11::arg("bev"),
            pybind11::call_guard<pybind11::gil_scoped_release>())
-      .def(
-          "run_frame",
-          [](MotionNetEngine& e, const at::Tensor& bev, bool copy_outputs) {
-            // The caller's current stream (torch.cuda.stream(...) in Python) is the frame's stream.
-            auto f = e.run_frame(bev, std::nullopt, copy_outputs);
-            return std::make_tuple(f.displacement, f.keep_mask, f.increments, f.class_logits,
-                                   f.state_logits);
-          },
-          pybind11::arg("bev"), pybind11::arg("copy_outputs") = true,
-          pybind11::call_guard<pybind11::gil_scoped_release>())
       .def("report", &MotionNetEngine::report,
            pybind11::call_guard<pybind11::gil_scoped_release>())
       .def_property_readonly("device", [](const MotionNetEngine& e) { return e.device().str(); })
       .def_property_readonly("dtype", [](const MotionNetEngine& e) {
         return std::string(c10::toString(e.dtype()));
       });
+  priormotion::python::def_frame_entries<MotionNetEngine>(engine);
   bind_priormotion_engine(m);
 }

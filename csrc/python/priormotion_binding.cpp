@@ -8,6 +8,7 @@
 #include <string>
 
 #include "engine/priormotion_engine.h"
+#include "python/frame_bindings.h"
 
 namespace {
 
@@ -52,7 +53,7 @@ EngineOptions options(const std::string& precision, const std::string& device, b
 }  // namespace
 
 void bind_priormotion_engine(pybind11::module_& m) {
-  pybind11::class_<PriorMotionEngine>(
+  auto engine = pybind11::class_<PriorMotionEngine>(
       m, "PriorMotionEngine",
       "The C++ engine's PriorMotion (csrc/engine/priormotion_engine.h), deterministic inference "
       "(Z0 = prior mean), on the CPU or a CUDA device. run(bev) -> refined (increments (B, 20, 2, "
@@ -84,16 +85,6 @@ void bind_priormotion_engine(pybind11::module_& m) {
            "From PriorMotionConfig.to_dict() and the model's state dict.")
       .def("run", &PriorMotionEngine::run, pybind11::arg("bev"),
            pybind11::call_guard<pybind11::gil_scoped_release>())
-      .def(
-          "run_frame",
-          [](PriorMotionEngine& e, const at::Tensor& bev, bool copy_outputs) {
-            // The caller's current stream (torch.cuda.stream(...) in Python) is the frame's stream.
-            auto f = e.run_frame(bev, std::nullopt, copy_outputs);
-            return std::make_tuple(f.displacement, f.keep_mask, f.increments, f.class_logits,
-                                   f.state_logits);
-          },
-          pybind11::arg("bev"), pybind11::arg("copy_outputs") = true,
-          pybind11::call_guard<pybind11::gil_scoped_release>())
       .def("report", &PriorMotionEngine::report,
            pybind11::call_guard<pybind11::gil_scoped_release>())
       .def_property_readonly("grid_multiple",
@@ -102,4 +93,5 @@ void bind_priormotion_engine(pybind11::module_& m) {
       .def_property_readonly("dtype", [](const PriorMotionEngine& e) {
         return std::string(c10::toString(e.dtype()));
       });
+  priormotion::python::def_frame_entries<PriorMotionEngine>(engine);
 }

@@ -7,9 +7,10 @@
 // The checkpoint is an official MotionNet file (or a MotionNet state dict) or a PriorMotion file of
 // this project (`priormotion-rt init-priormotion`); engine::checkpoint_kind tells them apart.
 // Sweeps are nuScenes .pcd.bin files (float32 x 5 per point: x, y, z, intensity, ring), oldest
-// first, already in the current frame. Steps: voxel_scatter (MotionNet's binning) -> the engine's
-// run_frame (model + motion_postprocess; on CUDA one CUDA-graph replay, the grid copied through
-// pinned staging). out.pt holds a tuple (torch.load(path, weights_only=True)):
+// first, already in the current frame. One engine call per frame, run_points: the sweeps are
+// voxelized (voxel_scatter, MotionNet's binning; on CUDA the host points packed into one pinned
+// copy and binned on the device), then the model + motion_postprocess (on CUDA one CUDA-graph
+// replay). out.pt holds a tuple (torch.load(path, weights_only=True)):
 // (displacement, keep_mask, increments, class_logits, state_logits), float32 but the bool mask.
 // A tuple, not a dict: libtorch tags a typed dict with a global that weights_only loading refuses.
 #include <ATen/ATen.h>
@@ -24,7 +25,6 @@
 
 #include "engine/motionnet_engine.h"
 #include "engine/priormotion_engine.h"
-#include "ops/ops.h"
 
 namespace {
 
@@ -59,16 +59,17 @@ int main(int argc, char** argv) {
     if (kind == "priormotion") priormotion = eng::PriorMotionEngine::from_file(argv[1], options);
     else motionnet = eng::MotionNetEngine::from_file(argv[1], options);
     std::vector<at::Tensor> sweeps;
-    for (int i = 3; i < 8; ++i) sweeps.push_back(read_pcd_bin(argv[i]));
+    int64_t points = 0;
+    for (int i = 3; i < 8; ++i) {
+      sweeps.push_back(read_pcd_bin(argv[i]));
+      points += sweeps.back().size(0);
+    }
 
     const auto t0 = std::chrono::steady_clock::now();
-    // MotionNet's grid: 0.25 x 0.25 x 0.4 m voxels over [-32, 32] x [-32, 32] x [-3, 2] m.
-    at::Tensor bev = priormotion::ops::voxel_scatter(sweeps, std::nullopt, 5, std::nullopt,
-                                                     {0.25, 0.25, 0.4},
-                                                     {-32.0, 32.0, -32.0, 32.0, -3.0, 2.0},
-                                                     at::kByte, "bev")
-                         .unsqueeze(0);  // (1, 5, 256, 256, 13)
-    const eng::Frame f = priormotion ? priormotion->run_frame(bev) : motionnet->run_frame(bev);
+    // MotionNet's grid (engine::VoxelGrid): 0.25 x 0.25 x 0.4 m voxels over [-32, 32] x
+    // [-32, 32] x [-3, 2] m. One sample; a host batching frames passes several.
+    const std::vector<eng::Sweeps> samples{sweeps};
+    const eng::Frame f = priormotion ? priormotion->run_points(samples) : motionnet->run_points(samples);
     auto host = [](const at::Tensor& t) { return t.to(at::kCPU).contiguous(); };
     const c10::IValue out = c10::ivalue::Tuple::create(
         {host(f.displacement), host(f.keep_mask), host(f.increments), host(f.class_logits),
@@ -78,7 +79,7 @@ int main(int argc, char** argv) {
     const std::vector<char> bytes = torch::jit::pickle_save(out);
     std::ofstream(argv[2], std::ios::binary).write(bytes.data(), bytes.size());
     std::cout << "cpp_host: " << kind << " " << precision << " on " << device << ", "
-              << bev.sum().item<int64_t>() << " occupied voxels, "
+              << points << " points, "
               << f.keep_mask.sum().item<int64_t>() << " moving cells kept, " << ms
               << " ms (voxelize + model + post-processing, first frame)\n";
   } catch (const c10::Error& e) {

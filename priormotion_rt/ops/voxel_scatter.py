@@ -222,6 +222,36 @@ def _points_f32(a, name: str, device) -> torch.Tensor:
     return t.to(torch.float32)  # a no-op (same strides) for float32
 
 
+def check_transforms(transforms, device=None, check: bool = True) -> torch.Tensor | None:
+    """voxelize's ``transforms``: None, or a (T, 4, 4) float64 tensor on `device` (None: where it
+    is), checked finite when `check` (ValueError; TypeError for a non-float array)."""
+    if transforms is None:
+        return None
+    tf = _to_tensor(transforms, "transforms", device)
+    if not tf.is_floating_point():
+        raise TypeError(f"transforms must be a float array, got {tf.dtype}")
+    tf = tf.to(torch.float64)
+    if tf.dim() != 3 or tf.shape[1:] != (4, 4):
+        raise ValueError(f"transforms must be (T, 4, 4), got shape {tuple(tf.shape)}")
+    if check and not bool(torch.isfinite(tf).all()):
+        raise ValueError("transforms must be finite")
+    return tf
+
+
+def check_sweeps(sweeps, transforms=None) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+    """The list form of voxelize's inputs, validated and converted exactly as voxelize does it, but
+    left where they are (host arrays stay on the host): (T float32 (N, >=3) tensors, (T, 4, 4)
+    float64 or None). The runtime's engines take these and stage them to the device themselves."""
+    if not isinstance(sweeps, (list, tuple)) or len(sweeps) == 0:
+        raise ValueError("sweeps must be a non-empty list of (N, >=3) point arrays")
+    pts = [_points_f32(s, f"sweeps[{i}]", None) for i, s in enumerate(sweeps)]
+    tf = check_transforms(transforms)
+    if tf is not None and tf.shape[0] != len(pts):
+        raise ValueError(f"transforms must be (T, 4, 4) with T = {len(pts)} sweeps, got shape "
+                         f"{tuple(tf.shape)}")
+    return pts, tf
+
+
 def voxelize(sweeps, transforms=None, *, sweep_index=None, num_sweeps: int | None = None,
              voxel_size=DEFAULT_VOXEL_SIZE, extents=DEFAULT_EXTENTS,
              dtype: torch.dtype = torch.uint8, layout: str = "bev", device=None, check: bool = True,
@@ -260,16 +290,7 @@ def voxelize(sweeps, transforms=None, *, sweep_index=None, num_sweeps: int | Non
         raise TypeError("sweeps must be a list of (N, >=3) point arrays or one array with "
                         f"sweep_index, got {type(sweeps).__name__}")
 
-    tf = None
-    if transforms is not None:
-        tf = _to_tensor(transforms, "transforms", device)
-        if not tf.is_floating_point():
-            raise TypeError(f"transforms must be a float array, got {tf.dtype}")
-        tf = tf.to(torch.float64)
-        if tf.dim() != 3 or tf.shape[1:] != (4, 4):
-            raise ValueError(f"transforms must be (T, 4, 4), got shape {tuple(tf.shape)}")
-        if check and not bool(torch.isfinite(tf).all()):
-            raise ValueError("transforms must be finite")
+    tf = check_transforms(transforms, device, check)
 
     si = None
     if sweep_index is not None:

@@ -1,0 +1,175 @@
+// SPDX-License-Identifier: Apache-2.0
+#include "engine/point_staging.h"
+
+#include <ATen/Parallel.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/isfinite.h>
+#include <ATen/ops/stack.h>
+#include <c10/util/Exception.h>
+
+#include <cstring>
+#include <string>
+
+#include "common/check.h"
+#include "ops/ops.h"
+
+#if PRIORMOTION_WITH_CUDA
+#include <ATen/cuda/CUDAEvent.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <cuda_runtime_api.h>
+#endif
+
+namespace priormotion::engine {
+namespace {
+
+std::string name(size_t b, size_t t) {
+  return "samples[" + std::to_string(b) + "][" + std::to_string(t) + "]";
+}
+
+// The (B, T, 4, 4) poses, or none; host ones converted to float64 and checked finite.
+std::optional<at::Tensor> check_transforms(const std::optional<at::Tensor>& transforms, int64_t B,
+                                           int64_t T, c10::Device device) {
+  if (!transforms.has_value() || !transforms->defined()) return std::nullopt;
+  at::Tensor m = *transforms;
+  if (m.dim() == 3 && B == 1) m = m.unsqueeze(0);
+  TORCH_CHECK(m.dim() == 4 && m.size(0) == B && m.size(1) == T && m.size(2) == 4 &&
+                  m.size(3) == 4 && m.is_floating_point(),
+              "transforms must be (B, T, 4, 4) = (", B, ", ", T, ", 4, 4) floating (or (T, 4, 4) "
+              "for one sample), got ", describe(*transforms));
+  TORCH_CHECK(m.device().is_cpu() || m.device() == device, "transforms must be on the CPU or on ",
+              device, ", got ", describe(m));
+  m = m.to(at::kDouble).contiguous();
+  if (m.device().is_cpu())
+    TORCH_CHECK(at::isfinite(m).all().item<bool>(), "transforms must be finite");
+  return m;
+}
+
+at::Tensor scatter(const Sweeps& sweeps, const std::optional<at::Tensor>& tf, const VoxelGrid& g) {
+  return ops::voxel_scatter(sweeps, std::nullopt, static_cast<int64_t>(sweeps.size()), tf,
+                            g.voxel_size, g.extents, at::kByte, "bev");
+}
+
+at::Tensor stack(std::vector<at::Tensor>& grids) {
+  return grids.size() == 1 ? grids[0].unsqueeze(0) : at::stack(grids);
+}
+
+}  // namespace
+
+#if PRIORMOTION_WITH_CUDA
+struct PointStaging::Impl {
+  at::Tensor pinned;                          // uint8 page-locked bytes, grown as needed
+  std::optional<at::cuda::CUDAEvent> copied;  // the last copy out of `pinned`
+};
+PointStaging::~PointStaging() {
+  if (impl_ && impl_->copied) impl_->copied->synchronize();  // the DMA may still read the buffer
+}
+#else
+struct PointStaging::Impl {};
+PointStaging::~PointStaging() = default;
+#endif
+
+PointStaging::PointStaging() : impl_(std::make_unique<Impl>()) {}
+
+at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
+                                  const std::optional<at::Tensor>& transforms, c10::Device device,
+                                  const VoxelGrid& grid) {
+  TORCH_CHECK(!samples.empty(), "samples must hold at least one sample of sweeps, got none");
+  const size_t T = samples[0].size();
+  TORCH_CHECK(T >= 1, "samples[0] must hold at least one sweep, got none");
+  int64_t host_rows = 0;
+  for (size_t b = 0; b < samples.size(); ++b) {
+    TORCH_CHECK(samples[b].size() == T, "every sample must hold ", T, " sweeps like samples[0], "
+                "samples[", b, "] holds ", samples[b].size());
+    for (size_t t = 0; t < T; ++t) {
+      const at::Tensor& p = samples[b][t];
+      TORCH_CHECK(p.defined(), name(b, t), " is an undefined tensor");
+      TORCH_CHECK(p.dim() == 2 && p.size(1) >= 3 && p.scalar_type() == at::kFloat, name(b, t),
+                  " must be (N, >= 3) float32 points (x, y, z, ...), got ", describe(p));
+      TORCH_CHECK(p.device().is_cpu() || p.device() == device, name(b, t),
+                  " must be on the CPU or on ", device, ", got ", describe(p));
+      if (p.device().is_cpu()) host_rows += p.size(0);
+    }
+  }
+  const int64_t B = static_cast<int64_t>(samples.size());
+  std::optional<at::Tensor> tf = check_transforms(transforms, B, static_cast<int64_t>(T), device);
+  auto pose = [&](int64_t b) -> std::optional<at::Tensor> {
+    if (!tf) return std::nullopt;
+    return (*tf)[b];
+  };
+  std::vector<at::Tensor> grids;
+  if (device.is_cpu()) {
+    for (int64_t b = 0; b < B; ++b) grids.push_back(scatter(samples[b], pose(b), grid));
+    return stack(grids);
+  }
+#if PRIORMOTION_WITH_CUDA
+  // One pinned buffer: x, y, z of every host sweep (float32, packed), then the host poses (float64,
+  // 16-byte aligned); one copy to one device buffer; views of it are the op's inputs.
+  const bool host_tf = tf.has_value() && tf->device().is_cpu();
+  const int64_t point_bytes = host_rows * 3 * static_cast<int64_t>(sizeof(float));
+  const int64_t tf_offset = (point_bytes + 15) / 16 * 16;
+  const int64_t bytes = tf_offset + (host_tf ? tf->numel() * static_cast<int64_t>(sizeof(double)) : 0);
+  c10::cuda::CUDAGuard guard(device);
+  at::Tensor dev;
+  if (bytes > 0) {
+    if (impl_->copied) impl_->copied->synchronize();  // the previous copy is done with the buffer
+    if (!impl_->pinned.defined() || impl_->pinned.numel() < bytes)
+      impl_->pinned = at::empty({bytes + bytes / 4},  // headroom: clouds vary from frame to frame
+                                at::TensorOptions().dtype(at::kByte).pinned_memory(true));
+    auto* base = impl_->pinned.data_ptr<uint8_t>();
+    auto* dst = reinterpret_cast<float*>(base);
+    int64_t row0 = 0;
+    for (const Sweeps& s : samples) {
+      for (const at::Tensor& p : s) {
+        if (!p.device().is_cpu()) continue;
+        const int64_t n = p.size(0), s0 = p.stride(0), s1 = p.stride(1);
+        const float* src = p.data_ptr<float>();
+        float* out = dst + 3 * row0;
+        at::parallel_for(0, n, 16384, [&](int64_t lo, int64_t hi) {
+          for (int64_t i = lo; i < hi; ++i) {
+            const float* r = src + i * s0;
+            out[3 * i] = r[0];
+            out[3 * i + 1] = r[s1];
+            out[3 * i + 2] = r[2 * s1];
+          }
+        });
+        row0 += n;
+      }
+    }
+    if (host_tf)
+      std::memcpy(base + tf_offset, tf->data_ptr<double>(),
+                  static_cast<size_t>(tf->numel()) * sizeof(double));
+    dev = at::empty({bytes}, at::TensorOptions().dtype(at::kByte).device(device));
+    at::cuda::CUDAStream stream = at::cuda::getCurrentCUDAStream(device.index());
+    C10_CUDA_CHECK(cudaMemcpyAsync(dev.data_ptr(), base, static_cast<size_t>(bytes),
+                                   cudaMemcpyHostToDevice, stream));
+    if (!impl_->copied) impl_->copied.emplace();
+    impl_->copied->record(stream);
+    if (host_tf)
+      tf = dev.narrow(0, tf_offset, bytes - tf_offset).view(at::kDouble).view(tf->sizes());
+  }
+  at::Tensor packed = point_bytes > 0 ? dev.narrow(0, 0, point_bytes).view(at::kFloat).view({host_rows, 3})
+                                      : at::Tensor();
+  int64_t row0 = 0;
+  for (int64_t b = 0; b < B; ++b) {
+    Sweeps on_device;
+    for (const at::Tensor& p : samples[b]) {
+      if (!p.device().is_cpu()) {
+        on_device.push_back(p);
+      } else if (p.size(0) == 0) {
+        on_device.push_back(at::empty({0, 3}, p.options().device(device)));
+      } else {
+        on_device.push_back(packed.narrow(0, row0, p.size(0)));
+        row0 += p.size(0);
+      }
+    }
+    grids.push_back(scatter(on_device, pose(b), grid));
+  }
+  return stack(grids);
+#else
+  TORCH_CHECK(false, "raw points on ", device, ": this priormotion build has no CUDA (rebuild "
+              "with PRIORMOTION_CUDA=1)");
+#endif
+}
+
+}  // namespace priormotion::engine

@@ -1,0 +1,58 @@
+// SPDX-License-Identifier: Apache-2.0
+// Raw LiDAR points -> the engines' input grid, on the engine's device, with the least host work.
+//
+// A frame from raw points is 5 host arrays of ~30k points each (~2.8 MB as (N, 5) float32). Done
+// one array at a time from Python (convert, pin, copy, launch, per sweep) that costs ~0.7 ms on an
+// H100 host, as much as the whole MotionNet graph replay. PointStaging does it in one pass: the
+// x, y, z columns of every host sweep of every sample are packed into one reusable page-locked
+// buffer (12 bytes per point instead of the input's 16-20), the host poses after them, one
+// asynchronous host-to-device copy on the current stream, then priormotion::voxel_scatter per
+// sample over views of that device buffer. Nothing waits for the GPU, except that the pinned
+// buffer is reused only once the previous frame's copy out of it is done (an event; that copy is
+// the first thing the previous frame ran, so in a frame loop the wait is normally zero).
+//
+// Sweeps already on the device are used in place. On the CPU it is voxel_scatter per sample.
+// Semantics are exactly pm.voxelize's with the default grid (the same op): points outside the
+// grid, and points with NaN or infinite coordinates, are dropped.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+#include <c10/core/Device.h>
+
+#include <memory>
+#include <optional>
+#include <vector>
+
+namespace priormotion::engine {
+
+using Sweeps = std::vector<at::Tensor>;  // T (N_t, >= 3) float32 point arrays, oldest first
+
+// MotionNet's grid: 0.25 x 0.25 x 0.4 m voxels over [-32, 32] x [-32, 32] x [-3, 2] m, i.e.
+// 256 x 256 x 13 cells (priormotion_rt.ops.voxel_scatter.DEFAULT_VOXEL_SIZE / DEFAULT_EXTENTS).
+struct VoxelGrid {
+  std::vector<double> voxel_size{0.25, 0.25, 0.4};
+  std::vector<double> extents{-32.0, 32.0, -32.0, 32.0, -3.0, 2.0};
+};
+
+class PointStaging {
+ public:
+  PointStaging();
+  ~PointStaging();  // waits for a copy still reading the pinned buffer
+  PointStaging(const PointStaging&) = delete;
+  PointStaging& operator=(const PointStaging&) = delete;
+
+  // samples: B >= 1 samples of the same number T >= 1 of sweeps, each (N, >= 3) float32 on the
+  // CPU or on `device` (N may be 0); transforms: none, or (B, T, 4, 4) (or (T, 4, 4) when B = 1)
+  // floating poses of each sweep into the current frame, on the CPU (checked finite) or on
+  // `device` (not checked: that would wait for the GPU; a non-finite pose drops its sweep's
+  // points). Returns the (B, T, X, Y, Z) uint8 occupancy grid on `device`, written by work queued
+  // on the current stream. Not thread-safe: the owning engine's mutex serialises it.
+  at::Tensor voxelize(const std::vector<Sweeps>& samples, const std::optional<at::Tensor>& transforms,
+                      c10::Device device, const VoxelGrid& grid = {});
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace priormotion::engine
