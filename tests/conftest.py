@@ -15,6 +15,22 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("PRIORMOTION_SHARED", REPO.parent / "shared"))
 
+def randomise_bn(model: torch.nn.Module, seed: int = 0, bias: bool = True) -> torch.nn.Module:
+    """Non-trivial BatchNorm statistics and affine weights (fresh BN is the identity, which would
+    leave BN folding untested); bias=False leaves the BN biases at zero. Returns model.eval()."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                n = m.num_features
+                m.running_mean.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
+                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
+                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
+                if bias:
+                    m.bias.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
+    return model.eval()
+
+
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)]
 
 

@@ -8,14 +8,13 @@ import threading
 import numpy as np
 import pytest
 import torch
-from torch import nn
 
 import priormotion_rt as pm
 from priormotion_rt import _native
 from priormotion_rt.frozen import FrozenMotionNet, supports_packing
 from priormotion_rt.models import MotionNet
 
-from conftest import DEVICES
+from conftest import DEVICES, randomise_bn
 
 pytestmark = pytest.mark.skipif(
     not _native.available() or not hasattr(_native._C, "MotionNetEngine")
@@ -34,16 +33,7 @@ def _engine(*args, **kw):
 @pytest.fixture(scope="module")
 def net():
     torch.manual_seed(0)
-    m = MotionNet()
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for mod in m.modules():
-            if isinstance(mod, nn.modules.batchnorm._BatchNorm):
-                n = mod.num_features
-                mod.running_mean.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
-                mod.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
-                mod.weight.copy_(torch.rand(n, generator=g) + 0.5)
-    return m.eval()
+    return randomise_bn(MotionNet(), seed=1, bias=False)
 
 
 def _bev(b=1, h=64, w=48, seed=2):

@@ -9,7 +9,6 @@ import threading
 
 import pytest
 import torch
-from torch import nn
 
 import priormotion_rt as pm
 from priormotion_rt import _native
@@ -18,7 +17,7 @@ from priormotion_rt.frozen import supports_packing
 from priormotion_rt.models import MotionNet
 from priormotion_rt.models.priormotion import build_priormotion
 
-from conftest import DEVICES
+from conftest import DEVICES, randomise_bn
 
 pytestmark = pytest.mark.skipif(
     not _native.available() or not hasattr(_native._C, "PriorMotionEngine")
@@ -41,14 +40,9 @@ def model():
     layers scaled up so that motion, latent and refined logits matter (and the keep mask is not
     empty: |d_20| spans the 0.2 m threshold)."""
     m = build_priormotion(seed=3)
-    g = torch.Generator().manual_seed(1)
+    randomise_bn(m, seed=1, bias=False)
+    g = torch.Generator().manual_seed(2)
     with torch.no_grad():
-        for mod in m.modules():
-            if isinstance(mod, nn.modules.batchnorm._BatchNorm):
-                n = mod.num_features
-                mod.running_mean.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
-                mod.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
-                mod.weight.copy_(torch.rand(n, generator=g) + 0.5)
         m.motion_pred.conv2.weight.mul_(30)
         m.dspg.fsd.conv2.weight.mul_(30)
         m.dspg.fsd.conv2.bias.normal_(0, 0.02, generator=g)

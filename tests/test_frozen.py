@@ -7,22 +7,13 @@ from torch import nn
 from priormotion_rt.frozen import FrozenMotionNet, PackedConv, fold_batchnorm, supports_packing
 from priormotion_rt.models import MotionNet
 
+from conftest import randomise_bn
+
 pytestmark = pytest.mark.skipif(not supports_packing(torch.device("cpu"), torch.float32),
                                 reason="torch built without oneDNN")
 
 
-def _randomise_bn(model: nn.Module, seed: int = 0) -> nn.Module:
-    """Non-trivial BN statistics, so folding is really tested (fresh BN is the identity)."""
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for m in model.modules():
-            if isinstance(m, nn.modules.batchnorm._BatchNorm):
-                n = m.num_features
-                m.running_mean.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
-                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
-                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
-                m.bias.copy_(torch.rand(n, generator=g) * 0.2 - 0.1)
-    return model.eval()
+_randomise_bn = randomise_bn
 
 
 @pytest.fixture(scope="module")
