@@ -64,6 +64,18 @@ def engine_small():
         check(f"engine run_frame graph == eager {prec}", all(torch.equal(x, y) for x, y in zip(a, c)))
         check(f"engine run_frame host input == device input {prec}",
               all(torch.equal(x, y) for x, y in zip(a, b)))
+    from priormotion_rt.pointio import load_sample
+    sweeps = load_sample()
+    pts = [torch.from_numpy(x) for x in sweeps]
+    plan = engine.CppMotionNetPlan(net, torch.float16, "cuda")
+    with torch.inference_mode():
+        for frame in range(2):  # the second reuses the pinned buffer
+            grid = plan.voxelize([pts, pts[::-1]])
+            check(f"engine voxelize (pinned pack, device scatter) == pm.voxelize, frame {frame}",
+                  torch.equal(grid[0].cpu(), pm.voxelize(sweeps))
+                  and torch.equal(grid[1].cpu(), pm.voxelize(sweeps[::-1])))
+        a, b = plan.run_points([pts]), plan.frame(pm.voxelize(sweeps)[None])
+        check("engine run_points == run_frame of pm.voxelize fp16", all(torch.equal(x, y) for x, y in zip(a, b)))
     model = build_priormotion(seed=3).eval()
     pbev = torch.rand(1, 5, 64, 64, 13) < 0.05
     a = pm.Runtime(model, device="cuda", precision="fp16").predict_bev(pbev)

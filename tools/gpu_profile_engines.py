@@ -1,0 +1,72 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Where the GPU time of an engine frame goes: the kernels of one run_frame at 256 x 256, batch 1,
+by total GPU time (torch.profiler / CUPTI), with the frame's graph-replay time beside them.
+
+The profiled frame runs without a CUDA graph (cuda_graph=False engines) so that every kernel is a
+separate record; kernel durations are the graph's, the gaps between them are not (a graph removes
+launch gaps). The sum of kernel times against the graph replay says how far the frame is from
+kernel-bound: a replay close to the sum means fewer or faster kernels are the lever, not launches.
+
+    python tools/gpu_profile_engines.py [--precision fp16] [--top 25] [--models priormotion,motionnet]
+"""
+import argparse
+import collections
+import sys
+from pathlib import Path
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from gpu_check_ops import cuda_time  # noqa: E402
+
+import priormotion_rt as pm  # noqa: E402
+from priormotion_rt.models import MotionNet  # noqa: E402
+from priormotion_rt.models.priormotion import build_priormotion  # noqa: E402
+
+
+def engines(name: str, precision: str, graph: bool):
+    if name == "motionnet":
+        torch.manual_seed(0)
+        return pm._native._C.MotionNetEngine(dict(MotionNet().eval().state_dict()), precision, "cuda",
+                                             None, graph)
+    m = build_priormotion(seed=0).eval()
+    sd = {k: v.detach().cpu() for k, v in m.state_dict().items()}
+    return pm._native._C.PriorMotionEngine(m.config.to_dict(), sd, precision, "cuda", graph)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--precision", default="fp16")
+    ap.add_argument("--top", type=int, default=25)
+    ap.add_argument("--models", default="priormotion,motionnet")
+    a = ap.parse_args()
+    bev = (torch.rand(1, 5, 256, 256, 13, generator=torch.Generator().manual_seed(0)) < 0.01).cuda()
+    print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, {a.precision}, batch 1, 256 x 256")
+    with torch.inference_mode():
+        for name in a.models.split(","):
+            graphed, eager = engines(name, a.precision, True), engines(name, a.precision, False)
+            med, p90 = cuda_time(lambda: graphed.run_frame(bev, False), repeats=100, warmup=5)
+            for _ in range(3):
+                eager.run_frame(bev)
+            torch.cuda.synchronize()
+            with profile(activities=[ProfilerActivity.CUDA]) as prof:
+                eager.run_frame(bev)
+                torch.cuda.synchronize()
+            by = collections.defaultdict(lambda: [0, 0.0])
+            n, total = 0, 0.0
+            for e in prof.events():
+                if e.device_type == torch.autograd.DeviceType.CUDA:
+                    d = e.time_range.elapsed_us() / 1e3  # the kernel's (memset's, copy's) duration
+                    by[e.name][0] += 1
+                    by[e.name][1] += d
+                    n, total = n + 1, total + d
+            print(f"\n== {name}: graph replay median {med / 1e3:.3f} ms (p90 {p90 / 1e3:.3f}); "
+                  f"{n} GPU activities (kernels, memsets, copies) summing to {total:.3f} ms")
+            print(f"{'ms':>8} {'%':>5} {'count':>5}  kernel")
+            for k, (c, d) in sorted(by.items(), key=lambda kv: -kv[1][1])[:a.top]:
+                print(f"{d:8.3f} {100 * d / max(total, 1e-9):5.1f} {c:5d}  {k[:110]}")
+
+
+if __name__ == "__main__":
+    main()
