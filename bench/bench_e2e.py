@@ -7,7 +7,9 @@ outputs stay on the device; on CUDA the frame ends with one torch.cuda.synchroni
 
 impl (part of the JSON contract):
   ours_<prec>                 pm.Runtime(model, device, precision).predict / predict_many
-                              (CUDA: fp32 tf32 fp16 bf16; CPU: fp32 bf16)
+                              (CUDA: fp32 tf32 fp16 bf16, one engine run_points call per frame:
+                              pinned pack + copy of the points, device voxel scatter, graph
+                              replay; CPU: fp32 bf16)
   torch_eager_<prec>          the reference model (priormotion_rt.models), eager, pm.voxelize on the
                               device, motion_postprocess_reference (plain PyTorch); fp16/bf16: the
                               model cast, 4-D/5-D weights channels-last (CUDA default: fp32, fp16;

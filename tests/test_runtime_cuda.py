@@ -104,10 +104,13 @@ def test_points_through_the_engine_match_the_grid(kind):
         assert torch.equal(got.displacement, want.displacement)
         assert torch.equal(got.increments, want.increments)
         assert torch.equal(rt.predict(sweeps, tf).increments, want_tf.increments)
+    # A batch of 2 against predict_bev of the same 2 grids (cuDNN may pick other algorithms for
+    # batch 2 than for batch 1, so batch-1 outputs are not the reference here).
     many = rt.predict_many([sweeps, sweeps], transforms=[np.eye(4)[None].repeat(5, 0), tf])
+    want_many = rt.predict_bev(torch.stack([pm.voxelize(sweeps), pm.voxelize(sweeps, tf)]))
     assert many.displacement.shape[0] == 2
-    assert torch.equal(many.increments[0], want.increments[0])
-    assert torch.equal(many.increments[1], want_tf.increments[0])
+    assert torch.equal(many.increments, want_many.increments)
+    assert torch.equal(many.displacement, want_many.displacement)
     on_device = rt.predict([torch.from_numpy(s).cuda() for s in sweeps])
     assert torch.equal(on_device.increments, want.increments)
     rt.profile = True

@@ -54,6 +54,36 @@ at::Tensor stack(std::vector<at::Tensor>& grids) {
   return grids.size() == 1 ? grids[0].unsqueeze(0) : at::stack(grids);
 }
 
+// x, y, z of every host sweep of every sample, in order, into dst (rows of 3 floats). One
+// fork-join over all rows: host memory bandwidth is the cost (~0.15 ms for a 140k-point frame on
+// one core), so the rows are split over the intra-op threads, not sweep by sweep.
+[[maybe_unused]] void pack_xyz(const std::vector<Sweeps>& samples, float* dst) {
+  struct Segment {
+    const float* src;
+    int64_t s0, s1, first;  // row and column strides; first packed row
+  };
+  std::vector<Segment> segs;
+  int64_t rows = 0;
+  for (const Sweeps& s : samples)
+    for (const at::Tensor& p : s)
+      if (p.device().is_cpu() && p.size(0) > 0) {
+        segs.push_back({p.data_ptr<float>(), p.stride(0), p.stride(1), rows});
+        rows += p.size(0);
+      }
+  at::parallel_for(0, rows, 8192, [&](int64_t lo, int64_t hi) {
+    size_t k = 0;
+    while (k + 1 < segs.size() && segs[k + 1].first <= lo) ++k;
+    for (int64_t i = lo; i < hi; ++i) {
+      while (k + 1 < segs.size() && segs[k + 1].first <= i) ++k;
+      const Segment& g = segs[k];
+      const float* r = g.src + (i - g.first) * g.s0;
+      dst[3 * i] = r[0];
+      dst[3 * i + 1] = r[g.s1];
+      dst[3 * i + 2] = r[2 * g.s1];
+    }
+  });
+}
+
 }  // namespace
 
 #if PRIORMOTION_WITH_CUDA
@@ -117,25 +147,7 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
       impl_->pinned = at::empty({bytes + bytes / 4},  // headroom: clouds vary from frame to frame
                                 at::TensorOptions().dtype(at::kByte).pinned_memory(true));
     auto* base = impl_->pinned.data_ptr<uint8_t>();
-    auto* dst = reinterpret_cast<float*>(base);
-    int64_t row0 = 0;
-    for (const Sweeps& s : samples) {
-      for (const at::Tensor& p : s) {
-        if (!p.device().is_cpu()) continue;
-        const int64_t n = p.size(0), s0 = p.stride(0), s1 = p.stride(1);
-        const float* src = p.data_ptr<float>();
-        float* out = dst + 3 * row0;
-        at::parallel_for(0, n, 16384, [&](int64_t lo, int64_t hi) {
-          for (int64_t i = lo; i < hi; ++i) {
-            const float* r = src + i * s0;
-            out[3 * i] = r[0];
-            out[3 * i + 1] = r[s1];
-            out[3 * i + 2] = r[2 * s1];
-          }
-        });
-        row0 += n;
-      }
-    }
+    pack_xyz(samples, reinterpret_cast<float*>(base));
     if (host_tf)
       std::memcpy(base + tf_offset, tf->data_ptr<double>(),
                   static_cast<size_t>(tf->numel()) * sizeof(double));
