@@ -5,6 +5,7 @@
 #   sanitize  compute-sanitizer memcheck and racecheck over the proof scripts' --sanitize mode
 #   bench     the kernel benchmark suite and the frame benchmarks
 #   e2e       bench/bench_e2e.py with $E2E_ARGS (its own --json under bench/out), JSON copied to $OUT
+#   profile   tools/gpu_profile_engines.py (an engine frame's kernels by GPU time), $PROFILE_ARGS
 # Several modes: MODE="test sanitize". Logs land in $OUT (at most 8 files come back, so logs are
 # grouped). Needs .fixtures/ (a copy of ../shared's conformance/ and data/) and .whl/ (wheels, used
 # only where a package is missing).
@@ -56,5 +57,8 @@ if [[ " $MODE " == *" e2e "* ]]; then
     timeout ${E2E_TIMEOUT:-540} python bench/bench_e2e.py --device cuda $a 2>&1 | tail -${E2E_TAIL:-40}
   done 2>&1 | tee -a "$OUT/e2e.log"
   cp bench/out/e2e_*.json "$OUT/" 2>/dev/null
+fi
+if [[ " $MODE " == *" profile "* ]]; then
+  timeout ${PROFILE_TIMEOUT:-120} python tools/gpu_profile_engines.py ${PROFILE_ARGS:-} 2>&1 | tee "$OUT/profile.txt" | grep -E "^==|^ +[0-9.]+ +[0-9.]+ +[0-9]+ " | head -${PROFILE_TAIL:-40}
 fi
 exit 0
