@@ -1,6 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
 // ATen's oneDNN convolution ops (the ones Inductor's freezing emits), looked up once in the
-// dispatcher and shared by the SGRU kernel and the C++ engine:
+// dispatcher and shared by the SGRU kernel and the C++ engine (and, at the end, the linear ops):
 //   mkldnn::_convolution_pointwise(.binary)  conv + fused unary / binary post-op
 //   mkldnn::_reorder_convolution_weight       the weight in oneDNN's blocked layout for an input
 // Absent (a torch without oneDNN) or unsupported dtypes: supports() is false and callers use ATen.
@@ -81,6 +81,39 @@ inline at::Tensor reorder_weight(const at::Tensor& weight, std::vector<int64_t> 
   stack.emplace_back(std::move(input));
   ops().reorder->callBoxed(&stack);
   return stack.back().toTensor();
+}
+
+using LinearFn = at::Tensor(const at::Tensor&, const at::Tensor&, const std::optional<at::Tensor>&,
+                            c10::string_view, c10::List<std::optional<at::Scalar>>,
+                            std::optional<c10::string_view>);
+using LinearAddFn = at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&,
+                               const std::optional<at::Tensor>&, c10::string_view);
+using LinearReorderFn = at::Tensor(const at::Tensor&, std::optional<int64_t>);
+
+// The linears' ops, likewise: mkldnn::_linear_pointwise(.binary) and _reorder_linear_weight (the
+// PriorMotion engine's prepacked linears; absent on a torch without oneDNN: ok() is false).
+struct LinearOps {
+  std::optional<c10::TypedOperatorHandle<LinearFn>> unary;
+  std::optional<c10::TypedOperatorHandle<LinearAddFn>> binary;
+  std::optional<c10::TypedOperatorHandle<LinearReorderFn>> reorder;
+  bool ok() const { return unary && binary && reorder; }
+};
+
+inline const LinearOps& linear_ops() {
+  static const LinearOps o = [] {
+    LinearOps r;
+    auto& d = c10::Dispatcher::singleton();
+    auto u = d.findSchema({"mkldnn::_linear_pointwise", ""});
+    auto b = d.findSchema({"mkldnn::_linear_pointwise", "binary"});
+    auto w = d.findSchema({"mkldnn::_reorder_linear_weight", ""});
+    if (u && b && w) {
+      r.unary = u->typed<LinearFn>();
+      r.binary = b->typed<LinearAddFn>();
+      r.reorder = w->typed<LinearReorderFn>();
+    }
+    return r;
+  }();
+  return o;
 }
 
 }  // namespace priormotion::onednn

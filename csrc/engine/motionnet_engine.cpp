@@ -261,6 +261,11 @@ Frame MotionNetEngine::frame_locked(const at::Tensor& bev) {
 Frame MotionNetEngine::run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream,
                                  bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
+  return run_frame_locked(bev, stream, copy_outputs);
+}
+
+Frame MotionNetEngine::run_frame_locked(const at::Tensor& bev, std::optional<c10::Stream> stream,
+                                        bool copy_outputs) {
   CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
   check_bev(bev, true);
   return frames_.run(opt_, bev, stream, copy_outputs,
@@ -279,12 +284,7 @@ Frame MotionNetEngine::run_points(const std::vector<Sweeps>& samples,
                                   const std::optional<at::Tensor>& transforms,
                                   std::optional<c10::Stream> stream, bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
-  CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
-  const at::Tensor bev = frames_.voxelize(opt_, samples, transforms, stream);
-  check_bev(bev, true);
-  return frames_.run(opt_, bev, stream, copy_outputs,
-                     [this](const at::Tensor& x) { return frame_locked(x); },
-                     "STPN -> heads -> motion_postprocess");
+  return run_frame_locked(frames_.voxelize(opt_, samples, transforms, stream), stream, copy_outputs);
 }
 
 std::vector<std::string> MotionNetEngine::report() {

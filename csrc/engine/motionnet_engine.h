@@ -131,6 +131,8 @@ class MotionNetEngine {
   at::Tensor features_locked(const at::Tensor& bev);
   std::tuple<at::Tensor, at::Tensor, at::Tensor> heads_locked(const at::Tensor& features);
   Frame frame_locked(const at::Tensor& bev);
+  // run_frame / run_points after the lock: checks, guards, FrameRunner::run.
+  Frame run_frame_locked(const at::Tensor& bev, std::optional<c10::Stream> stream, bool copy_outputs);
   at::Tensor temporal(PackedConv& conv, const at::Tensor& x, int64_t batch);
   at::Tensor decode(const std::string& name, const at::Tensor& low, const at::Tensor& skip,
                     int64_t batch);

@@ -307,6 +307,11 @@ Frame PriorMotionEngine::frame_locked(const at::Tensor& bev) {
 Frame PriorMotionEngine::run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream,
                                    bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
+  return run_frame_locked(bev, stream, copy_outputs);
+}
+
+Frame PriorMotionEngine::run_frame_locked(const at::Tensor& bev, std::optional<c10::Stream> stream,
+                                          bool copy_outputs) {
   check_bev(bev);
   TORCH_CHECK(bev.device().is_cpu() || bev.device() == opt_.device, "bev is on ", bev.device(),
               " but the engine runs on ", opt_.device);
@@ -327,12 +332,7 @@ Frame PriorMotionEngine::run_points(const std::vector<Sweeps>& samples,
                                     const std::optional<at::Tensor>& transforms,
                                     std::optional<c10::Stream> stream, bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
-  const at::Tensor bev = frames_.voxelize(opt_, samples, transforms, stream);
-  check_bev(bev);
-  CublasTf32Guard tf32(opt_);
-  return frames_.run(opt_, bev, stream, copy_outputs,
-                     [this](const at::Tensor& x) { return frame_locked(x); },
-                     "STPN -> RVpE -> DSpG rollout -> motion_postprocess");
+  return run_frame_locked(frames_.voxelize(opt_, samples, transforms, stream), stream, copy_outputs);
 }
 
 std::vector<std::string> PriorMotionEngine::report() {

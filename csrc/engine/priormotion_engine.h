@@ -123,6 +123,8 @@ class PriorMotionEngine {
  private:
   std::tuple<at::Tensor, at::Tensor, at::Tensor> run_locked(const at::Tensor& bev);
   Frame frame_locked(const at::Tensor& bev);
+  // run_frame / run_points after the lock: checks, guards, FrameRunner::run.
+  Frame run_frame_locked(const at::Tensor& bev, std::optional<c10::Stream> stream, bool copy_outputs);
   void check_bev(const at::Tensor& bev) const;
 
   PriorMotionConfig cfg_;

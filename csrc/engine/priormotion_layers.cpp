@@ -12,6 +12,7 @@
 #include <ATen/ops/zeros.h>
 #include <c10/util/Exception.h>
 
+#include "common/onednn.h"
 #include "engine/priormotion_parts.h"
 
 namespace priormotion::engine::pm_detail {
@@ -35,46 +36,9 @@ std::pair<at::Tensor, at::Tensor> Weights::fold(const std::string& conv, const s
   return {w * s.view(bshape), (b - f64(bn + ".running_mean", {n})) * s + f64(bn + ".bias", {n})};
 }
 
-namespace {
-
-using LinearFn = at::Tensor(const at::Tensor&, const at::Tensor&, const std::optional<at::Tensor>&,
-                            c10::string_view, c10::List<std::optional<at::Scalar>>,
-                            std::optional<c10::string_view>);
-using LinearAddFn = at::Tensor(const at::Tensor&, const at::Tensor&, const at::Tensor&,
-                               const std::optional<at::Tensor>&, c10::string_view);
-using ReorderFn = at::Tensor(const at::Tensor&, std::optional<int64_t>);
-
-// mkldnn::_linear_pointwise(.binary) and _reorder_linear_weight, looked up once (what Inductor's
-// freezing emits for linears; absent on a torch without oneDNN).
-struct LinearOps {
-  std::optional<c10::TypedOperatorHandle<LinearFn>> unary;
-  std::optional<c10::TypedOperatorHandle<LinearAddFn>> binary;
-  std::optional<c10::TypedOperatorHandle<ReorderFn>> reorder;
-  bool ok() const { return unary && binary && reorder; }
-};
-
-const LinearOps& linear_ops() {
-  static const LinearOps o = [] {
-    LinearOps r;
-    auto& d = c10::Dispatcher::singleton();
-    auto u = d.findSchema({"mkldnn::_linear_pointwise", ""});
-    auto b = d.findSchema({"mkldnn::_linear_pointwise", "binary"});
-    auto w = d.findSchema({"mkldnn::_reorder_linear_weight", ""});
-    if (u && b && w) {
-      r.unary = u->typed<LinearFn>();
-      r.binary = b->typed<LinearAddFn>();
-      r.reorder = w->typed<ReorderFn>();
-    }
-    return r;
-  }();
-  return o;
-}
-
-}  // namespace
-
 Linear::Linear(const at::Tensor& weight, const std::optional<at::Tensor>& bias, const Target& t)
     : weight_(weight.to(t.device, t.dtype).contiguous()),
-      onednn_(t.device.is_cpu() && onednn_supports(t.dtype) && linear_ops().ok()) {
+      onednn_(t.device.is_cpu() && onednn_supports(t.dtype) && onednn::linear_ops().ok()) {
   if (bias) bias_ = bias->to(t.device, t.dtype).contiguous();
 }
 
@@ -90,9 +54,9 @@ at::Tensor Linear::operator()(const at::Tensor& x, bool gelu, const std::optiona
   const at::Tensor xc = x.contiguous();
   auto it = packs_.find(xc.size(0));
   if (it == packs_.end())
-    it = packs_.emplace(xc.size(0), linear_ops().reorder->call(weight_, xc.size(0))).first;
-  if (add) return linear_ops().binary->call(xc, add->contiguous(), it->second, bias_, "add");
-  return linear_ops().unary->call(xc, it->second, bias_, gelu ? "gelu" : "none",
+    it = packs_.emplace(xc.size(0), onednn::linear_ops().reorder->call(weight_, xc.size(0))).first;
+  if (add) return onednn::linear_ops().binary->call(xc, add->contiguous(), it->second, bias_, "add");
+  return onednn::linear_ops().unary->call(xc, it->second, bias_, gelu ? "gelu" : "none",
                                   c10::List<std::optional<at::Scalar>>(), "none");
 }
 
