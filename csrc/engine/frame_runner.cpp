@@ -11,6 +11,19 @@
 #include "engine/motionnet_engine.h"
 
 namespace priormotion::engine {
+namespace {
+
+// Makes the caller's stream current for the guard's scope (none: the current stream stays).
+// StreamGuard cannot move, so the caller owns the optional.
+void enter_callers_stream(std::optional<c10::StreamGuard>& guard, const EngineOptions& opt,
+                          const std::optional<c10::Stream>& stream) {
+  if (!stream) return;
+  TORCH_CHECK(stream->device() == opt.device, "stream is on ", stream->device(),
+              " but the engine runs on ", opt.device);
+  guard.emplace(*stream);
+}
+
+}  // namespace
 
 void FrameRunner::to_device(at::Tensor& dst, const at::Tensor& src) {
   if (src.device().is_cpu()) {
@@ -28,11 +41,7 @@ at::Tensor FrameRunner::voxelize(const EngineOptions& opt, const std::vector<Swe
     TORCH_CHECK(samples[b].size() == 5, "each sample must hold 5 sweeps (oldest first), samples[",
                 b, "] holds ", samples[b].size());
   std::optional<c10::StreamGuard> on_stream;
-  if (stream) {
-    TORCH_CHECK(stream->device() == opt.device, "stream is on ", stream->device(),
-                " but the engine runs on ", opt.device);
-    on_stream.emplace(*stream);
-  }
+  enter_callers_stream(on_stream, opt, stream);
   if (!points_) points_ = std::make_unique<PointStaging>();
   return points_->voxelize(samples, transforms, opt.device);
 }
@@ -41,11 +50,7 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
                        std::optional<c10::Stream> stream, bool copy_outputs, const Body& body,
                        const std::string& pipeline) {
   std::optional<c10::StreamGuard> on_stream;
-  if (stream) {
-    TORCH_CHECK(stream->device() == opt.device, "stream is on ", stream->device(),
-                " but the engine runs on ", opt.device);
-    on_stream.emplace(*stream);
-  }
+  enter_callers_stream(on_stream, opt, stream);
   if (bev.device().is_cpu() && bev.is_floating_point())  // host data: checked without a GPU sync
     TORCH_CHECK(at::isfinite(bev).all().item<bool>(), "bev contains NaN or infinite values");
   if (!opt.device.is_cuda()) return body(bev);
