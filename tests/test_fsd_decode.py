@@ -106,3 +106,20 @@ def test_bad_inputs(call, match):
 def test_corner_weight_rejects_scale_1():
     with pytest.raises(ValueError, match="scale must be >= 2"):
         fsd_corner_weight(torch.zeros(2, 2, 3, 3), 1)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("dtype", list(TOL))
+@pytest.mark.parametrize("c, k", [(32, 2), (16, 1), (24, 3), (32, 4), (20, 2), (32, 5)])
+def test_cuda_vector_path_equals_the_scalar_path(monkeypatch, dtype, c, k):
+    """The 16-byte-vector kernel (C a multiple of the vector, K <= 4) gives the scalar kernel's
+    bits; other shapes run the scalar kernel (PRIORMOTION_FSD_DECODE_SCALAR forces it)."""
+    hid, w3, base, w2, b2 = _case(2, c, 6, 9, 7, k, 4, seed=5)
+    corners = F.conv2d(hid, fsd_corner_weight(w3, 4), padding=1)
+    cl = lambda t: t.to("cuda", dtype).contiguous(memory_format=torch.channels_last)  # noqa: E731
+    args = (cl(corners), cl(base), w2.float().cuda(), b2.float().cuda(), 4)
+    fast = fsd_decode(*args, backend="native")
+    monkeypatch.setenv("PRIORMOTION_FSD_DECODE_SCALAR", "1")
+    slow = fsd_decode(*args, backend="native")
+    assert torch.equal(fast, slow)

@@ -13,6 +13,9 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <cstdint>
+#include <cstdlib>
+#include <type_traits>
 
 #include "ops/fsd_decode/fsd_decode.h"
 
@@ -53,6 +56,51 @@ __global__ void fsd_decode_kernel(const T* __restrict__ corners, const T* __rest
   }
 }
 
+// The fast path (FSD's shapes: C = 32, K = 2): one thread per output pixel as above, but the
+// pixel's C-runs of corners and base are read as 16-byte vectors, the K accumulators live in
+// registers and the index arithmetic is 32-bit. The profile of a PriorMotion frame (H200,
+// bench/results/nvidia-h200.md) had the scalar kernel at 20 us a step against a ~2 us memory
+// floor. The accumulation order (per output k, c ascending, one fmaf each) is the scalar kernel's,
+// so both give the same bits.
+template <typename T, int K>
+__global__ void fsd_decode_vec_kernel(const T* __restrict__ corners, const T* __restrict__ base,
+                                      const float* __restrict__ wt, const float* __restrict__ bias,
+                                      T* __restrict__ out, Params p32) {
+  constexpr int N = 16 / sizeof(T);  // elements per 16-byte vector
+  extern __shared__ float smem[];
+  const int C = static_cast<int>(p32.C), H = static_cast<int>(p32.H), W = static_cast<int>(p32.W);
+  const int s = static_cast<int>(p32.s), h1 = static_cast<int>(p32.h1), w1 = static_cast<int>(p32.w1);
+  for (int i = threadIdx.x; i < K * C + K; i += blockDim.x)
+    smem[i] = i < K * C ? wt[i] : bias[i - K * C];
+  __syncthreads();
+  const int HW = H * W, total = static_cast<int>(p32.B) * HW, CS = s * s * C;
+  for (int i = blockIdx.x * blockDim.x + threadIdx.x; i < total; i += gridDim.x * blockDim.x) {
+    const int X = i % W, Y = (i / W) % H, b = i / HW;
+    const int ay = (Y + 1) / s, qy = (Y + 1) % s, ax = (X + 1) / s, qx = (X + 1) % s;
+    const uint4* cp = reinterpret_cast<const uint4*>(
+        corners + (static_cast<int64_t>((b * h1 + ay) * w1 + ax) * CS + (qy * s + qx) * C));
+    const uint4* bp = reinterpret_cast<const uint4*>(base + static_cast<int64_t>(i) * C);
+    float acc[K];
+#pragma unroll
+    for (int k = 0; k < K; ++k) acc[k] = 0.0f;
+    for (int v = 0; v < C / N; ++v) {
+      const uint4 cv = __ldg(cp + v), bv = __ldg(bp + v);
+      const T* ce = reinterpret_cast<const T*>(&cv);
+      const T* be = reinterpret_cast<const T*>(&bv);
+#pragma unroll
+      for (int j = 0; j < N; ++j) {
+        const float x = static_cast<float>(ce[j]) + static_cast<float>(be[j]);
+        const float r = (x > 0.0f || x != x) ? x : 0.0f;
+#pragma unroll
+        for (int k = 0; k < K; ++k) acc[k] = fmaf(smem[k * C + v * N + j], r, acc[k]);
+      }
+    }
+#pragma unroll
+    for (int k = 0; k < K; ++k)
+      out[static_cast<int64_t>(b * K + k) * HW + Y * W + X] = static_cast<T>(smem[K * C + k] + acc[k]);
+  }
+}
+
 at::Tensor fsd_decode_cuda(const at::Tensor& corners_in, const at::Tensor& base_in,
                            const at::Tensor& weight, const at::Tensor& bias, int64_t scale) {
   fsd_decode_detail::check_inputs(corners_in, base_in, weight, bias, scale);
@@ -71,11 +119,35 @@ at::Tensor fsd_decode_cuda(const at::Tensor& corners_in, const at::Tensor& base_
   const int blocks = static_cast<int>(std::min<int64_t>((p.B * p.H * p.W + threads - 1) / threads,
                                                         4096));
   auto stream = c10::cuda::getCurrentCUDAStream();
+  // The vector path needs whole 16-byte vectors per C-run (C a multiple of 16 / element size and
+  // 16-byte aligned tensors), K in {1, 2, 3, 4}, and every index below 2^31.
+  const auto aligned = [](const at::Tensor& t) {
+    return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
+  };
+  const int64_t big = std::max({corners.numel(), base.numel(), out.numel()});
+  const bool vec_ok = aligned(corners) && aligned(base) && p.K >= 1 && p.K <= 4 &&
+                      big < (int64_t{1} << 31) && std::getenv("PRIORMOTION_FSD_DECODE_SCALAR") == nullptr;
   const auto launch = [&](auto tag) {
     using T = decltype(tag);
-    fsd_decode_kernel<T><<<blocks, threads, smem, stream>>>(
-        corners.const_data_ptr<T>(), base.const_data_ptr<T>(), wt.const_data_ptr<float>(),
-        bs.const_data_ptr<float>(), out.mutable_data_ptr<T>(), p);
+    constexpr int64_t N = 16 / sizeof(T);
+    if (vec_ok && p.C % N == 0) {
+      const auto vec = [&](auto k_tag) {
+        constexpr int K = decltype(k_tag)::value;
+        fsd_decode_vec_kernel<T, K><<<blocks, threads, smem, stream>>>(
+            corners.const_data_ptr<T>(), base.const_data_ptr<T>(), wt.const_data_ptr<float>(),
+            bs.const_data_ptr<float>(), out.mutable_data_ptr<T>(), p);
+      };
+      switch (p.K) {
+        case 1: vec(std::integral_constant<int, 1>{}); break;
+        case 2: vec(std::integral_constant<int, 2>{}); break;
+        case 3: vec(std::integral_constant<int, 3>{}); break;
+        default: vec(std::integral_constant<int, 4>{}); break;
+      }
+    } else {
+      fsd_decode_kernel<T><<<blocks, threads, smem, stream>>>(
+          corners.const_data_ptr<T>(), base.const_data_ptr<T>(), wt.const_data_ptr<float>(),
+          bs.const_data_ptr<float>(), out.mutable_data_ptr<T>(), p);
+    }
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   switch (base.scalar_type()) {
