@@ -24,7 +24,8 @@ from priormotion_rt import kernel_report as KR  # noqa: E402
 from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
-from priormotion_rt.ops import (motion_postprocess, motion_postprocess_reference,  # noqa: E402
+from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference,  # noqa: E402
+                                motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
                                 upsample_concat_reference, voxel_scatter, voxel_scatter_reference)
 from priormotion_rt.ops.voxel_scatter import output_shape  # noqa: E402
@@ -34,7 +35,8 @@ DEFAULT_DTYPES = {"cuda": ("fp16", "bf16", "fp32"), "cpu": ("fp32", "bf16")}
 NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "ssa_shift0": "window_attention.ssa", "ssa_shift4": "window_attention.ssa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
-         "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess"}
+         "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
+         "layer_norm_rows": "layer_norm_rows"}
 CASES = tuple(NAMES)
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
 
@@ -226,6 +228,23 @@ def build_upsample_concat(dtype: str, dev: torch.device) -> Case:
     return Case("upsample_concat", f"STPN 8_1: {cl}@{hw}^2 x{s} | max of {frames}x{cs}@"
                 f"{hw * s}^2", nbytes, flops,
                 (upsample_concat_reference, (low, skip, s, frames)), {"ours": ours})
+
+
+def build_layer_norm_rows(dtype: str, dev: torch.device) -> Case:
+    """TSA's LayerNorm at 256 x 256: 64 x 64 positions x 20 steps = 81,920 rows of 64 channels."""
+    dt, rows, c = DTYPES[dtype], 4096 * 20, 64
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(rows, c, generator=g).to(dev, dt)
+    w, b = (torch.rand(c, generator=g) + 0.5).to(dev, dt), torch.randn(c, generator=g).to(dev, dt)
+
+    def ours():
+        _need_kernel("layer_norm_rows", dev)
+        return lambda: layer_norm_rows(x, w, b, 1e-5, backend="native")
+
+    nbytes, flops = KR.layer_norm_rows_cost(rows, c, _elem(dtype))
+    return Case("layer_norm_rows", f"TSA tokens {rows} x {c}", nbytes, flops,
+                (layer_norm_rows_reference, (x, w, b, 1e-5)), {"ours": ours},
+                tol=1e-5 if dtype == "fp32" else 1e-2)
 
 
 def build(key: str, dtype: str, dev: torch.device) -> Case:

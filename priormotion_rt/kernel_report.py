@@ -78,6 +78,11 @@ def upsample_concat_cost(b: int, c_low: int, c_skip: int, h: int, w: int, scale:
     return b * (c_low * h * w + frames * c_skip * big + (c_low + c_skip) * big) * elem, 0
 
 
+def layer_norm_rows_cost(rows: int, c: int, elem: int) -> tuple[int, int]:
+    """Reads x and writes y once (the weights are negligible); ~8 flops an element."""
+    return 2 * rows * c * elem, 8 * rows * c
+
+
 def floor_ms(nbytes: int, flops: int, dtype: str, peaks: dict | None) -> tuple[float | None, str]:
     """Roofline floor in ms and what bounds it ("memory" / "compute"), or (None, "") off-table."""
     if not peaks:

@@ -14,6 +14,7 @@
 
 #include "common/onednn.h"
 #include "engine/priormotion_parts.h"
+#include "ops/ops.h"
 
 namespace priormotion::engine::pm_detail {
 
@@ -65,6 +66,8 @@ LayerNorm::LayerNorm(Weights& w, const std::string& prefix, int64_t channels, co
       bias(w.at(prefix + ".bias", {channels}).to(t.device, t.dtype)) {}
 
 at::Tensor LayerNorm::operator()(const at::Tensor& x) const {
+  // CUDA: a warp per row (ATen's kernel gives PriorMotion's short 64-channel rows a block each).
+  if (x.is_cuda()) return ops::layer_norm_rows(x, weight, bias, 1e-5);
   return at::layer_norm(x, {weight.size(0)}, weight, bias, 1e-5);
 }
 

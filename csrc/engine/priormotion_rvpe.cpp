@@ -250,7 +250,7 @@ std::vector<std::string> RVpE::describe() const {
               (tsa_.qkv.onednn() ? "oneDNN prepacked (mkldnn::_linear_pointwise, GELU/residual "
                                    "post-ops)"
                                  : (cpu ? "at::linear" : "at::linear (cuBLAS)")) +
-              "; LayerNorm at::layer_norm");
+              (cpu ? "; LayerNorm at::layer_norm" : "; LayerNorm priormotion::layer_norm_rows"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
   r.push_back("RVpE instances: float32 peak score + stable at::sort top-k (fixed size, no host "

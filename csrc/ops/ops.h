@@ -92,4 +92,10 @@ at::Tensor occupancy_conv(const at::Tensor& bev, const at::Tensor& weight,
 // pixel (Y, X) = block ((Y+1) % s, (X+1) % s) of corner ((Y+1) / s, (X+1) / s). A pure copy.
 at::Tensor phase_shuffle(const at::Tensor& corners, int64_t scale);
 
+// LayerNorm over the last dimension: x (..., C) float32/bfloat16/float16, weight and bias (C,)
+// float32 or x's dtype -> (x - mean) / sqrt(var + eps) * weight + bias (biased variance),
+// computed in float32 and rounded once to x's dtype; contiguous, x's shape.
+at::Tensor layer_norm_rows(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias,
+                           double eps);
+
 }  // namespace priormotion::ops
