@@ -83,3 +83,23 @@ def test_opcheck_and_compile():
 def test_bad_inputs(call, match):
     with pytest.raises(RuntimeError, match=match):
         call()
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("cl, cs, frames", [(64, 32, 5), (32, 16, 1), (16, 8, 3), (12, 8, 2), (64, 20, 5)])
+def test_cuda_vector_path_equals_the_scalar_path(monkeypatch, dtype, cl, cs, frames):
+    """The 16-byte-vector kernel (Cl and Cs whole vectors) gives the scalar kernel's bits, NaN
+    included; other shapes run the scalar kernel (PRIORMOTION_UPSAMPLE_CONCAT_SCALAR forces it)."""
+    g = torch.Generator().manual_seed(7)
+    mf = torch.channels_last
+    low = torch.randn(2, cl, 9, 11, generator=g).to("cuda", dtype).contiguous(memory_format=mf)
+    skip = torch.randn(2 * frames, cs, 18, 22, generator=g)
+    skip[1, 3, 4, 5] = float("nan")
+    skip = skip.to("cuda", dtype).contiguous(memory_format=mf)
+    fast = upsample_concat(low, skip, 2, frames, backend="native")
+    monkeypatch.setenv("PRIORMOTION_UPSAMPLE_CONCAT_SCALAR", "1")
+    slow = upsample_concat(low, skip, 2, frames, backend="native")
+    assert _same(fast, slow) and fast.isnan().any()
+    assert _same(fast.cpu(), upsample_concat_reference(low.cpu(), skip.cpu(), 2, frames))

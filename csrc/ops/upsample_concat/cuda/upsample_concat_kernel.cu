@@ -14,6 +14,8 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <cstdint>
+#include <cstdlib>
 
 #include "ops/upsample_concat/upsample_concat.h"
 
@@ -49,6 +51,51 @@ __global__ void upsample_concat_kernel(const T* __restrict__ low, const T* __res
   }
 }
 
+// The fast path (the STPN decoder's shapes: Cl and Cs multiples of 8 halves / 4 floats): one
+// thread per 16-byte vector of an output pixel's channels, 32-bit index arithmetic. The kernel
+// suite had the scalar kernel at 59.5 us for the 8_1 input (H100), 5.6x its 10.6 us memory floor,
+// behind torch.compile's 39 us. Element for element the same operations as the scalar kernel.
+template <typename T>
+__global__ void upsample_concat_vec_kernel(const T* __restrict__ low, const T* __restrict__ skip,
+                                           T* __restrict__ out, Shape p, int total_vectors) {
+  constexpr int N = 16 / sizeof(T);
+  const int Vl = static_cast<int>(p.Cl) / N, Vs = static_cast<int>(p.Cs) / N, V = Vl + Vs;
+  const int s = static_cast<int>(p.s), w = static_cast<int>(p.w), h = static_cast<int>(p.h);
+  const int W = w * s, H = h * s, frames = static_cast<int>(p.frames);
+  const int64_t frame_stride = static_cast<int64_t>(H) * W * p.Cs;
+  for (int i = blockIdx.x * blockDim.x + threadIdx.x; i < total_vectors; i += gridDim.x * blockDim.x) {
+    const int v = i % V, px = i / V;
+    const int x = px % W, y = (px / W) % H, b = px / (W * H);
+    uint4* dst = reinterpret_cast<uint4*>(out) + i;
+    if (v < Vl) {
+      *dst = __ldg(reinterpret_cast<const uint4*>(low) +
+                   (static_cast<int64_t>((b * h + y / s) * w + x / s) * Vl + v));
+      continue;
+    }
+    const uint4* src = reinterpret_cast<const uint4*>(skip) +
+                       (static_cast<int64_t>((b * frames * H + y) * W + x) * Vs + (v - Vl));
+    const uint4 first = __ldg(src);
+    const T* fe = reinterpret_cast<const T*>(&first);
+    float m[N];
+#pragma unroll
+    for (int j = 0; j < N; ++j) m[j] = static_cast<float>(fe[j]);
+    for (int t = 1; t < frames; ++t) {
+      const uint4 nv = __ldg(src + t * (frame_stride / N));
+      const T* ne = reinterpret_cast<const T*>(&nv);
+#pragma unroll
+      for (int j = 0; j < N; ++j) {
+        const float val = static_cast<float>(ne[j]);
+        m[j] = (m[j] != m[j] || m[j] > val) ? m[j] : val;  // torch.amax: NaN wins
+      }
+    }
+    uint4 o;
+    T* oe = reinterpret_cast<T*>(&o);
+#pragma unroll
+    for (int j = 0; j < N; ++j) oe[j] = static_cast<T>(m[j]);
+    *dst = o;
+  }
+}
+
 at::Tensor upsample_concat_cuda(const at::Tensor& low_in, const at::Tensor& skip_in,
                                 int64_t scale, int64_t skip_frames) {
   upsample_concat_detail::check_inputs(low_in, skip_in, scale, skip_frames);
@@ -63,10 +110,25 @@ at::Tensor upsample_concat_cuda(const at::Tensor& low_in, const at::Tensor& skip
   // Grid-stride loop: enough blocks to fill any current GPU, no device-property query needed.
   const int blocks = static_cast<int>(std::min<int64_t>((total + threads - 1) / threads, 8192));
   auto stream = c10::cuda::getCurrentCUDAStream();
+  const auto aligned = [](const at::Tensor& t) {
+    return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
+  };
+  const bool vec_ok = aligned(low) && aligned(skip) && aligned(out) &&
+                      std::max({low.numel(), skip.numel(), total}) < (int64_t{1} << 31) &&
+                      std::getenv("PRIORMOTION_UPSAMPLE_CONCAT_SCALAR") == nullptr;
   const auto launch = [&](auto tag) {
     using T = decltype(tag);
-    upsample_concat_kernel<T><<<blocks, threads, 0, stream>>>(
-        low.const_data_ptr<T>(), skip.const_data_ptr<T>(), out.mutable_data_ptr<T>(), p, total);
+    constexpr int64_t N = 16 / sizeof(T);
+    if (vec_ok && p.Cl % N == 0 && p.Cs % N == 0) {
+      const int64_t vectors = total / N;
+      const int vblocks = static_cast<int>(std::min<int64_t>((vectors + threads - 1) / threads, 8192));
+      upsample_concat_vec_kernel<T><<<vblocks, threads, 0, stream>>>(
+          low.const_data_ptr<T>(), skip.const_data_ptr<T>(), out.mutable_data_ptr<T>(), p,
+          static_cast<int>(vectors));
+    } else {
+      upsample_concat_kernel<T><<<blocks, threads, 0, stream>>>(
+          low.const_data_ptr<T>(), skip.const_data_ptr<T>(), out.mutable_data_ptr<T>(), p, total);
+    }
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   switch (low.scalar_type()) {
