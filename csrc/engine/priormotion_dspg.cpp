@@ -2,7 +2,7 @@
 // DSpG of the PriorMotion engine, ported from priormotion_rt/models/dspg.py (deterministic: Z0 = mu
 // of p(Z | B_prior); log_sigma and the free latent head are not needed) with the runtime's plans
 // (frozen/dspg.py): BN-folded branches with fused residual add + ReLU, the SGRU rollout op, the FSD
-// as a 2x2 corner conv at 1/4 resolution + fsd_decode per step.
+// as a 2x2 corner conv at 1/4 resolution (on CUDA batched over steps) + fsd_decode per step.
 #include <ATen/TensorOperators.h>
 #include <ATen/ops/cat.h>
 #include <ATen/ops/rsub.h>
@@ -11,12 +11,15 @@
 #include <ATen/ops/zeros.h>
 #include <c10/util/Exception.h>
 
+#include <algorithm>
+
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
 
 namespace priormotion::engine::pm_detail {
 namespace {
 constexpr int64_t kUp = 4;  // the latent grid is 1/4 of the BEV grid
+constexpr int64_t kCornerMaps = 20;  // CUDA: hidden maps per batched FSD corner conv
 }
 
 DSpG::Branch DSpG::branch(Weights& w, const std::string& p, int64_t in, int64_t width,
@@ -104,8 +107,23 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   at::Tensor base = fsd_base_(features, false);  // (B, fsd, H, W), once per frame
   std::vector<at::Tensor> deltas;
   deltas.reserve(cfg_.out_seq_len);
-  for (int64_t s = 0; s < cfg_.out_seq_len; ++s)  // one step at a time: one corner map alive
-    deltas.push_back(ops::fsd_decode(fsd_corner_(hs.select(1, s), false), base, fsd_w2_, fsd_b2_, kUp));
+  if (features.is_cuda()) {
+    // The corner conv of many steps in one cuDNN call (step by step it was 20 launches of a
+    // 64 x 64 map each, too small to fill the GPU): the rollout buffer viewed as (Tf * B, hid,
+    // h, w) channels-last (no copy), whole steps per call, at most kCornerMaps maps (~86 MB of
+    // fp16 corners) alive at once; then one fsd_decode per step over its contiguous B maps.
+    const int64_t bsz = hs.size(0), maps_total = cfg_.out_seq_len * bsz;
+    const at::Tensor maps = hs.transpose(0, 1).flatten(0, 1);
+    const int64_t per_call = std::max<int64_t>(1, kCornerMaps / bsz) * bsz;
+    for (int64_t m0 = 0; m0 < maps_total; m0 += per_call) {
+      const at::Tensor corners = fsd_corner_(maps.narrow(0, m0, std::min(per_call, maps_total - m0)), false);
+      for (int64_t j = 0; j < corners.size(0); j += bsz)
+        deltas.push_back(ops::fsd_decode(corners.narrow(0, j, bsz), base, fsd_w2_, fsd_b2_, kUp));
+    }
+  } else {
+    for (int64_t s = 0; s < cfg_.out_seq_len; ++s)  // one step at a time: one corner map alive
+      deltas.push_back(ops::fsd_decode(fsd_corner_(hs.select(1, s), false), base, fsd_w2_, fsd_b2_, kUp));
+  }
   at::Tensor inc = at::stack(deltas, 1);  // (B, Tf, 2, H, W)
   // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads.
   at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
@@ -116,8 +134,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
 std::vector<std::string> DSpG::describe() const {
   return {"DSpG branches, latent mu, h0, latent_to_feature, refined heads (32->64 3x3 + "
           "block-diagonal 64->7 1x1): " + head1_.describe(),
-          "DSpG rollout: priormotion::sgru_rollout (Z0 halves once), FSD per step: 2x2 corner conv "
-          "of h_t at 1/4 resolution + priormotion::fsd_decode (phase pick + base + ReLU + 1x1)"};
+          "DSpG rollout: priormotion::sgru_rollout (Z0 halves once), FSD: 2x2 corner conv of h_t at "
+          "1/4 resolution (CUDA: up to 20 maps per call; CPU: per step) + priormotion::fsd_decode "
+          "per step (phase pick + base + ReLU + 1x1)"};
 }
 
 }  // namespace priormotion::engine::pm_detail
