@@ -109,7 +109,7 @@ class RVpE {
   double rho_ = 0.5;
   // LSTM in float32: input weight (4Hv, In), recurrent weight transposed (Hv, 4Hv), summed biases.
   at::Tensor lstm_wih_, lstm_whh_t_, lstm_b_;
-  at::Tensor lstm_whh_, lstm_bih_, lstm_bhh_;  // as stored, for at::lstm_cell on CUDA
+  at::Tensor lstm_bih_, lstm_bhh_;  // as stored, for ATen's fused LSTM gate kernel on CUDA
   LayerNorm pca_norm_q_, pca_norm_kv_;
   Linear pca_q_, pca_kv_, pca_out_;
 };
