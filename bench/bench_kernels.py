@@ -42,7 +42,7 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "bench")]
-from kernel_cases import (CASES, DEFAULT_DTYPES, DTYPES, NAMES, Case,  # noqa: E402,F401
+from kernel_cases import (CASES, DEFAULT_DTYPES, DTYPES, NAMES, Case, case_dtypes,  # noqa: E402,F401
                           Unavailable, _raise, build, impl_names)
 
 from priormotion_rt import kernel_report as KR  # noqa: E402
@@ -276,7 +276,7 @@ def run(threads: int = 2, repeats: int | None = None, quick: bool = False, devic
     rows: list[dict] = []
     try:
         for key in keys:
-            for dtype in dtypes:
+            for dtype in case_dtypes(key, dtypes):
                 t0 = time.perf_counter()
                 try:
                     case = build(key, dtype, dev)

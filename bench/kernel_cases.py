@@ -25,6 +25,7 @@ from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
 from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference,  # noqa: E402
+                                lstm_final_state, lstm_final_state_reference,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
                                 upsample_concat_reference, voxel_scatter, voxel_scatter_reference)
@@ -36,8 +37,9 @@ NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "ssa_shift0": "window_attention.ssa", "ssa_shift4": "window_attention.ssa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
-         "layer_norm_rows": "layer_norm_rows"}
+         "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state"}
 CASES = tuple(NAMES)
+CASE_DTYPES = {"lstm_final_state": ("fp32",)}  # ops with fewer dtypes than the suite's
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
 
 
@@ -61,9 +63,16 @@ class Case:
         return NAMES[self.key]
 
 
+def case_dtypes(key: str, dtypes) -> tuple[str, ...]:
+    """The requested dtypes the case exists in."""
+    return tuple(d for d in dtypes if d in CASE_DTYPES.get(key, dtypes))
+
+
 def impl_names(key: str) -> tuple[str, ...]:
     """The implementations a case is benchmarked with (statically: pytest parametrises on it)."""
     base = ("ours", "torch_eager", "torch_compile")
+    if key == "lstm_final_state":
+        return base + ("torch_lstm",)
     return base + (SDPA if NAMES[key].startswith("window_attention.") else ())
 
 
@@ -245,6 +254,37 @@ def build_layer_norm_rows(dtype: str, dev: torch.device) -> Case:
     return Case("layer_norm_rows", f"TSA tokens {rows} x {c}", nbytes, flops,
                 (layer_norm_rows_reference, (x, w, b, 1e-5)), {"ours": ours},
                 tol=1e-5 if dtype == "fp32" else 1e-2)
+
+
+def build_lstm_final_state(dtype: str, dev: torch.device) -> Case:
+    """PriorMotion's instance LSTM at batch 1: 64 instances x 20 steps, 15 inputs, 64 hidden;
+    against the reference's step loop and torch's own nn.LSTM (cuDNN on CUDA, oneDNN on the CPU)."""
+    if dtype != "fp32":
+        raise Unavailable("lstm_final_state is float32 only")
+    n, t, i, h = 64, 20, 15, 64
+    g = torch.Generator().manual_seed(6)
+    x = torch.randn(n, t, i, generator=g).to(dev)
+    w = [((torch.rand(*s, generator=g) * 2 - 1) / h ** 0.5).to(dev)
+         for s in [(4 * h, i), (4 * h, h), (4 * h,), (4 * h,)]]
+    lstm = torch.nn.LSTM(i, h, batch_first=True).to(dev)
+    with torch.no_grad():
+        for p, v in zip([lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0, lstm.bias_hh_l0], w):
+            p.copy_(v)
+
+    def ours():
+        _need_kernel("lstm_final_state", dev)
+        return lambda: lstm_final_state(x, *w, backend="native")
+
+    def torch_lstm():
+        def run():
+            _, (hn, cn) = lstm(x)
+            return hn[0], cn[0]
+        return run
+
+    nbytes, flops = KR.lstm_final_state_cost(n, t, i, h)
+    return Case("lstm_final_state", f"{n} rows x {t} steps, I {i}, H {h}", nbytes, flops,
+                (lstm_final_state_reference, (x, *w)), {"ours": ours, "torch_lstm": torch_lstm},
+                tol=1e-5)
 
 
 def build(key: str, dtype: str, dev: torch.device) -> Case:

@@ -36,7 +36,7 @@ ROUNDS = int(os.environ.get("PMRT_BENCH_ROUNDS", "100"))
 WARMUP = 10
 COMPILE_MODE = "max-autotune" if DEVICE.type == "cuda" else "default"
 # Consecutive parameters share a case (same key and dtype), so a one-entry cache suffices.
-PARAMS = [(k, d, i) for k in K.CASES for d in DTYPES for i in K.impl_names(k)]
+PARAMS = [(k, d, i) for k in K.CASES for d in K.case_dtypes(k, DTYPES) for i in K.impl_names(k)]
 
 
 @functools.lru_cache(maxsize=1)

@@ -83,6 +83,13 @@ def layer_norm_rows_cost(rows: int, c: int, elem: int) -> tuple[int, int]:
     return 2 * rows * c * elem, 8 * rows * c
 
 
+def lstm_final_state_cost(n: int, t: int, i: int, h: int) -> tuple[int, int]:
+    """Reads x and the weights once and writes h and c (float32); 2 flops a multiply-add of the
+    gate products plus ~20 flops a hidden unit a step for the gate math."""
+    nbytes = 4 * (n * t * i + 4 * h * (i + h + 2) + 2 * n * h)
+    return nbytes, t * n * (2 * 4 * h * (i + h) + 20 * h)
+
+
 def floor_ms(nbytes: int, flops: int, dtype: str, peaks: dict | None) -> tuple[float | None, str]:
     """Roofline floor in ms and what bounds it ("memory" / "compute"), or (None, "") off-table."""
     if not peaks:

@@ -107,9 +107,8 @@ class RVpE {
   std::vector<AttentionBlock> ssa_;
   std::vector<at::Tensor> ssa_bias_;  // relative position bias tables, float32
   double rho_ = 0.5;
-  // LSTM in float32: input weight (4Hv, In), recurrent weight transposed (Hv, 4Hv), summed biases.
-  at::Tensor lstm_wih_, lstm_whh_t_, lstm_b_;
-  at::Tensor lstm_bih_, lstm_bhh_;  // as stored, for ATen's fused LSTM gate kernel on CUDA
+  // LSTM in float32, as stored: weights (4Hv, In), (4Hv, Hv), biases (4Hv,) (ops::lstm_final_state).
+  at::Tensor lstm_wih_, lstm_whh_, lstm_bih_, lstm_bhh_;
   LayerNorm pca_norm_q_, pca_norm_kv_;
   Linear pca_q_, pca_kv_, pca_out_;
 };

@@ -3,23 +3,18 @@
 // frozen/rvpe.py plans). Shapes: B batch, H x W grid, h = H/4, w = W/4, Tf steps, D pattern
 // channels, N = B*h*w cells, Nins instances.
 #include <ATen/TensorOperators.h>
-#include <ATen/ops/addmm.h>
 #include <ATen/ops/arange.h>
 #include <ATen/ops/avg_pool2d.h>
 #include <ATen/ops/cat.h>
 #include <ATen/ops/cumsum.h>
 #include <ATen/ops/floor_divide.h>
 #include <ATen/ops/linear.h>
-#include <ATen/ops/_thnn_fused_lstm_cell.h>
-#include <ATen/ops/mm.h>
 #include <ATen/ops/max_pool2d.h>
 #include <ATen/ops/remainder.h>
 #include <ATen/ops/rsub.h>
-#include <ATen/ops/sigmoid.h>
 #include <ATen/ops/softmax.h>
 #include <ATen/ops/sort.h>
 #include <ATen/ops/stack.h>
-#include <ATen/ops/tanh.h>
 #include <ATen/ops/where.h>
 #include <ATen/ops/zeros.h>
 #include <c10/util/Exception.h>
@@ -83,8 +78,7 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   const int64_t in = 2 * nc + cfg.num_classes + 2;
   const std::string l = p + "instances.lstm.";
   lstm_wih_ = w.at(l + "weight_ih_l0", {4 * hv, in}).to(t.device, at::kFloat).contiguous();
-  lstm_whh_t_ = w.at(l + "weight_hh_l0", {4 * hv, hv}).to(at::kFloat).t().contiguous().to(t.device);
-  lstm_b_ = (w.f64(l + "bias_ih_l0", {4 * hv}) + w.f64(l + "bias_hh_l0", {4 * hv})).to(t.device, at::kFloat);
+  lstm_whh_ = w.at(l + "weight_hh_l0", {4 * hv, hv}).to(t.device, at::kFloat).contiguous();
   lstm_bih_ = w.at(l + "bias_ih_l0", {4 * hv}).to(t.device, at::kFloat);
   lstm_bhh_ = w.at(l + "bias_hh_l0", {4 * hv}).to(t.device, at::kFloat);
   bf_down_ = conv(w.fold(p + "bf_down.0", p + "bf_down.1", {d, cfg.feature_channels, kDown, kDown}),
@@ -153,33 +147,10 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
                           disp.mean(3)},
                          -1)
                      .reshape({b * n_ins, tf, 2 * nc + ncls + 2});
-  // nn.LSTM (one layer, gates i, f, g, o), float32, step by step (graph-capturable).
-  const int64_t hv = lstm_whh_t_.size(0);
-  at::Tensor h = at::zeros({b * n_ins, hv}, x.options()), c = at::zeros_like(h);
-  if (x.is_cuda()) {
-    // What at::lstm_cell does per step (the input and hidden products, then ATen's fused gate
-    // kernel with both biases), with the input product of all Tf steps as one GEMM up front:
-    // 2 launches a step instead of 3. Step-major, so each step's gates are a contiguous slice.
-    const int64_t bn = b * n_ins;
-    const at::Tensor xg = at::linear(x.transpose(0, 1).reshape({tf * bn, x.size(2)}), lstm_wih_)
-                              .view({tf, bn, 4 * hv});
-    for (int64_t s = 0; s < tf; ++s) {
-      auto cell = at::_thnn_fused_lstm_cell(xg.select(0, s), at::mm(h, lstm_whh_t_), c, lstm_bih_,
-                                            lstm_bhh_);
-      h = std::get<0>(cell);
-      c = std::get<1>(cell);
-    }
-    return h.view({b, n_ins, hv});
-  }
-  // CPU: the input product of all steps at once (both biases), then addmm + gate math per step.
-  at::Tensor xw = at::linear(x.reshape({b * n_ins * tf, x.size(2)}), lstm_wih_, lstm_b_)
-                      .view({b * n_ins, tf, -1});  // (B*Nins, Tf, 4Hv)
-  for (int64_t s = 0; s < tf; ++s) {
-    auto g = at::addmm(xw.select(1, s), h, lstm_whh_t_).chunk(4, 1);
-    c = at::sigmoid(g[1]) * c + at::sigmoid(g[0]) * at::tanh(g[2]);
-    h = at::sigmoid(g[3]) * at::tanh(c);
-  }
-  return h.view({b, n_ins, hv});
+  // nn.LSTM (one layer, gates i, f, g, o), float32 (graph-capturable): the op runs all Tf steps
+  // in one CUDA launch; on the CPU it is the input GEMM of all steps, then addmm + gates per step.
+  const at::Tensor h = std::get<0>(ops::lstm_final_state(x, lstm_wih_, lstm_whh_, lstm_bih_, lstm_bhh_));
+  return h.view({b, n_ins, h.size(1)});
 }
 
 // x + proj(attn) then + fc2(GELU(fc1(LN2(.)))): both residual adds fused into the linears.
@@ -263,8 +234,8 @@ std::vector<std::string> RVpE::describe() const {
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
   r.push_back("RVpE instances: float32 peak score + stable at::sort top-k (fixed size, no host "
-              "sync) + gathers; LSTM in float32: one input GEMM for all steps, then per step the "
-              "hidden GEMM + gates (CUDA: ATen's fused LSTM gate kernel)");
+              "sync) + gathers; LSTM in float32: priormotion::lstm_final_state (CUDA: all steps in "
+              "one kernel; CPU: one input GEMM, then addmm + gates per step)");
   return r;
 }
 

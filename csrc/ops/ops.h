@@ -98,4 +98,10 @@ at::Tensor phase_shuffle(const at::Tensor& corners, int64_t scale);
 at::Tensor layer_norm_rows(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias,
                            double eps);
 
+// One nn.LSTM layer (gates i, f, g, o; zero initial state) over T steps, float32: x (N, T, I),
+// w_ih (4H, I), w_hh (4H, H), b_ih and b_hh (4H,) -> the last (h, c), each (N, H).
+std::tuple<at::Tensor, at::Tensor> lstm_final_state(const at::Tensor& x, const at::Tensor& w_ih,
+                                                    const at::Tensor& w_hh, const at::Tensor& b_ih,
+                                                    const at::Tensor& b_hh);
+
 }  // namespace priormotion::ops

@@ -4,6 +4,7 @@ Python wrapper choosing native vs the plain PyTorch reference (`backend="auto"|"
 and a `<name>_reference` function that is the test oracle and the definition of its semantics."""
 from .fsd_decode import fsd_corner_weight, fsd_decode, fsd_decode_reference
 from .layer_norm_rows import layer_norm_rows, layer_norm_rows_reference
+from .lstm_final_state import lstm_final_state, lstm_final_state_reference
 from .motion_postprocess import motion_postprocess, motion_postprocess_reference
 from .occupancy_conv import occupancy_conv, occupancy_conv_reference
 from .phase_shuffle import phase_shuffle, phase_shuffle_reference
@@ -21,4 +22,5 @@ __all__ = ["motion_postprocess", "motion_postprocess_reference", "voxel_scatter"
            "window_attention_ssa", "window_attention_pca", "upsample_concat", "fsd_decode",
            "fsd_decode_reference", "fsd_corner_weight", "occupancy_conv",
            "occupancy_conv_reference", "phase_shuffle", "phase_shuffle_reference",
-           "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference"]
+           "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",
+           "lstm_final_state", "lstm_final_state_reference"]

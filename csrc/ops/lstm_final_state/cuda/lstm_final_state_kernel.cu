@@ -1,0 +1,181 @@
+// SPDX-License-Identifier: Apache-2.0
+// CUDA kernel of lstm_final_state: the whole recurrence in one launch.
+//
+// Step by step through cuBLAS, PriorMotion's instance LSTM (N = 64 rows a sample, T = 20, I = 15,
+// H = 64) is 20 hidden GEMMs of (64 x 64) x (64 x 256) that each take a split-K SIMT kernel and
+// its reduction, plus 20 gate kernels: ~7 us a step in the H200 profile for ~1 MFLOP of work.
+// Here a block owns kRows rows for all T steps and has one thread per gate column j (4H threads):
+// thread j keeps W_hh[j, :] in registers and W_ih^T in shared memory, and per step computes
+// gate j of its kRows rows (bias + x_t . W_ih[j] + h_{t-1} . W_hh[j], float32 FMAs in k order);
+// then thread (r, u) applies the gate math to hidden unit u of row r and keeps c in a register.
+// h_{t-1} and x_t are read from shared memory as broadcasts. Two barriers a step.
+//
+// Shapes outside the instantiations (H not in {16, 32, 64}, or W_ih^T over 48 KB of shared
+// memory) take the composite path: the input product of all steps as one GEMM, then per step the
+// hidden GEMM and ATen's fused LSTM gate kernel.
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/_thnn_fused_lstm_cell.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/linear.h>
+#include <ATen/ops/mm.h>
+#include <ATen/ops/zeros.h>
+#include <ATen/ops/zeros_like.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <torch/library.h>
+
+#include "ops/lstm_final_state/lstm_final_state.h"
+
+namespace priormotion {
+namespace {
+
+constexpr int kRows = 4;                  // rows per block: kRows * H <= 4H threads update cells
+constexpr int kMaxSmemBytes = 48 * 1024;  // W_ih^T + the per-step staging, without the opt-in
+
+__device__ __forceinline__ float sigmoid_f(float v) { return 1.0f / (1.0f + expf(-v)); }
+
+// Shared memory: wih_t [I][4H] (thread j reads column j: consecutive threads, consecutive words),
+// h [kRows][H], x [kRows][I], gates [kRows][4H].
+template <int H>
+__global__ void __launch_bounds__(4 * H)
+    lstm_final_state_kernel(const float* __restrict__ x, const float* __restrict__ w_ih,
+                            const float* __restrict__ w_hh, const float* __restrict__ b_ih,
+                            const float* __restrict__ b_hh, float* __restrict__ h_out,
+                            float* __restrict__ c_out, int n, int t_steps, int in) {
+  constexpr int G = 4 * H;
+  extern __shared__ float smem[];
+  float* wih_t = smem;              // in * G
+  float* hs = wih_t + in * G;       // kRows * H
+  float* xs = hs + kRows * H;       // kRows * in
+  float* gs = xs + kRows * in;      // kRows * G
+  const int j = threadIdx.x;        // gate column
+  const int row0 = blockIdx.x * kRows;
+  const int rows = min(kRows, n - row0);
+
+  float w[H];
+#pragma unroll
+  for (int k = 0; k < H; ++k) w[k] = w_hh[static_cast<int64_t>(j) * H + k];
+  // Both biases summed in float64 and rounded once, as the CPU kernel does.
+  const float bias = static_cast<float>(static_cast<double>(b_ih[j]) + static_cast<double>(b_hh[j]));
+  for (int e = j; e < in * G; e += G) {  // transpose W_ih (G, in) into wih_t (in, G)
+    const int k = e / G, col = e % G;
+    wih_t[e] = w_ih[static_cast<int64_t>(col) * in + k];
+  }
+  for (int e = j; e < kRows * H; e += G) hs[e] = 0.0f;
+  // The cell update's thread mapping: thread (r, u) = (j / H, j % H) owns c[r][u].
+  const int ur = j / H, uu = j % H;
+  float c = 0.0f;
+
+  for (int s = 0; s < t_steps; ++s) {
+    for (int e = j; e < kRows * in; e += G) {  // x_t of this block's rows (0 past the last row)
+      const int r = e / in, k = e % in;
+      xs[e] = r < rows ? x[(static_cast<int64_t>(row0 + r) * t_steps + s) * in + k] : 0.0f;
+    }
+    __syncthreads();  // xs and h_{t-1} visible (and the previous step's gates consumed)
+    float acc[kRows];
+#pragma unroll
+    for (int r = 0; r < kRows; ++r) acc[r] = bias;
+    for (int k = 0; k < in; ++k) {
+      const float wk = wih_t[k * G + j];
+#pragma unroll
+      for (int r = 0; r < kRows; ++r) acc[r] = fmaf(xs[r * in + k], wk, acc[r]);
+    }
+#pragma unroll
+    for (int k = 0; k < H; k += 4) {
+#pragma unroll
+      for (int r = 0; r < kRows; ++r) {
+        const float4 hv = *reinterpret_cast<const float4*>(hs + r * H + k);
+        acc[r] = fmaf(hv.x, w[k], acc[r]);
+        acc[r] = fmaf(hv.y, w[k + 1], acc[r]);
+        acc[r] = fmaf(hv.z, w[k + 2], acc[r]);
+        acc[r] = fmaf(hv.w, w[k + 3], acc[r]);
+      }
+    }
+#pragma unroll
+    for (int r = 0; r < kRows; ++r) gs[r * G + j] = acc[r];
+    __syncthreads();  // every gate of the step written; h_{t-1} no longer read
+    if (ur < kRows) {  // kRows * H <= G: threads past it idle here (none for kRows = 4)
+      const float* g = gs + ur * G;
+      const float ig = sigmoid_f(g[uu]), fg = sigmoid_f(g[H + uu]);
+      const float gg = tanhf(g[2 * H + uu]), og = sigmoid_f(g[3 * H + uu]);
+      c = fg * c + ig * gg;
+      hs[ur * H + uu] = og * tanhf(c);
+    }
+  }
+  if (ur < kRows && ur < rows) {
+    const int64_t o = static_cast<int64_t>(row0 + ur) * H + uu;
+    h_out[o] = hs[ur * H + uu];  // this thread wrote it: no barrier needed
+    c_out[o] = c;
+  }
+}
+
+size_t smem_bytes(int64_t H, int64_t in) {
+  return static_cast<size_t>(in * 4 * H + kRows * H + kRows * in + kRows * 4 * H) * sizeof(float);
+}
+
+bool fused_supported(int64_t H, int64_t in) {
+  return (H == 16 || H == 32 || H == 64) && smem_bytes(H, in) <= kMaxSmemBytes;
+}
+
+// Shapes the kernel does not instantiate: the step-by-step ATen composite (graph-capturable).
+std::tuple<at::Tensor, at::Tensor> composite(const at::Tensor& x, const at::Tensor& w_ih,
+                                             const at::Tensor& w_hh, const at::Tensor& b_ih,
+                                             const at::Tensor& b_hh, int64_t H) {
+  const int64_t n = x.size(0), t = x.size(1), in = x.size(2);
+  at::Tensor h = at::zeros({n, H}, x.options()), c = at::zeros_like(h);
+  const at::Tensor xg =
+      at::linear(x.transpose(0, 1).reshape({t * n, in}), w_ih).view({t, n, 4 * H});
+  const at::Tensor whh_t = w_hh.t();
+  for (int64_t s = 0; s < t; ++s) {
+    auto cell = at::_thnn_fused_lstm_cell(xg.select(0, s), at::mm(h, whh_t), c, b_ih, b_hh);
+    h = std::get<0>(cell);
+    c = std::get<1>(cell);
+  }
+  return {h.contiguous(), c.contiguous()};
+}
+
+std::tuple<at::Tensor, at::Tensor> lstm_final_state_cuda(const at::Tensor& x_in,
+                                                         const at::Tensor& w_ih_in,
+                                                         const at::Tensor& w_hh_in,
+                                                         const at::Tensor& b_ih_in,
+                                                         const at::Tensor& b_hh_in) {
+  const int64_t H = lstm_final_state_detail::check_inputs(x_in, w_ih_in, w_hh_in, b_ih_in, b_hh_in);
+  TORCH_CHECK(x_in.is_cuda(), "x must be a CUDA tensor here, got ", describe(x_in));
+  c10::cuda::CUDAGuard guard(x_in.device());
+  const int64_t n = x_in.size(0), t = x_in.size(1), in = x_in.size(2);
+  if (n == 0 || t == 0) {
+    at::Tensor h = at::zeros({n, H}, x_in.options());
+    return {h, at::zeros_like(h)};
+  }
+  if (!fused_supported(H, in) || n > (int64_t{1} << 30) || t > (int64_t{1} << 30) ||
+      n * t * in > (int64_t{1} << 40))
+    return composite(x_in, w_ih_in, w_hh_in, b_ih_in, b_hh_in, H);
+  const at::Tensor x = x_in.contiguous(), w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
+  const at::Tensor b_ih = b_ih_in.contiguous(), b_hh = b_hh_in.contiguous();
+  at::Tensor h = at::empty({n, H}, x.options()), c = at::empty({n, H}, x.options());
+  const int blocks = static_cast<int>((n + kRows - 1) / kRows);
+  const size_t smem = smem_bytes(H, in);
+  auto stream = c10::cuda::getCurrentCUDAStream();
+  const auto launch = [&](auto h_tag) {
+    constexpr int Hc = decltype(h_tag)::value;
+    lstm_final_state_kernel<Hc><<<blocks, 4 * Hc, smem, stream>>>(
+        x.const_data_ptr<float>(), w_ih.const_data_ptr<float>(), w_hh.const_data_ptr<float>(),
+        b_ih.const_data_ptr<float>(), b_hh.const_data_ptr<float>(), h.mutable_data_ptr<float>(),
+        c.mutable_data_ptr<float>(), static_cast<int>(n), static_cast<int>(t),
+        static_cast<int>(in));
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  };
+  switch (H) {
+    case 16: launch(std::integral_constant<int, 16>{}); break;
+    case 32: launch(std::integral_constant<int, 32>{}); break;
+    default: launch(std::integral_constant<int, 64>{}); break;  // fused_supported admits 16/32/64
+  }
+  return {h, c};
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(priormotion, CUDA, m) { m.impl("lstm_final_state", &lstm_final_state_cuda); }
+
+}  // namespace priormotion
