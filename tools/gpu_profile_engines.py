@@ -8,6 +8,11 @@ launch gaps). The sum of kernel times against the graph replay says how far the 
 kernel-bound: a replay close to the sum means fewer or faster kernels are the lever, not launches.
 
     python tools/gpu_profile_engines.py [--precision fp16] [--top 25] [--models priormotion,motionnet]
+                                        [--ops 30]
+
+--ops N adds the N operators (ATen's and ours, as the engine's C++ calls them through the
+dispatcher) with the most GPU time of their own kernels, grouped by input shapes: which call an
+anonymous row of the kernel table (an elementwise add, a copy) belongs to.
 """
 import argparse
 import collections
@@ -40,6 +45,7 @@ def main() -> None:
     ap.add_argument("--precision", default="fp16")
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--models", default="priormotion,motionnet")
+    ap.add_argument("--ops", type=int, default=0, help="also list the top N operators by shape")
     a = ap.parse_args()
     bev = (torch.rand(1, 5, 256, 256, 13, generator=torch.Generator().manual_seed(0)) < 0.01).cuda()
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, {a.precision}, batch 1, 256 x 256")
@@ -66,6 +72,21 @@ def main() -> None:
             print(f"{'ms':>8} {'%':>5} {'count':>5}  kernel")
             for k, (c, d) in sorted(by.items(), key=lambda kv: -kv[1][1])[:a.top]:
                 print(f"{d:8.3f} {100 * d / max(total, 1e-9):5.1f} {c:5d}  {k[:110]}")
+            if a.ops:
+                print_ops(eager, bev, a.ops)
+
+
+def print_ops(eager, bev, top: int) -> None:
+    """Operators by the GPU time of their own kernels, per input shapes."""
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA], record_shapes=True) as prof:
+        eager.run_frame(bev)
+        torch.cuda.synchronize()
+    rows = [e for e in prof.key_averages(group_by_input_shape=True) if e.self_device_time_total > 0]
+    rows.sort(key=lambda e: -e.self_device_time_total)
+    print(f"{'ms':>8} {'count':>5}  operator  input shapes")
+    for e in rows[:top]:
+        shapes = str(e.input_shapes)
+        print(f"{e.self_device_time_total / 1e3:8.3f} {e.count:5d}  {e.key}  {shapes[:150]}")
 
 
 if __name__ == "__main__":
