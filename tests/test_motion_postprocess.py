@@ -42,6 +42,39 @@ def test_non_contiguous_inputs(device):
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
 
 
+def _engine_layout(b, t, h, w, dtype, seed, pad=7):
+    """Increments as the engines hand them over: a channel slice of one channels-last head output
+    (per cell the 2T values contiguous, cell stride 2T + pad), logits slices of the same tensor."""
+    g = torch.Generator().manual_seed(seed)
+    c = 5 + 2 * t + 2 + pad
+    y = torch.randn(b, c, h, w, generator=g).to(dtype).to(memory_format=torch.channels_last)
+    y[:, 5:5 + 2 * t] *= 0.6 / t
+    return y[:, 5:5 + 2 * t].unflatten(1, (t, 2)), y[:, :5], y[:, 5 + 2 * t:7 + 2 * t]
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("layout", ["engine", "planar"])
+@pytest.mark.parametrize("shape", [(1, 20, 5, 64), (2, 20, 3, 37), (1, 7, 4, 16), (1, 1, 2, 48)])
+def test_vector_groups_match_reference_exactly(dtype, layout, shape):
+    """Rows wide enough for the CPU kernel's 16-cell vector groups (plus scalar tails), in the
+    engines' cell-major layout and the planar one, with NaN, inf and exact-threshold cells among
+    the groups: the same bits as the reference."""
+    b, t, h, w = shape
+    inc, cls, st = _engine_layout(b, t, h, w, dtype, seed=w + t)
+    if layout == "planar":
+        inc, cls, st = inc.contiguous(), cls.contiguous(), st.contiguous()
+    inc[0, t // 2, 0, 0, 3] = float("nan")
+    inc[0, 0, 1, 1, 17 % w] = float("inf")
+    inc[0, :, :, 1, 2] = 0.0
+    inc[0, 0, 0, 1, 2] = 0.25  # |d| == threshold (exact in every dtype): not kept
+    st[0, 1, 1, 2], st[0, 0, 1, 2] = 5.0, -5.0
+    cls[0, 1, 1, 2], cls[0, 0, 1, 2] = 5.0, -5.0
+    disp, keep = motion_postprocess(inc, cls, st, 0.25, backend="native")
+    rdisp, rkeep = motion_postprocess_reference(inc, cls, st, 0.25)
+    assert torch.equal(keep, rkeep) and torch.equal(disp, rdisp)
+    assert not keep[0, 0, 3] and not keep[0, 1, 2] and keep.any()
+
+
 def test_rules_on_crafted_cells():
     # Cell 0 kept; 1 static; 2 background; 3 |d| == 0.2 exactly -> not kept (<= threshold masks);
     # 4 tie in state logits -> argmax 0 = static; 5 NaN class logit at index 0 -> background.
