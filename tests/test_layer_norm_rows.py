@@ -43,12 +43,17 @@ def test_matches_float64(device, dtype, shape, weights_in_x_dtype):
     assert err <= max(TOL[dtype], 2 * ref_err), (err, ref_err)
 
 
-def test_cpu_equals_the_reference_and_aten():
-    x, w, b = _case((64, 20, 64), seed=1)
-    x, w, b = x.float(), w.float(), b.float()
-    out = layer_norm_rows(x, w, b, 1e-5, backend="native")
-    assert torch.equal(out, layer_norm_rows_reference(x, w, b, 1e-5))
-    assert torch.equal(out, F.layer_norm(x, (64,), w, b, 1e-5))
+@pytest.mark.parametrize("dtype", list(TOL))
+@pytest.mark.parametrize("c", [16, 32, 48, 128, 200, 256, 257])
+def test_cpu_row_widths(dtype, c):
+    """The CPU kernel's widths: unrolled (1, 2, 4, 8 vectors), the generic one (3 and 13 vectors,
+    a masked last one) and ATen's fallback past 256: each within twice the reference's error."""
+    x, w, b = _case((37, c), seed=c, shift=-2.0)
+    truth = F.layer_norm(x, (c,), w, b, 1e-5)
+    out = layer_norm_rows(x.to(dtype), w.float(), b.float(), 1e-5, backend="native")
+    ref = layer_norm_rows_reference(x.to(dtype), w.float(), b.float(), 1e-5)
+    err = (out.double() - truth).abs().max().item()
+    assert err <= max(TOL[dtype], 2 * (ref.double() - truth).abs().max().item()), err
 
 
 @pytest.mark.parametrize("device", DEVICES)

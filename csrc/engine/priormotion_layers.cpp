@@ -6,7 +6,6 @@
 #include <ATen/core/dispatch/Dispatcher.h>
 #include <ATen/ops/einsum.h>
 #include <ATen/ops/gelu.h>
-#include <ATen/ops/layer_norm.h>
 #include <ATen/ops/linear.h>
 #include <ATen/ops/sqrt.h>
 #include <ATen/ops/zeros.h>
@@ -66,9 +65,9 @@ LayerNorm::LayerNorm(Weights& w, const std::string& prefix, int64_t channels, co
       bias(w.at(prefix + ".bias", {channels}).to(t.device, t.dtype)) {}
 
 at::Tensor LayerNorm::operator()(const at::Tensor& x) const {
-  // CUDA: a warp per row (ATen's kernel gives PriorMotion's short 64-channel rows a block each).
-  if (x.is_cuda()) return ops::layer_norm_rows(x, weight, bias, 1e-5);
-  return at::layer_norm(x, {weight.size(0)}, weight, bias, 1e-5);
+  // CUDA: a warp per row (ATen's kernel gives PriorMotion's short 64-channel rows a block each);
+  // CPU: a row in AVX-512 registers (ATen's took 2-3x as long).
+  return ops::layer_norm_rows(x, weight, bias, 1e-5);
 }
 
 AttentionBlock::AttentionBlock(Weights& w, const std::string& p, int64_t c, int64_t hidden,

@@ -148,7 +148,7 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
                          -1)
                      .reshape({b * n_ins, tf, 2 * nc + ncls + 2});
   // nn.LSTM (one layer, gates i, f, g, o), float32 (graph-capturable): the op runs all Tf steps
-  // in one CUDA launch; on the CPU it is the input GEMM of all steps, then addmm + gates per step.
+  // in one CUDA launch; on the CPU it is ATen's LSTM layer.
   const at::Tensor h = std::get<0>(ops::lstm_final_state(x, lstm_wih_, lstm_whh_, lstm_bih_, lstm_bhh_));
   return h.view({b, n_ins, h.size(1)});
 }
@@ -230,12 +230,12 @@ std::vector<std::string> RVpE::describe() const {
               (tsa_.qkv.onednn() ? "oneDNN prepacked (mkldnn::_linear_pointwise, GELU/residual "
                                    "post-ops)"
                                  : (cpu ? "at::linear" : "at::linear (cuBLAS)")) +
-              (cpu ? "; LayerNorm at::layer_norm" : "; LayerNorm priormotion::layer_norm_rows"));
+              "; LayerNorm priormotion::layer_norm_rows");
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
   r.push_back("RVpE instances: float32 peak score + stable at::sort top-k (fixed size, no host "
               "sync) + gathers; LSTM in float32: priormotion::lstm_final_state (CUDA: all steps in "
-              "one kernel; CPU: one input GEMM, then addmm + gates per step)");
+              "one kernel; CPU: ATen's LSTM layer)");
   return r;
 }
 

@@ -8,7 +8,8 @@ x (..., C) float32/bfloat16/float16; weight, bias (C,) float32 or x's dtype; eps
 PriorMotion's token blocks (TSA over N * T = 81,920 rows of C = 64 at 256 x 256, Swin and PCA
 blocks) normalise short rows; ATen's CUDA LayerNorm gives each row a thread block and spent 27 us a
 call in the H200 profile (bench/results/nvidia-h200.md). The CUDA kernel gives each row a warp.
-On the CPU the op is ATen's LayerNorm on the float32 copy.
+On the CPU (AVX-512, C <= 256) a row is held in registers (ATen's CPU LayerNorm took 2-3x as
+long on these rows); otherwise the op is ATen's LayerNorm on the float32 copy.
 """
 from __future__ import annotations
 
