@@ -10,6 +10,7 @@
 #include <ATen/ops/floor_divide.h>
 #include <ATen/ops/linear.h>
 #include <ATen/ops/max_pool2d.h>
+#include <ATen/ops/mean.h>
 #include <ATen/ops/remainder.h>
 #include <ATen/ops/rsub.h>
 #include <ATen/ops/softmax.h>
@@ -189,7 +190,13 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
                       .view({n * tf, d});
   at::Tensor qkv = tsa_.qkv(tsa_.norm1(x2)).view({n, tf, 3 * d});
   at::Tensor attn = ops::window_attention_tsa(qkv, cfg_.tsa_heads).reshape({n * tf, d});
-  at::Tensor f_m_global = attention_mlp(tsa_, x2, attn).view({n, tf, d}).mean(1);  // (B*h*w, D)
+  at::Tensor tokens = attention_mlp(tsa_, x2, attn).view({n, tf, d});
+  // The mean over time (B*h*w, D). On the CPU, ATen's bf16 mean first copies the whole
+  // (N, Tf, D) map to float32 (7 ms of a bf16 frame); a float32-accumulating mean rounded once
+  // gives the same values without the copy.
+  at::Tensor f_m_global = tokens.is_cpu() && dt != at::kFloat
+                              ? at::mean(tokens, {1}, false, at::kFloat).to(dt)
+                              : tokens.mean(1);
   // SSA: the 1x1 projection of [F_M_global, pooled C0/S0 probabilities] as a linear over cells,
   // then two Swin blocks on the (B, h, w, D) token map (the second shifted by window / 2).
   at::Tensor cs_pool = at::avg_pool2d(cs, {kDown, kDown}).to(dt).permute({0, 2, 3, 1}).reshape({n, ncs});
