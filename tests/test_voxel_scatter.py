@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -430,7 +432,9 @@ def test_voxelize_input_conversion():
     assert torch.equal(voxelize([p[::-1]]), ref)  # negative strides, read-only arrays
     ro = p.copy()
     ro.flags.writeable = False
-    assert torch.equal(voxelize([ro]), ref)
+    with warnings.catch_warnings():  # torch's read-only warning is ours to silence
+        warnings.simplefilter("error")
+        assert torch.equal(voxelize([ro]), ref)
     assert torch.equal(voxelize([p.astype(">f4")]), ref)
     tf = np.eye(4, dtype=np.float32)[None]  # any float dtype -> float64
     assert torch.equal(voxelize([p], tf), ref)

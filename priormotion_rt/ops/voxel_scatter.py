@@ -203,9 +203,12 @@ def _to_tensor(a, name: str, device) -> torch.Tensor:
             raise TypeError(f"{name} must be a numeric array, got dtype {a.dtype}")
         if not a.dtype.isnative or any(s < 0 for s in a.strides):
             a = np.array(a, dtype=a.dtype.newbyteorder("="))  # torch reads neither
-        with warnings.catch_warnings():  # read-only arrays: we never write through the view
-            warnings.simplefilter("ignore", UserWarning)
+        if a.flags.writeable:
             t = torch.from_numpy(a)
+        else:  # torch warns for read-only arrays: we never write through the view
+            with warnings.catch_warnings():  # (per frame and sweep: only where it is needed)
+                warnings.simplefilter("ignore", UserWarning)
+                t = torch.from_numpy(a)
     elif isinstance(a, torch.Tensor):
         t = a
     else:
