@@ -6,6 +6,7 @@
 #   bench     the kernel benchmark suite and the frame benchmarks
 #   e2e       bench/bench_e2e.py with $E2E_ARGS (its own --json under bench/out), JSON copied to $OUT
 #   profile   tools/gpu_profile_engines.py (an engine frame's kernels by GPU time), $PROFILE_ARGS
+#   breakdown tools/gpu_e2e_breakdown.py (an end-to-end frame's host time), both models, batch 1, 8
 # Several modes: MODE="test sanitize". Logs land in $OUT (at most 8 files come back, so logs are
 # grouped). Needs .fixtures/ (a copy of ../shared's conformance/ and data/) and .whl/ (wheels, used
 # only where a package is missing).
@@ -60,5 +61,12 @@ if [[ " $MODE " == *" e2e "* ]]; then
 fi
 if [[ " $MODE " == *" profile "* ]]; then
   timeout ${PROFILE_TIMEOUT:-120} python tools/gpu_profile_engines.py ${PROFILE_ARGS:-} 2>&1 | tee "$OUT/profile.txt" | grep -E "^==|^ +[0-9.]+ +[0-9.]+ +[0-9]+ " | head -${PROFILE_TAIL:-40}
+fi
+if [[ " $MODE " == *" breakdown "* ]]; then
+  for m in motionnet priormotion; do
+    for b in 1 8; do
+      timeout ${BREAKDOWN_TIMEOUT:-120} python tools/gpu_e2e_breakdown.py --model $m --batch $b --threads 16,4,1
+    done
+  done 2>&1 | tee "$OUT/breakdown.log" | grep -v Warning
 fi
 exit 0
