@@ -10,8 +10,8 @@ PriorMotion's instance encoder (`models/rvpe.py: InstanceEncoder`) runs it over 
 instances' 20-step trajectories (N = 64 B, T = 20, I = 15, H = 64) and keeps h_T (P_V). Step by step
 through cuBLAS that is 40 small GEMMs and 20 gate kernels (~0.14 ms in the H200 profile,
 bench/results/nvidia-h200.md); the CUDA kernel runs all steps in one launch (H in {16, 32, 64};
-other sizes take the step-by-step composite). On the CPU: the input product of all steps as one
-GEMM, then an addmm and the gate math per step.
+other sizes take the step-by-step composite). On the CPU: ATen's LSTM layer (oneDNN), 2.3x faster
+here than a step loop of one addmm and the gate math a step.
 """
 from __future__ import annotations
 
