@@ -146,6 +146,21 @@ def test_forms_and_strides_match_reference(device, form, storage, with_tf):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_many_sweeps_in_one_list(device):
+    """40 sweeps in one call (the engines voxelize a batch of 8 samples' 5 sweeps at once; the CUDA
+    kernel takes 16 a launch): frame i is sweep i alone, as 8 calls of 5 sweeps give, and as the
+    reference says."""
+    sweeps = [torch.from_numpy(cloud(400 + 37 * i, seed=i)) for i in range(40)]
+    tf = torch.from_numpy(random_poses(40, seed=3))
+    pts = [p.to(device) for p in sweeps]
+    whole = voxel_scatter(pts, None, 40, tf.to(device), backend="native")
+    parts = torch.cat([voxel_scatter(pts[i:i + 5], None, 5, tf[i:i + 5].to(device), backend="native")
+                       for i in range(0, 40, 5)])
+    assert whole.shape[0] == 40 and torch.equal(whole, parts)
+    assert torch.equal(whole.cpu(), voxel_scatter_reference(sweeps, None, 40, tf))
+
+
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("form", ["list", "indexed32"])
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("dtype", OUT_DTYPES)
