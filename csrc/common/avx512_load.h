@@ -12,6 +12,13 @@
 
 namespace priormotion::avx512 {
 
+// Whether this CPU runs the AVX-512 F/BW/VL kernels that use these loads (checked once).
+inline bool supported() {
+  static const bool ok = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+                         __builtin_cpu_supports("avx512vl");
+  return ok;
+}
+
 PM_LOAD16_INLINE __m512 load16(const float* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, p); }
 // bf16 -> fp32: the 16 bits become the high half of the fp32 word.
 PM_LOAD16_INLINE __m512 load16(const c10::BFloat16* p, __mmask16 m) {

@@ -29,4 +29,13 @@ inline void check_inputs(const at::Tensor& x, const at::Tensor& weight, const at
   TORCH_CHECK(std::isfinite(eps) && eps >= 0, "eps must be finite and >= 0, got ", eps);
 }
 
+// The weight and bias a kernel reads, contiguous: as given when both are in x's dtype, else both
+// float32 (one weight type per kernel instantiation).
+inline std::pair<at::Tensor, at::Tensor> kernel_weights(const at::Tensor& x, const at::Tensor& weight,
+                                                        const at::Tensor& bias) {
+  if (weight.scalar_type() == x.scalar_type() && bias.scalar_type() == x.scalar_type())
+    return {weight.contiguous(), bias.contiguous()};
+  return {weight.to(at::kFloat).contiguous(), bias.to(at::kFloat).contiguous()};
+}
+
 }  // namespace priormotion::layer_norm_rows_detail

@@ -91,18 +91,13 @@ PM_FSD_TARGET void row_avx512(const Params& p, const T* corners, const T* base, 
   }
 }
 
-bool has_avx512() {
-  static const bool ok = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-                         __builtin_cpu_supports("avx512vl");
-  return ok;
-}
 #endif
 
 template <typename T>
 void run(const Params& p, const T* corners, const T* base, T* out) {
   bool vec = false;
 #ifdef PM_FSD_X86
-  vec = has_avx512() && p.K <= kMaxVecK;
+  vec = avx512::supported() && p.K <= kMaxVecK;
 #endif
   at::parallel_for(0, p.B * p.H, 4, [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {

@@ -34,12 +34,6 @@ namespace {
 #ifdef PM_LN_X86
 constexpr int kMaxVecs = 16;  // C <= 256: a row in 16 zmm registers
 
-bool has_avx512() {
-  static const bool ok = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-                         __builtin_cpu_supports("avx512vl");
-  return ok;
-}
-
 // Rows [r0, r1) of x (rows, C) -> y. NV = C / 16 rounded up, the last vector masked.
 template <int NV, typename T, typename Wt>
 PM_LN_TARGET void rows_avx512(const T* x, const Wt* w, const Wt* b, T* y, int64_t r0, int64_t r1,
@@ -98,14 +92,14 @@ at::Tensor layer_norm_rows_cpu(const at::Tensor& x_in, const at::Tensor& weight,
 #ifdef PM_LN_X86
   // rows_avx512<kMaxVecs> for the widths between the unrolled ones: correct for any C <= 256
   // (masked vectors past C load and store nothing).
-  if (has_avx512() && C <= 16 * kMaxVecs) {
+  if (avx512::supported() && C <= 16 * kMaxVecs) {
     const at::Tensor x = x_in.contiguous();
     at::Tensor y = at::empty(x.sizes(), x.options());
     const int64_t rows = x.numel() / C;
     if (rows == 0) return y;
-    const bool same = weight.scalar_type() == x.scalar_type() && bias.scalar_type() == x.scalar_type();
-    const at::Tensor w = same ? weight.contiguous() : weight.to(at::kFloat).contiguous();
-    const at::Tensor b = same ? bias.contiguous() : bias.to(at::kFloat).contiguous();
+    const auto wb = layer_norm_rows_detail::kernel_weights(x, weight, bias);
+    const at::Tensor &w = wb.first, &b = wb.second;
+    const bool same = w.scalar_type() == x.scalar_type();
     const auto go = [&](auto tag, auto wtag) {
       using T = decltype(tag);
       using Wt = decltype(wtag);

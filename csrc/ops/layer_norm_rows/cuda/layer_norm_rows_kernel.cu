@@ -62,10 +62,9 @@ at::Tensor layer_norm_rows_cuda(const at::Tensor& x_in, const at::Tensor& weight
               x_in.size(-1));
   c10::cuda::CUDAGuard guard(x_in.device());
   const at::Tensor x = x_in.contiguous();
-  // One weight dtype for the kernel: x's when both are, else float32.
-  const bool same = weight_in.scalar_type() == x.scalar_type() && bias_in.scalar_type() == x.scalar_type();
-  const at::Tensor w = same ? weight_in.contiguous() : weight_in.to(at::kFloat).contiguous();
-  const at::Tensor b = same ? bias_in.contiguous() : bias_in.to(at::kFloat).contiguous();
+  const auto wb = layer_norm_rows_detail::kernel_weights(x, weight_in, bias_in);
+  const at::Tensor &w = wb.first, &b = wb.second;
+  const bool same = w.scalar_type() == x.scalar_type();
   at::Tensor y = at::empty(x.sizes(), x.options());
   const int64_t C = x.size(-1), rows = x.numel() / C;
   if (rows == 0) return y;

@@ -18,6 +18,8 @@
 
 #if defined(__x86_64__)
 #include <immintrin.h>
+
+#include "common/avx512_load.h"
 #define PM_PP_X86 1
 #define PM_PP_TARGET __attribute__((target("avx512f,avx512vl")))
 #endif
@@ -92,11 +94,6 @@ void cells_scalar(const Params& p, const TI* inc, const TI* cls, const TI* st, f
 }
 
 #ifdef PM_PP_X86
-bool has_avx512() {
-  static const bool ok = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512vl");
-  return ok;
-}
-
 // sqrt(dx * dx + dy * dy) > threshold on 8 lanes, rounded after each operation as the scalar path
 // (the masked forms are builtins, not vector-extension arithmetic: the compiler does not contract
 // them into an FMA); NaN compares false.
@@ -161,7 +158,7 @@ template <typename TI>
 void run(const Params& p, const TI* inc, const TI* cls, const TI* st, float* out, bool* keep) {
   bool vec = false;
 #ifdef PM_PP_X86
-  vec = has_avx512();
+  vec = avx512::supported();
 #endif
   // Rows of W cells: the T*2 input streams of a row stay in L1/L2 between the two passes.
   at::parallel_for(0, p.B * p.H, 1, [&](int64_t begin, int64_t end) {

@@ -72,11 +72,6 @@ PM_UPCAT_TARGET void max_runs_avx512(T* dst, const T* const* src, int64_t frames
   }
 }
 
-bool has_avx512() {
-  static const bool ok = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-                         __builtin_cpu_supports("avx512vl");
-  return ok;
-}
 #endif
 
 template <typename T>
@@ -85,7 +80,7 @@ void run(const T* low, const T* skip, T* out, int64_t B, int64_t Cl, int64_t Cs,
   const int64_t H = h * s, W = w * s, C = Cl + Cs;
   bool vec = false;
 #ifdef PM_UPCAT_X86
-  vec = has_avx512();
+  vec = avx512::supported();
 #endif
   // grain: rows of about 64 KiB of output, so tiny maps stay on one thread.
   const int64_t grain = std::max<int64_t>(1, (64 << 10) / std::max<int64_t>(1, W * C * sizeof(T)));
