@@ -67,6 +67,7 @@ install(TARGETS priormotion_ops EXPORT PriorMotionRTTargets LIBRARY DESTINATION 
 install(FILES csrc/ops/ops.h DESTINATION include/priormotion_rt/ops)
 install(FILES csrc/engine/motionnet_engine.h csrc/engine/packed_conv.h csrc/engine/state_dict.h
               csrc/engine/cuda_graph.h csrc/engine/point_staging.h csrc/engine/priormotion_engine.h
+              csrc/engine/host_malloc.h
         DESTINATION include/priormotion_rt/engine)
 install(EXPORT PriorMotionRTTargets NAMESPACE PriorMotionRT:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/PriorMotionRT)
 configure_package_config_file(cmake/PriorMotionRTConfig.cmake.in

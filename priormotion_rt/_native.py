@@ -77,3 +77,30 @@ def use_native(backend: str, op: str, device: torch.device) -> bool:
         why = "the extension is not loaded" if _C is None else f"no {device.type} kernel was built"
         warnings.warn(f"{op}: {why}; using the plain PyTorch reference", RuntimeWarning, stacklevel=3)
     return False
+
+
+HOST_MALLOC_MODES = ("retain", "system")
+
+
+def host_malloc(mode: str | None = None, apply: bool = True) -> str:
+    """Apply a host-allocator mode for CPU frames and return the process's state.
+
+    retain: glibc's malloc keeps freed blocks in the process (no per-block mmap, 1 GiB of freed heap
+        top kept), so that a frame's 50-120 MB of intermediates are not page-faulted back in every
+        frame (csrc/engine/host_malloc.h; -25% on a MotionNet bf16 frame, 2 cores). Process-wide
+        and not undone; the process's memory stays at the peak it reached, as with a caching
+        allocator.
+    system: leave the process's malloc as it is.
+    None: $PRIORMOTION_HOST_MALLOC, else retain.
+    apply=False only checks the mode.
+    """
+    import os
+    mode = mode if mode is not None else os.environ.get("PRIORMOTION_HOST_MALLOC", "retain")
+    if mode not in HOST_MALLOC_MODES:
+        raise ValueError(f"host_malloc must be one of {HOST_MALLOC_MODES} (or "
+                         f"$PRIORMOTION_HOST_MALLOC), got {mode!r}")
+    if _C is None:
+        return "system (no native extension)"
+    if mode == "retain" and apply:
+        _C.retain_host_memory()
+    return _C.host_malloc_state()

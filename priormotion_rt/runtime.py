@@ -22,6 +22,7 @@ from typing import Any, Sequence
 
 import torch
 
+from priormotion_rt import _native
 from priormotion_rt import checkpoint as ckpt
 from priormotion_rt import engine
 from priormotion_rt.cuda_graph import GraphedFrame, PinnedStaging
@@ -103,13 +104,16 @@ class Runtime:
     native_kernels: the C++ engine's MotionNet stage, and PriorMotion's attention cores and SGRU
         rollout as priormotion ops (False: the plain PyTorch reference model throughout);
     cuda_graph: on CUDA, replay one captured graph per frame shape (see the module doc);
-    profile: on CUDA, synchronise after each stage so that timings_ms are GPU times.
+    profile: on CUDA, synchronise after each stage so that timings_ms are GPU times;
+    host_malloc: on the CPU, "retain" (glibc keeps freed blocks: no page faults a frame; process-
+        wide, see priormotion_rt._native.host_malloc) or "system"; None: $PRIORMOTION_HOST_MALLOC,
+        else "retain". The state is in .host_malloc.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | ckpt.LoadedCheckpoint | torch.nn.Module,
                  device: str | torch.device = "cpu", precision: str = "fp32",
                  threads: int | None = None, native_kernels: bool = True,
-                 cuda_graph: bool = True, profile: bool = False):
+                 cuda_graph: bool = True, profile: bool = False, host_malloc: str | None = None):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.device = torch.device(device)
@@ -126,6 +130,8 @@ class Runtime:
                 raise ValueError(f"threads must be >= 1, got {threads}")
             torch.set_num_threads(threads)
         self.precision, self.dtype = precision, PRECISIONS[precision]
+        # CUDA frames allocate little on the host: the process's malloc is changed for CPU only.
+        self.host_malloc = _native.host_malloc(host_malloc, apply=self.device.type == "cpu")
         if isinstance(checkpoint, torch.nn.Module):
             # A copy: casting to the precision/device must not change the caller's module.
             model, self.source = copy.deepcopy(checkpoint), f"<{type(checkpoint).__name__} module>"

@@ -8,6 +8,7 @@
 #include <optional>
 #include <string>
 
+#include "engine/host_malloc.h"
 #include "engine/motionnet_engine.h"
 #include "python/frame_bindings.h"
 
@@ -47,6 +48,11 @@ pybind11::dict build_info() {
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "PriorMotion-RT native core: build information (ops register via torch.library)";
   m.def("build_info", &build_info, "How this extension was built: CUDA, compiler, ISA, OpenMP.");
+  m.def("retain_host_memory", &priormotion::engine::retain_host_memory,
+        "glibc malloc keeps freed blocks in the process (no page faults a CPU frame); "
+        "process-wide, idempotent; False where not glibc. See engine/host_malloc.h.");
+  m.def("host_malloc_state", &priormotion::engine::host_malloc_state,
+        "'retain (...)' once retain_host_memory() applied its settings, else 'system (...)'.");
 
   using priormotion::engine::EngineOptions;
   using priormotion::engine::MotionNetEngine;

@@ -23,6 +23,7 @@
 #include <string>
 #include <vector>
 
+#include "engine/host_malloc.h"
 #include "engine/motionnet_engine.h"
 #include "engine/priormotion_engine.h"
 
@@ -53,6 +54,9 @@ int main(int argc, char** argv) {
     const std::string precision = argc > 8 ? argv[8] : "fp32";
     const std::string device = argc > 9 ? argv[9] : "cpu";
     const eng::EngineOptions options = eng::engine_options(precision, device);
+    // A host running CPU frames keeps freed blocks in the process (engine/host_malloc.h: no page
+    // faults a frame); a process-wide setting, so the host's choice, not the engine's.
+    if (options.device.is_cpu()) eng::retain_host_memory();
     const std::string kind = eng::checkpoint_kind(argv[1]);
     std::unique_ptr<eng::MotionNetEngine> motionnet;
     std::unique_ptr<eng::PriorMotionEngine> priormotion;
