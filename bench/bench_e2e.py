@@ -744,7 +744,8 @@ def markdown(rows: list[dict], env: dict, command: str, goal_precision: str = "f
     lines = [f"## Whole frames end to end (`{command}`, git {env.get('git')}, {when})", "",
              "Raw points of the bundled nuScenes frame (batch 8: repeated unless --inputs) -> "
              "voxelize -> model -> post-processing; outputs on the device. "
-             + ", ".join(f"{k} {env[k]}" for k in ("gpu", "driver", "cuda", "cudnn", "torch", "cpu", "threads")
+             + ", ".join(f"{k} {env[k]}" for k in ("gpu", "driver", "cuda", "cudnn", "torch", "cpu", "threads",
+                                            "host_malloc")
                          if k in env) + ".", "",
              "| " + " | ".join(TABLE_COLS) + " |", "|" + "---|" * 5 + "---:|" * (len(TABLE_COLS) - 5)]
     for r in (r for r in rows if str(r.get("name", "")).startswith("frame.")):
@@ -828,6 +829,10 @@ def main(argv=None) -> int:
                     help="CUDA: the fp32 baselines with PyTorch's default flags (cuDNN convolutions "
                          "in TF32) instead of strict fp32 (the row's tf32 field says which)")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: 2 on CPU)")
+    ap.add_argument("--host-malloc", choices=("retain", "system"), default=None,
+                    help="CPU: the host allocator mode (pm.Runtime's host_malloc), applied before any "
+                         "row so that every impl runs under it (default: $PRIORMOTION_HOST_MALLOC, else "
+                         "retain)")
     ap.add_argument("--quick", action="store_true", help="fewer frames")
     ap.add_argument("--checkpoint", help="a MotionNet or PriorMotion checkpoint instead of random weights")
     ap.add_argument("--inputs", nargs="+", help=".npz files with points_0..4 (5 sweeps) cycled over the "
@@ -858,7 +863,10 @@ def main(argv=None) -> int:
     for m in models:
         if m not in MODELS:
             ap.error(f"unknown model {m!r}; choose from {MODELS}")
-    env = environment()
+    if args.device.startswith("cpu"):  # process-wide: every row (ours and the baselines) runs under it
+        from priormotion_rt import _native
+        _native.host_malloc(args.host_malloc)
+    env = environment()  # records the host_malloc state
     run_id = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     old = []
     if args.json and args.append and Path(args.json).exists():

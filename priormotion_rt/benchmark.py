@@ -61,6 +61,9 @@ def environment() -> dict[str, str]:
     env = {"torch": torch.__version__, "cuda": str(torch.version.cuda), "threads": str(torch.get_num_threads()),
            "cpu": cpu_model(), "python": platform.python_version(), "git": git_revision(),
            "native": str(build_info().get("native"))}
+    from priormotion_rt import _native
+    if _native.available():  # CPU frames' host allocator mode (pm.Runtime's host_malloc)
+        env["host_malloc"] = _native._C.host_malloc_state()
     if torch.cuda.is_available():
         env["gpu"] = torch.cuda.get_device_name()
         env["driver"] = gpu_driver()

@@ -62,6 +62,9 @@ def cmd_bench(args) -> int:
     if args.suite:
         if args.threads:
             torch.set_num_threads(args.threads)
+        if torch.device(args.device).type == "cpu":  # before any row: baselines run under it too
+            from priormotion_rt import _native
+            _native.host_malloc()
         env = environment()
         print("environment: " + ", ".join(f"{k}={v}" for k, v in env.items()))
         kernels = {k: getattr(args, k) for k in ("dtypes", "ops", "l2", "graphs", "isolate")}
