@@ -22,10 +22,11 @@ torch.set_num_threads(1)
 torch.manual_seed(0)
 rt = pm.Runtime(MotionNet().eval(), device="cpu", precision="fp32")
 bev = torch.rand(1, 5, 256, 256, 13, generator=torch.Generator().manual_seed(1)) < 0.02
-for _ in range(2):
+for _ in range(5):  # the heap settles (fragmentation) over the first 3-4 frames, then stays
     rt.predict_bev(bev)
 f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-rt.predict_bev(bev)
+for _ in range(3):
+    rt.predict_bev(bev)
 print(rt.host_malloc)
 print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
 """
@@ -45,8 +46,9 @@ def test_retain_removes_the_page_faults_of_a_repeated_frame():
     system_state, system_faults = _run("system")
     retain_state, retain_faults = _run("retain")
     assert system_state.startswith("system") and retain_state.startswith("retain")
-    # A 256 x 256 fp32 MotionNet frame: ~20k faults (80 MB) a frame with glibc's defaults.
-    assert system_faults > 4000, system_faults
+    # Three 256 x 256 fp32 MotionNet frames: ~30k faults (120 MB) a frame with glibc's defaults;
+    # 0 once the retained heap has settled (the same peak memory: 631 MB against 628 MB).
+    assert system_faults > 3 * 4000, system_faults
     assert retain_faults < system_faults / 10, (retain_faults, system_faults)
 
 
