@@ -322,3 +322,26 @@ def test_cuda_frame_runs_on_the_callers_stream(path):
             out = eng.run_frame(bev, copy_outputs=False)[2].clone()
         s.synchronize()
     assert torch.equal(out, expected)
+
+
+def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
+    """The local motion encoder's two forms (CUDA's time-folded 2-D convs with time-banded
+    weights, the CPU's Conv3d) compute the same function; forced here on the CPU. The local branch
+    matters in this comparison: zeroing its first conv moves the outputs by far more."""
+    bev = _bev(2, seed=7)
+
+    def run(p, form):
+        monkeypatch.setenv("PRIORMOTION_LOCAL_MOTION_2D", form)
+        with torch.inference_mode():
+            return _engine(p, "fp32").run(bev)
+
+    conv3d, folded = run(path, "0"), run(path, "1")
+    sd = copy.deepcopy(model.state_dict())
+    sd["rvpe.local_motion.conv3d_1.weight"].zero_()
+    zeroed = tmp_path / "zeroed.pth"
+    ckpt.save_priormotion(zeroed, model.config.to_dict(), sd, init={"seed": 3})
+    moved = run(str(zeroed), "0")
+    for a, b, z in zip(conv3d, folded, moved):
+        diff, effect = (a - b).abs().max().item(), (a - z).abs().max().item()
+        assert diff <= 1e-5 * max(1.0, a.abs().max().item()), diff
+        assert effect > 100 * max(diff, 1e-7), (diff, effect)

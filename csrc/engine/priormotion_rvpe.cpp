@@ -21,6 +21,9 @@
 #include <c10/util/Exception.h>
 
 #include <cmath>
+#include <cstdlib>
+#include <string>
+#include <utility>
 
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
@@ -29,6 +32,23 @@ namespace priormotion::engine::pm_detail {
 namespace {
 constexpr int64_t kDown = 4;  // rvpe.DOWNSAMPLE: the pattern grid is 1/4 of the BEV grid
 int64_t strided_len(int64_t n) { return (n - 1) / 2 + 1; }  // after a k3 s2 p1 convolution
+
+// A Conv3d (k3 over time, stride 2, padding 1) weight (Cout, Cin, 3, kh, kw) and bias over `steps`
+// input steps as the equivalent 2-D conv over time-folded channels, (t, c) order on both sides:
+// weight (To * Cout, steps * Cin, kh, kw) with block (o, i) = w[:, :, kt] where i = 2o - 1 + kt
+// (zero elsewhere: the padding steps and the steps the kernel does not reach), bias repeated.
+std::pair<at::Tensor, at::Tensor> time_banded(const at::Tensor& w, const at::Tensor& b,
+                                              int64_t steps) {
+  const int64_t co = w.size(0), ci = w.size(1), kt = w.size(2), to = strided_len(steps);
+  TORCH_CHECK(kt == 3, "time_banded: a k3 Conv3d weight, got ", w.sizes());
+  at::Tensor out = at::zeros({to, co, steps, ci, w.size(3), w.size(4)}, w.options());
+  for (int64_t o = 0; o < to; ++o)
+    for (int64_t k = 0; k < kt; ++k) {
+      const int64_t i = 2 * o - 1 + k;
+      if (i >= 0 && i < steps) out.select(0, o).select(1, i).copy_(w.select(2, k));
+    }
+  return {out.view({to * co, steps * ci, w.size(3), w.size(4)}), b.repeat({to})};
+}
 }  // namespace
 
 RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg), t_(t) {
@@ -41,16 +61,35 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
                       t.tf32);
   };
   const std::string p = "rvpe.";
-  // LocalMotionEncoder: two Conv3d + BN + ReLU (channels-last-3d; ATen's CPU Conv3d would take
-  // its slow im2col path), then fold_proj. Folding time into channels in (c, t) order and the 1x1
-  // conv is one Conv3d with kernel (t, 1, 1) over the (B, c2, t, h, w) map: no permuting copy.
-  lm_conv1_ = conv(w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3}),
-                   {2, 2, 2}, {1, 1, 1});
-  lm_conv2_ = conv(w.fold(p + "local_motion.conv3d_2", p + "local_motion.bn3d_2", {c2, c1, 3, 3, 3}),
-                   {2, 2, 2}, {1, 1, 1});
-  const int64_t t4 = strided_len(strided_len(tf));
+  // LocalMotionEncoder: two Conv3d (k3, s2, p1) + BN + ReLU, then fold_proj (a 1x1 over the
+  // folded (c, t) channels). Two forms, the same function:
+  // - 3-D (the CPU): channels-last-3d Conv3d (ATen's CPU Conv3d would take its slow im2col path);
+  //   fold_proj as one Conv3d with kernel (t, 1, 1) over the (B, c2, t, h, w) map.
+  // - time-folded 2-D (CUDA): time folded into channels, (t, c) order, and each Conv3d as a 2-D
+  //   conv whose weight is banded over time (output step o reads input steps 2o-1 .. 2o+1). cuDNN
+  //   has no tensor-core Conv3d for 2 input channels and took a generic kernel (57 us at
+  //   256 x 256 on an H200) for the first; the banded 2-D convs have 40 and 80 input channels.
+  //   More multiply-adds (the zero bands), but tensor-core ones; M0 (B, Tf, 2, H, W) is already
+  //   (B, Tf * 2, H, W) in (t, c) order. PRIORMOTION_LOCAL_MOTION_2D=1/0 forces a form (tests).
+  lm_2d_ = t.device.is_cuda();
+  if (const char* env = std::getenv("PRIORMOTION_LOCAL_MOTION_2D")) lm_2d_ = std::string(env) == "1";
+  auto [w1, b1] = w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3});
+  auto [w2, b2] = w.fold(p + "local_motion.conv3d_2", p + "local_motion.bn3d_2", {c2, c1, 3, 3, 3});
+  const int64_t t2 = strided_len(tf), t4 = strided_len(t2);
   auto [fw, fb] = w.fold(p + "local_motion.fold_proj", "", {d, c2 * t4, 1, 1});
-  lm_fold_ = conv({fw.view({d, c2, t4, 1, 1}), fb}, {1, 1, 1}, {0, 0, 0});
+  if (lm_2d_) {
+    auto [w1b, b1b] = time_banded(w1, b1, tf);
+    auto [w2b, b2b] = time_banded(w2, b2, t2);
+    lm_conv1_ = conv({w1b, b1b}, {2, 2}, {1, 1});
+    lm_conv2_ = conv({w2b, b2b}, {2, 2}, {1, 1});
+    // fold_proj's input channels from (c, t) order to the (t, c) order of the banded convs.
+    lm_fold_ = conv({fw.view({d, c2, t4}).transpose(1, 2).reshape({d, t4 * c2, 1, 1}), fb}, {1, 1},
+                    {0, 0});
+  } else {
+    lm_conv1_ = conv({w1, b1}, {2, 2, 2}, {1, 1, 1});
+    lm_conv2_ = conv({w2, b2}, {2, 2, 2}, {1, 1, 1});
+    lm_fold_ = conv({fw.view({d, c2, t4, 1, 1}), fb}, {1, 1, 1}, {0, 0, 0});
+  }
   const int64_t lcs = cfg.local_class_state_channels;
   cs_conv1_ = conv(w.fold(p + "local_class_state.conv1", p + "local_class_state.bn1", {lcs, ncs, 3, 3}),
                    {2, 2}, {1, 1});
@@ -175,9 +214,15 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   at::Tensor cs = at::cat({cls_p, st_p}, 1);  // (B, 7, H, W)
 
   // Local branch: F_local = F_M_local + F_CS_local (B, D, h, w).
-  at::Tensor xm = lm_conv2_(lm_conv1_(m0.permute({0, 2, 1, 3, 4}), true), true);  // (B, c2, t, h, w)
   at::Tensor f_cs = cs_conv2_(cs_conv1_(cs.to(dt), true), true);
-  at::Tensor f_local = lm_fold_(xm, false).select(2, 0) + f_cs;
+  at::Tensor f_local;
+  if (lm_2d_) {  // (B, Tf * 2, H, W) -> (B, t2 * c1, H/2, W/2) -> (B, t4 * c2, h, w) -> (B, D, h, w)
+    at::Tensor xm = lm_conv2_(lm_conv1_(m0.reshape({b, tf * 2, hh, ww}), true), true);
+    f_local = lm_fold_(xm, false, f_cs);
+  } else {
+    at::Tensor xm = lm_conv2_(lm_conv1_(m0.permute({0, 2, 1, 3, 4}), true), true);  // (B, c2, t, h, w)
+    f_local = lm_fold_(xm, false).select(2, 0) + f_cs;
+  }
 
   // Global branch: TSA over each cell's Tf motion tokens, mean over time.
   at::Tensor pooled = at::avg_pool2d(m0.reshape({b, tf * 2, hh, ww}), {kDown, kDown});
@@ -231,8 +276,11 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
 std::vector<std::string> RVpE::describe() const {
   const bool cpu = t_.device.is_cpu();
   std::vector<std::string> r;
-  r.push_back("RVpE local branches (Conv3d x2 + fold as a (t,1,1) Conv3d; 2-D convs x2), bf_down, "
-              "integrate: " + lm_conv1_.describe());
+  r.push_back(std::string("RVpE local branches (") +
+              (lm_2d_ ? "local motion: time folded into channels, 2-D convs with time-banded "
+                        "weights x2 + 1x1 fold (+ F_CS_local fused)"
+                      : "local motion: Conv3d x2 + fold as a (t,1,1) Conv3d") +
+              "; class/state: 2-D convs x2), bf_down, integrate: " + lm_conv1_.describe());
   r.push_back(std::string("RVpE linears (motion tokens, TSA, SSA, PCA): ") +
               (tsa_.qkv.onednn() ? "oneDNN prepacked (mkldnn::_linear_pointwise, GELU/residual "
                                    "post-ops)"
