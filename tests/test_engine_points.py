@@ -77,6 +77,13 @@ def test_voxelize_equals_pm_voxelize(mn_engine, device):
     mixed = [torch.from_numpy(w)[:, :5] for w in wide]
     mixed[1], mixed[3] = mixed[1].to(device), mixed[3].to(device)
     assert torch.equal(eng.voxelize([mixed])[0].cpu(), pm.voxelize(a))
+    # A batch of 4 with poses: 20 sweeps in one voxel_scatter call (two CUDA launches of <= 16).
+    many = [_sweeps(10 + i, n=(300 + i, 0, 90, 2000, 40)) for i in range(4)]
+    poses = np.stack([_poses(20 + i) for i in range(4)])
+    got = eng.voxelize([_t(x) for x in many], torch.from_numpy(poses))
+    assert got.shape == (4, 5, 256, 256, 13)
+    for i in range(4):
+        assert torch.equal(got[i].cpu(), pm.voxelize(many[i], poses[i])), i
 
 
 @pytest.mark.parametrize("device", DEVICES)

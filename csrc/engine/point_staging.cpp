@@ -4,7 +4,6 @@
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
 #include <ATen/ops/isfinite.h>
-#include <ATen/ops/stack.h>
 #include <c10/util/Exception.h>
 
 #include <cstring>
@@ -48,10 +47,6 @@ std::optional<at::Tensor> check_transforms(const std::optional<at::Tensor>& tran
 at::Tensor scatter(const Sweeps& sweeps, const std::optional<at::Tensor>& tf, const VoxelGrid& g) {
   return ops::voxel_scatter(sweeps, std::nullopt, static_cast<int64_t>(sweeps.size()), tf,
                             g.voxel_size, g.extents, at::kByte, "bev");
-}
-
-at::Tensor stack(std::vector<at::Tensor>& grids) {
-  return grids.size() == 1 ? grids[0].unsqueeze(0) : at::stack(grids);
 }
 
 // x, y, z of every host sweep of every sample, in order, into dst (rows of 3 floats). One
@@ -123,14 +118,21 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
   }
   const int64_t B = static_cast<int64_t>(samples.size());
   std::optional<at::Tensor> tf = check_transforms(transforms, B, static_cast<int64_t>(T), device);
-  auto pose = [&](int64_t b) -> std::optional<at::Tensor> {
-    if (!tf) return std::nullopt;
-    return (*tf)[b];
+  // Every sweep of every sample in one voxel_scatter call: sweep b*T + t is frame t of sample b,
+  // so its (B*T, ...) grid is the batch as a view (one dispatch and no stack copy, where a call per
+  // sample took B of each and a copy of the B grids).
+  const auto batch_grid = [&](const Sweeps& all) {
+    const std::optional<at::Tensor> poses =
+        tf ? std::optional<at::Tensor>(tf->flatten(0, 1)) : std::nullopt;
+    at::Tensor g = scatter(all, poses, grid);
+    std::vector<int64_t> shape{B, static_cast<int64_t>(T)};
+    shape.insert(shape.end(), g.sizes().begin() + 1, g.sizes().end());
+    return g.view(shape);
   };
-  std::vector<at::Tensor> grids;
   if (device.is_cpu()) {
-    for (int64_t b = 0; b < B; ++b) grids.push_back(scatter(samples[b], pose(b), grid));
-    return stack(grids);
+    Sweeps all;
+    for (const Sweeps& s : samples) all.insert(all.end(), s.begin(), s.end());
+    return batch_grid(all);
   }
 #if PRIORMOTION_WITH_CUDA
   // One pinned buffer: x, y, z of every host sweep (float32, packed), then the host poses (float64,
@@ -163,8 +165,8 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
   at::Tensor packed = point_bytes > 0 ? dev.narrow(0, 0, point_bytes).view(at::kFloat).view({host_rows, 3})
                                       : at::Tensor();
   int64_t row0 = 0;
+  Sweeps on_device;
   for (int64_t b = 0; b < B; ++b) {
-    Sweeps on_device;
     for (const at::Tensor& p : samples[b]) {
       if (!p.device().is_cpu()) {
         on_device.push_back(p);
@@ -175,9 +177,8 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
         row0 += p.size(0);
       }
     }
-    grids.push_back(scatter(on_device, pose(b), grid));
   }
-  return stack(grids);
+  return batch_grid(on_device);
 #else
   TORCH_CHECK(false, "raw points on ", device, ": this priormotion build has no CUDA (rebuild "
               "with PRIORMOTION_CUDA=1)");

@@ -6,12 +6,12 @@
 // H100 host, as much as the whole MotionNet graph replay. PointStaging does it in one pass: the
 // x, y, z columns of every host sweep of every sample are packed into one reusable page-locked
 // buffer (12 bytes per point instead of the input's 16-20), the host poses after them, one
-// asynchronous host-to-device copy on the current stream, then priormotion::voxel_scatter per
-// sample over views of that device buffer. Nothing waits for the GPU, except that the pinned
+// asynchronous host-to-device copy on the current stream, then one priormotion::voxel_scatter over
+// views of that device buffer: the B * T sweeps as frames of one grid, viewed as (B, T, ...). Nothing waits for the GPU, except that the pinned
 // buffer is reused only once the previous frame's copy out of it is done (an event; that copy is
 // the first thing the previous frame ran, so in a frame loop the wait is normally zero).
 //
-// Sweeps already on the device are used in place. On the CPU it is voxel_scatter per sample.
+// Sweeps already on the device are used in place. On the CPU: the same one voxel_scatter call.
 // Semantics are exactly pm.voxelize's with the default grid (the same op): points outside the
 // grid, and points with NaN or infinite coordinates, are dropped.
 #pragma once
