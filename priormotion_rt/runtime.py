@@ -252,8 +252,20 @@ class Runtime:
         g = self._graphs[key]
         return None if g is None else g(bev)
 
+    def _engine_only(self, samples: int, use_prior: bool) -> bool:
+        """Whether a frame runs whole in a C++ engine, which sets its own cuDNN/cuBLAS flags (the
+        precision's TF32 and cuDNN benchmark, passed per convolution or scoped around its matmuls),
+        so that the Python flag context (~16 us a frame on CUDA) can be skipped."""
+        if self.device.type != "cuda" or samples:
+            return False
+        if self.kind == ckpt.KIND_MOTIONNET:
+            return isinstance(self.plan, CppMotionNetPlan)
+        return use_prior and self.pm_engine is not None
+
     def _run(self, bev: torch.Tensor, samples: int, seed: int | None, use_prior: bool,
              timings: dict[str, float]) -> Prediction:
+        if self._engine_only(samples, use_prior):
+            return self._run_flagged(bev, samples, seed, use_prior, timings)
         with self._flags():
             return self._run_flagged(bev, samples, seed, use_prior, timings)
 
@@ -320,15 +332,15 @@ class Runtime:
         tf = None if transforms is None else torch.stack([t for _, t in staged])
         timings: dict[str, float] = {}
         timer = _Timer(self.device, timings, self.profile)
-        with self._flags():
-            if self.profile:  # the two halves, each synchronised: stage times
-                with timer("voxelize"):
-                    grid = eng.voxelize(pts, tf)
-                with timer("frame"):
-                    out = eng.frame(grid)
-            else:
-                with timer("voxelize+frame"):  # one engine call
-                    out = eng.run_points(pts, tf)
+        # No Python flag context: the engine sets its own (see _engine_only).
+        if self.profile:  # the two halves, each synchronised: stage times
+            with timer("voxelize"):
+                grid = eng.voxelize(pts, tf)
+            with timer("frame"):
+                out = eng.frame(grid)
+        else:
+            with timer("voxelize+frame"):  # one engine call
+                out = eng.run_points(pts, tf)
         disp, keep, inc, cls, state = out
         self.last_timings = timings
         return Prediction(disp, inc, cls, state, keep, None, dict(timings))

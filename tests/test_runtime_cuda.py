@@ -133,3 +133,29 @@ def test_frame_on_the_callers_stream_and_profile_timings():
         got = rt.predict_bev(bev.cuda())
     s.synchronize()
     assert torch.equal(got.displacement, want.displacement)
+
+
+@pytest.mark.parametrize("kind", ["motionnet", "priormotion"])
+def test_fp32_engines_ignore_the_process_wide_tf32_flags(kind):
+    """The engines set their own TF32 and cuDNN flags (the runtime wraps no flag context around
+    them): with TF32 switched on process-wide, an fp32 engine's grid and raw-point frames stay
+    within the fp32 tolerance of float64 (TF32 errors are ~1e-3), and the caller's flags come back
+    unchanged."""
+    model, bev = _model(kind), _bev(kind)
+    with torch.backends.cudnn.flags(enabled=True, allow_tf32=False):
+        ref = _outputs(model.double(), bev, torch.float64, kind)
+    flags = (torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32,
+             torch.backends.cudnn.benchmark)
+    try:
+        torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.benchmark = False
+        rt = pm.Runtime(model.float(), device="cuda", precision="fp32")
+        p = rt.predict_bev(bev)
+        for got, want in zip((p.increments, p.category_logits, p.state_logits), ref):
+            assert (got.double().cpu() - want).abs().max().item() <= ATOL["fp32"]
+        assert (torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32,
+                torch.backends.cudnn.benchmark) == (True, True, False)
+    finally:
+        (torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32,
+         torch.backends.cudnn.benchmark) = flags
