@@ -36,6 +36,28 @@ def test_matches_dense_convolution(device, dtype, b, t, h, w, z, c, density, rel
     assert err <= TOL[dtype]
 
 
+@pytest.mark.parametrize("dtype", list(TOL))
+@pytest.mark.parametrize("c", [16, 32, 48, 64])
+@pytest.mark.parametrize("relu", [True, False])
+def test_cpu_vector_rows_equal_the_scalar_path_bit_for_bit(dtype, c, relu):
+    """On an AVX-512 CPU, Cout in {16, 32, 48, 64} runs the vector rows; other Cout the scalar path.
+    Output channels are independent and each lane adds in the scalar order, so the op on all c
+    channels must equal, bit for bit, the op on channel slices of scalar widths (9 and c - 9),
+    concatenated. Weights with inf and -inf make NaN and infinite sums; negative sums and -0 test
+    the ReLU; 0.5 density makes most windows non-empty, and a zeroed corner keeps empty ones."""
+    bev, wt, bias = _case(1, 3, 12, 19, 13, c, 0.5, seed=c)
+    bev[:, :, :4, :5] = False
+    wt[1, 3, 1, 1], wt[2, 4, 0, 2], wt[2, 5, 2, 0] = float("inf"), float("inf"), float("-inf")
+    bias[0] = -0.0
+    wt[0] = -0.0  # channel 0: sums of -0, i.e. ReLU(-0) -> +0
+    whole = occupancy_conv(bev, wt, bias, relu, dtype, backend="native")
+    parts = torch.cat([occupancy_conv(bev, wt[:9], bias[:9], relu, dtype, backend="native"),
+                       occupancy_conv(bev, wt[9:], bias[9:], relu, dtype, backend="native")], 1)
+    assert whole.isnan().any() and whole.isinf().any()
+    bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}[dtype]
+    assert torch.equal(whole.contiguous().view(bits), parts.contiguous().view(bits))
+
+
 def test_uint8_nonzero_is_occupied_and_no_bias():
     bev, wt, _ = _case(1, 2, 6, 6, 13, 4, 0.2)
     as_u8 = bev.to(torch.uint8) * 7  # any nonzero value counts as occupied

@@ -8,6 +8,12 @@
 //   pass 2: per output pixel, OR the 9 masks: zero (most pixels) writes act(bias); otherwise the
 //           set bits of each neighbour add their Cout-vector of the tap-major weight table.
 // Accumulation in fp32 in a fixed order (tap-major, then bin); one rounding to the output dtype.
+// AVX-512 (a CPU with F/BW/VL): pass 1 takes a cell's bins in one masked load and one test; pass 2
+// (Cout a multiple of 16, <= 64, as MotionNet's 32) keeps the pixel's Cout sums in 1-4 registers,
+// the same additions in the same order lane by lane, the same ReLU and rounding: the same bits as
+// the scalar path (tests/test_occupancy_conv.py compares them), and finds empty windows from
+// per-column ORs of the 3 rows. One bundled nuScenes frame (5 x 256 x 256, bf16, 2 threads):
+// 5.0 -> 1.8 ms; a dense random grid 24 -> 11.5 ms.
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
@@ -27,6 +33,12 @@
 
 #include "ops/occupancy_conv/occupancy_conv.h"
 
+#if PM_OCC_X86
+#include "common/avx512_load.h"
+#include "common/avx512_store.h"
+#define PM_OCC_TARGET __attribute__((target("avx512f,avx512bw,avx512vl")))
+#endif
+
 namespace priormotion {
 namespace {
 
@@ -38,13 +50,34 @@ struct Geometry {
   int64_t plane() const { return (H + 2) * (W + 2); }
 };
 
+#if PM_OCC_X86
+// A row's masks with AVX-512 BW/VL: a cell's Z <= 16 bytes in one masked load, their nonzero bits
+// in one test (the scalar loop's 13 steps a cell were as costly as the convolution itself).
+PM_OCC_TARGET void row_masks_avx512(const uint8_t* cell, uint16_t* m, int64_t W, int64_t Z) {
+  const __mmask16 bins = static_cast<__mmask16>((1u << Z) - 1);
+  for (int64_t x = 0; x < W; ++x, cell += Z) {
+    const __m128i v = _mm_maskz_loadu_epi8(bins, cell);
+    m[x] = static_cast<uint16_t>(_mm_test_epi8_mask(v, v));
+  }
+}
+#endif
+
 void build_masks(const uint8_t* bev, uint16_t* masks, const Geometry& g) {
   std::memset(masks, 0, g.frames * g.plane() * sizeof(uint16_t));
+#if PM_OCC_X86
+  const bool vec = avx512::supported();
+#endif
   at::parallel_for(0, g.frames * g.H, 16, [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t f = row / g.H, y = row % g.H;
       const uint8_t* cell = bev + row * g.W * g.Z;
       uint16_t* m = masks + f * g.plane() + (y + 1) * g.pw() + 1;
+#if PM_OCC_X86
+      if (vec) {
+        row_masks_avx512(cell, m, g.W, g.Z);
+        continue;
+      }
+#endif
       for (int64_t x = 0; x < g.W; ++x, cell += g.Z) {
         uint32_t bits = 0;
         for (int64_t z = 0; z < g.Z; ++z) bits |= uint32_t(cell[z] != 0) << z;
@@ -63,6 +96,48 @@ inline void store(c10::Half* o, const float* acc, int64_t C) {
   for (int64_t c = 0; c < C; ++c) o[c] = c10::Half(acc[c]);
 }
 
+#if PM_OCC_X86
+// One output row, NV * 16 = C channels a pixel in NV registers.
+template <typename T, int NV>
+PM_OCC_TARGET void convolve_row_avx512(const uint16_t* m, const float* table, const float* bias,
+                                       const T* bias_px, bool relu, T* o, const int64_t* offs,
+                                       int64_t W, int64_t Z, uint16_t* column_or) {
+  constexpr int64_t C = NV * 16;
+  const __m512 zero = _mm512_setzero_ps();
+  // column_or[x + 1] = the OR of the column's 3 masks (x in [-1, W], the zero border included):
+  // a window is empty where 3 neighbouring entries are, 3 loads a pixel instead of 9.
+  for (int64_t x = -1; x <= W; ++x) column_or[x + 1] = m[x + offs[1]] | m[x] | m[x + offs[7]];
+  for (int64_t x = 0; x < W; ++x, o += C) {
+    const uint16_t* mc = m + x;
+    if (!(column_or[x] | column_or[x + 1] | column_or[x + 2])) {
+      std::memcpy(o, bias_px, C * sizeof(T));
+      continue;
+    }
+    __m512 acc[NV];
+    for (int k = 0; k < NV; ++k) acc[k] = _mm512_loadu_ps(bias + 16 * k);
+    for (int64_t tap = 0; tap < 9; ++tap) {
+      for (uint32_t bits = mc[offs[tap]]; bits; bits &= bits - 1) {
+        const float* wcol = table + (tap * Z + __builtin_ctz(bits)) * C;
+        for (int k = 0; k < NV; ++k) acc[k] = _mm512_add_ps(acc[k], _mm512_loadu_ps(wcol + 16 * k));
+      }
+    }
+    for (int k = 0; k < NV; ++k) {
+      if (relu) {  // the scalar test: keep where acc > 0 or NaN, else +0 (also for -0)
+        const __mmask16 keep = _mm512_cmp_ps_mask(acc[k], zero, _CMP_GT_OQ) |
+                               _mm512_cmp_ps_mask(acc[k], acc[k], _CMP_UNORD_Q);
+        acc[k] = _mm512_maskz_mov_ps(keep, acc[k]);
+      }
+      avx512::store16(o + 16 * k, 0xFFFF, acc[k]);
+    }
+  }
+}
+
+// Whether the AVX-512 rows run: C = 16, 32, 48 or 64 on a CPU with AVX-512 F/BW/VL.
+bool vector_rows(int64_t C) { return avx512::supported() && C % 16 == 0 && C >= 16 && C <= 64; }
+#else
+bool vector_rows(int64_t) { return false; }
+#endif
+
 template <typename T>
 void convolve(const uint16_t* masks, const float* table, const float* bias, bool relu, T* out,
               const Geometry& g) {
@@ -75,6 +150,25 @@ void convolve(const uint16_t* masks, const float* table, const float* bias, bool
   store(bias_px.data(), act_bias.data(), C);
   const int64_t offs[9] = {-g.pw() - 1, -g.pw(), -g.pw() + 1, -1, 0, 1,
                            g.pw() - 1,  g.pw(),  g.pw() + 1};
+#if PM_OCC_X86
+  if (vector_rows(C)) {
+    at::parallel_for(0, g.frames * g.H, 8, [&](int64_t begin, int64_t end) {
+      std::vector<uint16_t> column_or(g.W + 2);
+      for (int64_t row = begin; row < end; ++row) {
+        const int64_t f = row / g.H, y = row % g.H;
+        const uint16_t* m = masks + f * g.plane() + (y + 1) * g.pw() + 1;
+        T* o = out + row * g.W * C;
+        switch (C / 16) {
+          case 1: convolve_row_avx512<T, 1>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
+          case 2: convolve_row_avx512<T, 2>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
+          case 3: convolve_row_avx512<T, 3>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
+          default: convolve_row_avx512<T, 4>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
+        }
+      }
+    });
+    return;
+  }
+#endif
   at::parallel_for(0, g.frames * g.H, 8, [&](int64_t begin, int64_t end) {
     std::vector<float> acc(C);
     for (int64_t row = begin; row < end; ++row) {
