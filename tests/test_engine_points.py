@@ -109,6 +109,21 @@ def test_pinned_buffer_reuse_across_frames_of_different_sizes(mn_engine, device)
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_chunked_copy_of_a_large_batch_with_poses(mn_engine, device):
+    """On CUDA the host rows are packed and copied in chunks of max(32768, rows / 8) rows (the copy
+    of one chunk overlapping the pack of the next), then the poses: 2 samples of 5 sweeps, 307k rows
+    in 8 chunks whose edges fall inside sweeps, with a device-resident sweep between host ones."""
+    eng = mn_engine(device)
+    big = [_sweeps(40 + i, n=(31000, 29000 + i, 0, 33000, 60500)) for i in range(2)]
+    poses = np.stack([_poses(50 + i) for i in range(2)])
+    pts = [_t(x) for x in big]
+    pts[1][1] = pts[1][1].to(device)
+    got = eng.voxelize(pts, torch.from_numpy(poses))
+    for i in range(2):
+        assert torch.equal(got[i].cpu(), pm.voxelize(big[i], poses[i])), i
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_run_points_equals_run_frame_of_the_grid(mn_engine, device):
     precision = "fp16" if device == "cuda" else "fp32"
     eng = mn_engine(device, precision)

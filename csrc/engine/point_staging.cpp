@@ -6,6 +6,7 @@
 #include <ATen/ops/isfinite.h>
 #include <c10/util/Exception.h>
 
+#include <algorithm>
 #include <cstring>
 #include <string>
 
@@ -49,14 +50,13 @@ at::Tensor scatter(const Sweeps& sweeps, const std::optional<at::Tensor>& tf, co
                             g.voxel_size, g.extents, at::kByte, "bev");
 }
 
-// x, y, z of every host sweep of every sample, in order, into dst (rows of 3 floats). One
-// fork-join over all rows: host memory bandwidth is the cost (~0.15 ms for a 140k-point frame on
-// one core), so the rows are split over the intra-op threads, not sweep by sweep.
-[[maybe_unused]] void pack_xyz(const std::vector<Sweeps>& samples, float* dst) {
-  struct Segment {
-    const float* src;
-    int64_t s0, s1, first;  // row and column strides; first packed row
-  };
+// The host sweeps of every sample, in order, as runs of packed rows.
+struct Segment {
+  const float* src;
+  int64_t s0, s1, first;  // row and column strides; first packed row
+};
+
+[[maybe_unused]] std::vector<Segment> host_segments(const std::vector<Sweeps>& samples) {
   std::vector<Segment> segs;
   int64_t rows = 0;
   for (const Sweeps& s : samples)
@@ -65,10 +65,17 @@ at::Tensor scatter(const Sweeps& sweeps, const std::optional<at::Tensor>& tf, co
         segs.push_back({p.data_ptr<float>(), p.stride(0), p.stride(1), rows});
         rows += p.size(0);
       }
-  at::parallel_for(0, rows, 8192, [&](int64_t lo, int64_t hi) {
+  return segs;
+}
+
+// x, y, z of packed rows [lo, hi) into dst (rows of 3 floats). One fork-join: host memory bandwidth
+// is the cost (~0.07 ms for a 140k-point frame on 16 threads, 0.33 ms on one), so the rows are
+// split over the intra-op threads, not sweep by sweep.
+[[maybe_unused]] void pack_xyz(const std::vector<Segment>& segs, int64_t lo, int64_t hi, float* dst) {
+  at::parallel_for(lo, hi, 8192, [&](int64_t begin, int64_t end) {
     size_t k = 0;
-    while (k + 1 < segs.size() && segs[k + 1].first <= lo) ++k;
-    for (int64_t i = lo; i < hi; ++i) {
+    while (k + 1 < segs.size() && segs[k + 1].first <= begin) ++k;
+    for (int64_t i = begin; i < end; ++i) {
       while (k + 1 < segs.size() && segs[k + 1].first <= i) ++k;
       const Segment& g = segs[k];
       const float* r = g.src + (i - g.first) * g.s0;
@@ -78,6 +85,11 @@ at::Tensor scatter(const Sweeps& sweeps, const std::optional<at::Tensor>& tf, co
     }
   });
 }
+
+// Rows per pack-and-copy chunk: the DMA of chunk i overlaps the pack of chunk i + 1 (both run at
+// ~25 GB/s, so one after the other they took twice as long); at least 32k rows (384 KB) a chunk, so
+// that the fork-join and the copy's launch (a few us each) stay small against it.
+[[maybe_unused]] int64_t chunk_rows(int64_t rows) { return std::max<int64_t>(32768, (rows + 7) / 8); }
 
 }  // namespace
 
@@ -136,7 +148,8 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
   }
 #if PRIORMOTION_WITH_CUDA
   // One pinned buffer: x, y, z of every host sweep (float32, packed), then the host poses (float64,
-  // 16-byte aligned); one copy to one device buffer; views of it are the op's inputs.
+  // 16-byte aligned); copied in chunks (chunk_rows) to one device buffer; views of it are the op's
+  // inputs.
   const bool host_tf = tf.has_value() && tf->device().is_cpu();
   const int64_t point_bytes = host_rows * 3 * static_cast<int64_t>(sizeof(float));
   const int64_t tf_offset = (point_bytes + 15) / 16 * 16;
@@ -149,14 +162,26 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
       impl_->pinned = at::empty({bytes + bytes / 4},  // headroom: clouds vary from frame to frame
                                 at::TensorOptions().dtype(at::kByte).pinned_memory(true));
     auto* base = impl_->pinned.data_ptr<uint8_t>();
-    pack_xyz(samples, reinterpret_cast<float*>(base));
-    if (host_tf)
+    dev = at::empty({bytes}, at::TensorOptions().dtype(at::kByte).device(device));
+    auto* dst = static_cast<uint8_t*>(dev.data_ptr());
+    at::cuda::CUDAStream stream = at::cuda::getCurrentCUDAStream(device.index());
+    const std::vector<Segment> segs = host_segments(samples);
+    const int64_t step = chunk_rows(host_rows);
+    for (int64_t lo = 0; lo < host_rows; lo += step) {  // pack a chunk, then copy it while the
+      const int64_t hi = std::min(host_rows, lo + step);  // next one is packed
+      pack_xyz(segs, lo, hi, reinterpret_cast<float*>(base));
+      const size_t off = static_cast<size_t>(lo) * 3 * sizeof(float);
+      C10_CUDA_CHECK(cudaMemcpyAsync(dst + off, base + off,
+                                     static_cast<size_t>(hi - lo) * 3 * sizeof(float),
+                                     cudaMemcpyHostToDevice, stream));
+    }
+    if (host_tf) {
       std::memcpy(base + tf_offset, tf->data_ptr<double>(),
                   static_cast<size_t>(tf->numel()) * sizeof(double));
-    dev = at::empty({bytes}, at::TensorOptions().dtype(at::kByte).device(device));
-    at::cuda::CUDAStream stream = at::cuda::getCurrentCUDAStream(device.index());
-    C10_CUDA_CHECK(cudaMemcpyAsync(dev.data_ptr(), base, static_cast<size_t>(bytes),
-                                   cudaMemcpyHostToDevice, stream));
+      C10_CUDA_CHECK(cudaMemcpyAsync(dst + tf_offset, base + tf_offset,
+                                     static_cast<size_t>(bytes - tf_offset),
+                                     cudaMemcpyHostToDevice, stream));
+    }
     if (!impl_->copied) impl_->copied.emplace();
     impl_->copied->record(stream);
     if (host_tf)
