@@ -7,6 +7,7 @@
 #include <c10/util/Exception.h>
 
 #include <algorithm>
+#include <cstdlib>
 #include <cstring>
 #include <string>
 
@@ -89,7 +90,15 @@ struct Segment {
 // Rows per pack-and-copy chunk: the DMA of chunk i overlaps the pack of chunk i + 1 (both run at
 // ~25 GB/s, so one after the other they took twice as long); at least 32k rows (384 KB) a chunk, so
 // that the fork-join and the copy's launch (a few us each) stay small against it.
-[[maybe_unused]] int64_t chunk_rows(int64_t rows) { return std::max<int64_t>(32768, (rows + 7) / 8); }
+// $PRIORMOTION_STAGING_CHUNK_ROWS (read once) replaces it, for measurements: a huge value is one
+// pack, then one copy.
+[[maybe_unused]] int64_t chunk_rows(int64_t rows) {
+  static const int64_t fixed = [] {
+    const char* v = std::getenv("PRIORMOTION_STAGING_CHUNK_ROWS");
+    return v ? std::max<int64_t>(0, std::atoll(v)) : int64_t{0};
+  }();
+  return fixed > 0 ? fixed : std::max<int64_t>(32768, (rows + 7) / 8);
+}
 
 }  // namespace
 
