@@ -110,9 +110,10 @@ def test_pinned_buffer_reuse_across_frames_of_different_sizes(mn_engine, device)
 
 @pytest.mark.parametrize("device", DEVICES)
 def test_chunked_copy_of_a_large_batch_with_poses(mn_engine, device):
-    """On CUDA the host rows are packed and copied in chunks of max(32768, rows / 8) rows (the copy
-    of one chunk overlapping the pack of the next), then the poses: 2 samples of 5 sweeps, 307k rows
-    in 8 chunks whose edges fall inside sweeps, with a device-resident sweep between host ones."""
+    """On CUDA more than 256k host rows are packed and copied in chunks of max(128k, rows / 8)
+    rows (the copy of one chunk overlapping the pack of the next), then the poses: 2 samples of 5
+    sweeps, 307k rows in 3 chunks whose edges fall inside sweeps, with a device-resident sweep
+    between host ones. (The pinned-reuse test's clouds stay at one chunk.)"""
     eng = mn_engine(device)
     big = [_sweeps(40 + i, n=(31000, 29000 + i, 0, 33000, 60500)) for i in range(2)]
     poses = np.stack([_poses(50 + i) for i in range(2)])

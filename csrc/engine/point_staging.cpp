@@ -88,8 +88,12 @@ struct Segment {
 }
 
 // Rows per pack-and-copy chunk: the DMA of chunk i overlaps the pack of chunk i + 1 (both run at
-// ~25 GB/s, so one after the other they took twice as long); at least 32k rows (384 KB) a chunk, so
-// that the fork-join and the copy's launch (a few us each) stay small against it.
+// ~25 GB/s). Measured on an H100 (bench/results/nvidia-h100-80gb-hbm3.md, session 6): 8 chunks of
+// 140k rows, MotionNet batch 8: 3.34 and 3.53 ms in two runs against 3.59 as one chunk (the spread
+// between runs is ~0.2 ms, so the gain is small); 5 chunks of 32k rows made the 140k-row batch-1
+// frame slower (0.64 -> 0.68 ms: a fork-join and a copy launch a chunk). So one chunk up to 256k
+// rows (3 MB), above that 8 chunks of at least 128k.
+constexpr int64_t kOneChunkRows = 262144;
 // $PRIORMOTION_STAGING_CHUNK_ROWS (read once) replaces it, for measurements: a huge value is one
 // pack, then one copy.
 [[maybe_unused]] int64_t chunk_rows(int64_t rows) {
@@ -97,7 +101,8 @@ struct Segment {
     const char* v = std::getenv("PRIORMOTION_STAGING_CHUNK_ROWS");
     return v ? std::max<int64_t>(0, std::atoll(v)) : int64_t{0};
   }();
-  return fixed > 0 ? fixed : std::max<int64_t>(32768, (rows + 7) / 8);
+  if (fixed > 0) return fixed;
+  return rows <= kOneChunkRows ? rows : std::max<int64_t>(kOneChunkRows / 2, (rows + 7) / 8);
 }
 
 }  // namespace
