@@ -345,3 +345,22 @@ def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, 
         diff, effect = (a - b).abs().max().item(), (a - z).abs().max().item()
         assert diff <= 1e-5 * max(1.0, a.abs().max().item()), diff
         assert effect > 100 * max(diff, 1e-7), (diff, effect)
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cpu_m0_pass_equals_atens_cumsum(model, path, monkeypatch, precision):
+    """The CPU engine's M0 (engine/cumulative_motion.h: one pass, float64 running sums, float32 and
+    engine-dtype outputs) gives the same bits as ATen's cumsum(inc, 1, float32) + cast
+    (PRIORMOTION_M0_ATEN=1): every output of a batch-2 frame is equal. M0 feeds the local motion
+    branch and the TSA tokens, so a wrong M0 moves every output."""
+    if precision == "bf16" and not supports_packing(torch.device("cpu"), torch.bfloat16):
+        pytest.skip("oneDNN lacks bf16 here")
+    bev = _bev(2, h=64, w=96, seed=8)
+
+    def frame(aten):
+        monkeypatch.setenv("PRIORMOTION_M0_ATEN", aten)
+        with torch.inference_mode():
+            return _engine(path, precision).run_frame(bev)
+
+    for a, b in zip(frame("1"), frame("0")):
+        assert torch.equal(a, b)

@@ -23,8 +23,10 @@
 #include <cmath>
 #include <cstdlib>
 #include <string>
+#include <tuple>
 #include <utility>
 
+#include "engine/cumulative_motion.h"
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
 
@@ -73,6 +75,10 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   //   (B, Tf * 2, H, W) in (t, c) order. PRIORMOTION_LOCAL_MOTION_2D=1/0 forces a form (tests).
   lm_2d_ = t.device.is_cuda();
   if (const char* env = std::getenv("PRIORMOTION_LOCAL_MOTION_2D")) lm_2d_ = std::string(env) == "1";
+  // M0 on the CPU in one pass (engine/cumulative_motion.h, the same bits as ATen's cumsum + cast);
+  // PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
+  const char* m0_env = std::getenv("PRIORMOTION_M0_ATEN");
+  m0_fused_ = t.device.is_cpu() && !(m0_env && std::string(m0_env) == "1");
   auto [w1, b1] = w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3});
   auto [w2, b2] = w.fold(p + "local_motion.conv3d_2", p + "local_motion.bn3d_2", {c2, c1, 3, 3, 3});
   const int64_t t2 = strided_len(tf), t4 = strided_len(t2);
@@ -209,8 +215,13 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   // Probabilities and M0 (cumulative) in float32: cheap, and they feed the float32 instance path.
   at::Tensor cls_p = at::softmax(cls_logits, 1, at::kFloat);  // (B, 5, H, W)
   at::Tensor st_p = at::softmax(state_logits, 1, at::kFloat);  // (B, 2, H, W)
-  at::Tensor m0f = at::cumsum(inc, 1, at::kFloat);            // (B, Tf, 2, H, W)
-  at::Tensor m0 = m0f.to(dt);
+  at::Tensor m0f, m0;  // (B, Tf, 2, H, W) float32 and dt
+  if (m0_fused_) {
+    std::tie(m0f, m0) = cumulative_motion_cpu(inc, dt);
+  } else {
+    m0f = at::cumsum(inc, 1, at::kFloat);
+    m0 = m0f.to(dt);
+  }
   at::Tensor cs = at::cat({cls_p, st_p}, 1);  // (B, 7, H, W)
 
   // Local branch: F_local = F_M_local + F_CS_local (B, D, h, w).

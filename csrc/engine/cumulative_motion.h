@@ -1,0 +1,23 @@
+// SPDX-License-Identifier: Apache-2.0
+// M0 of the PriorMotion engine on the CPU: the cumulative displacement over time, in float32 and in
+// the engine dtype, in one pass over the increments.
+#pragma once
+
+#include <ATen/core/Tensor.h>
+
+#include <utility>
+
+namespace priormotion::engine {
+
+// inc (B, T, C, H, W) float32/bfloat16/float16, any strides (the engine's is a channels-last view
+// of the heads' output). Returns (m0f, m0): contiguous (B, T, C, H, W) float32 and `dtype`, the
+// same bits as at::cumsum(inc, 1, at::kFloat) and its .to(dtype): per cell a float64 running sum
+// of the float32-widened increments in time order, each step's sum rounded to float32 (ATen's CPU
+// cumsum accumulates in float64), then rounded to nearest even into `dtype`.
+//
+// Why: ATen converts the strided view to a contiguous float32 copy, then sums along a dim of stride
+// H*W, one cell at a time, and .to(dtype) is a third pass: 5-6 ms of a bf16 frame on 2 cores.
+// Without AVX-512 (or for T > 64) it is exactly that ATen path.
+std::pair<at::Tensor, at::Tensor> cumulative_motion_cpu(const at::Tensor& inc, at::ScalarType dtype);
+
+}  // namespace priormotion::engine
