@@ -364,3 +364,25 @@ def test_cpu_m0_pass_equals_atens_cumsum(model, path, monkeypatch, precision):
 
     for a, b in zip(frame("1"), frame("0")):
         assert torch.equal(a, b)
+
+
+def test_cpu_tsa_passes_agree_with_atens_ops(model, path, monkeypatch):
+    """The CPU engine's token embedding and mean over time (engine/tsa_tokens.h: one pass each,
+    float32 math rounded once) against ATen's linear + add and mean (PRIORMOTION_TSA_ATEN=1): fp32
+    frames agree to round-off; bf16 frames stay as close to float64 as ATen's route is (the bound
+    of the bf16 test: twice its error plus a floor)."""
+    bev = _bev(2, h=64, w=96, seed=9)
+
+    def frame(aten, precision):
+        monkeypatch.setenv("PRIORMOTION_TSA_ATEN", aten)
+        with torch.inference_mode():
+            return _engine(path, precision).run_frame(bev)
+
+    for a, b in zip(frame("1", "fp32")[2:], frame("0", "fp32")[2:]):
+        assert (a - b).abs().max() <= 1e-6 * a.abs().max(), (a - b).abs().max()
+    if not supports_packing(torch.device("cpu"), torch.bfloat16):
+        return
+    ref = _reference(model, bev)
+    for a, b, r in zip(frame("1", "bf16")[2:], frame("0", "bf16")[2:], ref[2:]):
+        err_aten, err = ((x.double() - r).abs().max().item() for x in (a, b))
+        assert err <= 2 * err_aten + 1e-6, (err, err_aten)

@@ -103,6 +103,7 @@ class RVpE {
   PackedConv lm_conv1_, lm_conv2_, lm_fold_, cs_conv1_, cs_conv2_, bf_down_, integrate_;
   bool lm_2d_ = false;  // the local motion convs in their time-folded 2-D form (CUDA)
   bool m0_fused_ = false;  // M0 by cumulative_motion_cpu (CPU), else ATen's cumsum + cast
+  bool tsa_fused_ = false;  // motion tokens / time mean by engine/tsa_tokens.h (CPU)
   at::Tensor tok_weight_, tok_bias_;  // motion tokens: Linear(2 -> D) and bias + time embedding
   AttentionBlock tsa_;
   Linear ssa_proj_;

@@ -28,6 +28,7 @@
 
 #include "engine/cumulative_motion.h"
 #include "engine/priormotion_parts.h"
+#include "engine/tsa_tokens.h"
 #include "ops/ops.h"
 
 namespace priormotion::engine::pm_detail {
@@ -79,6 +80,11 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
   const char* m0_env = std::getenv("PRIORMOTION_M0_ATEN");
   m0_fused_ = t.device.is_cpu() && !(m0_env && std::string(m0_env) == "1");
+  // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512);
+  // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
+  const char* tsa_env = std::getenv("PRIORMOTION_TSA_ATEN");
+  tsa_fused_ = t.device.is_cpu() && !(tsa_env && std::string(tsa_env) == "1") &&
+               tsa_tokens_supported(t.device, t.dtype, cfg.pattern_channels);
   auto [w1, b1] = w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3});
   auto [w2, b2] = w.fold(p + "local_motion.conv3d_2", p + "local_motion.bn3d_2", {c2, c1, 3, 3, 3});
   const int64_t t2 = strided_len(tf), t4 = strided_len(t2);
@@ -240,17 +246,19 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   at::Tensor seq = pooled.reshape({b, tf, 2, h * w}).permute({0, 3, 1, 2}).reshape({n, tf, 2});
   // One 2-D product: at B = 1 `seq` is a permuted view, on which a 3-D at::linear runs one small
   // bmm per cell (4096 of them).
-  at::Tensor x2 = at::linear(seq.reshape({n * tf, 2}), tok_weight_)
-                      .view({n, tf, d})
-                      .add_(tok_bias_)
-                      .view({n * tf, d});
+  // CPU: one pass (engine/tsa_tokens.h), float32 math rounded once.
+  at::Tensor x2 = tsa_fused_ ? motion_tokens_cpu(seq, tok_weight_, tok_bias_)
+                             : at::linear(seq.reshape({n * tf, 2}), tok_weight_)
+                                   .view({n, tf, d})
+                                   .add_(tok_bias_)
+                                   .view({n * tf, d});
   at::Tensor qkv = tsa_.qkv(tsa_.norm1(x2)).view({n, tf, 3 * d});
   at::Tensor attn = ops::window_attention_tsa(qkv, cfg_.tsa_heads).reshape({n * tf, d});
   at::Tensor tokens = attention_mlp(tsa_, x2, attn).view({n, tf, d});
-  // The mean over time (B*h*w, D). On the CPU, ATen's bf16 mean first copies the whole
-  // (N, Tf, D) map to float32 (7 ms of a bf16 frame); a float32-accumulating mean rounded once
-  // gives the same values without the copy.
-  at::Tensor f_m_global = tokens.is_cpu() && dt != at::kFloat
+  // The mean over time (B*h*w, D). On the CPU one pass (engine/tsa_tokens.h): ATen's bf16 mean
+  // first copies the whole (N, Tf, D) map to float32 (3-7 ms of a bf16 frame).
+  at::Tensor f_m_global = tsa_fused_ ? time_mean_cpu(tokens)
+                          : tokens.is_cpu() && dt != at::kFloat
                               ? at::mean(tokens, {1}, false, at::kFloat).to(dt)
                               : tokens.mean(1);
   // SSA: the 1x1 projection of [F_M_global, pooled C0/S0 probabilities] as a linear over cells,

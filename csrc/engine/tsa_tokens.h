@@ -1,0 +1,25 @@
+// SPDX-License-Identifier: Apache-2.0
+// The two memory passes around the PriorMotion engine's TSA on the CPU, each one loop with AVX-512:
+// the motion-token embedding before it and the mean over time after it. Both compute in float32
+// and round once into the engine dtype (ATen's route rounds the bf16 product, then the bf16 sum
+// with the bias; its mean first casts the whole (N, T, D) map to a float32 copy).
+#pragma once
+
+#include <ATen/core/Tensor.h>
+#include <c10/core/Device.h>
+
+namespace priormotion::engine {
+
+// Whether the two passes below run (a CPU with AVX-512 F/BW/VL, D a multiple of 16 up to 256,
+// float32/bfloat16/float16); otherwise the engine keeps ATen's ops.
+bool tsa_tokens_supported(c10::Device device, at::ScalarType dtype, int64_t d);
+
+// x (N*T, D), contiguous in seq's dtype: x[n*T + t, :] = seq[n, t, 0] * weight[:, 0] +
+// seq[n, t, 1] * weight[:, 1] + bias[t, :]. seq (N, T, 2) any strides; weight (D, 2), bias (T, D)
+// in seq's dtype.
+at::Tensor motion_tokens_cpu(const at::Tensor& seq, const at::Tensor& weight, const at::Tensor& bias);
+
+// (N, T, D) contiguous -> (N, D): the float32 sum over t in order, divided by T, rounded once.
+at::Tensor time_mean_cpu(const at::Tensor& tokens);
+
+}  // namespace priormotion::engine
