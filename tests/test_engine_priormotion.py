@@ -281,11 +281,15 @@ def test_bad_bev_names_the_argument(path):
             eng.run(torch.zeros(1, 5, 64, 64, 13, dtype=torch.int32))
 
 
-def test_report_says_what_runs_where(path):
+def test_report_says_what_runs_where(path, monkeypatch):
     rep = "\n".join(_engine(path).report())
     for part in ("PriorMotion engine on cpu", "stage 1: ", "window_attention_tsa", "sgru_rollout",
-                 "fsd_decode", "motion_postprocess", "oneDNN"):
+                 "fsd_decode", "motion_postprocess", "oneDNN", "RVpE M0: "):
         assert part in rep
+    monkeypatch.setenv("PRIORMOTION_M0_ATEN", "1")
+    monkeypatch.setenv("PRIORMOTION_TSA_ATEN", "1")
+    rep = "\n".join(_engine(path).report())
+    assert "at::cumsum" in rep and "at::linear + add, at::mean" in rep
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -305,6 +305,12 @@ std::vector<std::string> RVpE::describe() const {
                                    "post-ops)"
                                  : (cpu ? "at::linear" : "at::linear (cuBLAS)")) +
               "; LayerNorm priormotion::layer_norm_rows");
+  r.push_back(std::string("RVpE M0: ") +
+              (m0_fused_ ? "one AVX-512 pass (engine/cumulative_motion.h, ATen's bits)"
+                         : "at::cumsum (float64 accumulation on the CPU) + cast") +
+              "; motion tokens and TSA mean over time: " +
+              (tsa_fused_ ? "one AVX-512 pass each (engine/tsa_tokens.h)"
+                          : "at::linear + add, at::mean"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
   r.push_back("RVpE instances: float32 peak score + stable at::sort top-k (fixed size, no host "
