@@ -256,11 +256,7 @@ class Runtime:
         """Whether a frame runs whole in a C++ engine, which sets its own cuDNN/cuBLAS flags (the
         precision's TF32 and cuDNN benchmark, passed per convolution or scoped around its matmuls),
         so that the Python flag context (~16 us a frame on CUDA) can be skipped."""
-        if self.device.type != "cuda" or samples:
-            return False
-        if self.kind == ckpt.KIND_MOTIONNET:
-            return isinstance(self.plan, CppMotionNetPlan)
-        return use_prior and self.pm_engine is not None
+        return use_prior and self._points_engine(samples) is not None
 
     def _run(self, bev: torch.Tensor, samples: int, seed: int | None, use_prior: bool,
              timings: dict[str, float]) -> Prediction:

@@ -11,6 +11,8 @@
 #include <algorithm>
 #include <vector>
 
+#include "common/check.h"
+
 #if defined(__x86_64__)
 #include <immintrin.h>
 
@@ -86,8 +88,7 @@ std::pair<at::Tensor, at::Tensor> cumulative_motion_cpu(const at::Tensor& inc, a
   TORCH_CHECK(inc.device().is_cpu() && inc.dim() == 5, "cumulative_motion_cpu: inc must be a CPU "
               "(B, T, C, H, W) tensor, got ", inc.sizes(), " on ", inc.device());
   const at::ScalarType ti = inc.scalar_type();
-  const bool types = (ti == at::kFloat || ti == at::kBFloat16 || ti == at::kHalf) &&
-                     (dtype == at::kFloat || dtype == at::kBFloat16 || dtype == at::kHalf);
+  const bool types = is_float_type(ti) && is_float_type(dtype);
 #if defined(__x86_64__)
   if (types && avx512::supported() && inc.size(1) * inc.size(2) <= kMaxSteps && inc.numel() > 0) {
     const Geometry g{inc.size(0), inc.size(1), inc.size(2), inc.size(3), inc.size(4),

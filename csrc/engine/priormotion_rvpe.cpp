@@ -52,6 +52,12 @@ std::pair<at::Tensor, at::Tensor> time_banded(const at::Tensor& w, const at::Ten
     }
   return {out.view({to * co, steps * ci, w.size(3), w.size(4)}), b.repeat({to})};
 }
+// Whether the environment variable is set to "1" (the engine's route switches, read once).
+bool env_is_one(const char* name) {
+  const char* v = std::getenv(name);
+  return v && std::string(v) == "1";
+}
+
 }  // namespace
 
 RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg), t_(t) {
@@ -78,12 +84,10 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   if (const char* env = std::getenv("PRIORMOTION_LOCAL_MOTION_2D")) lm_2d_ = std::string(env) == "1";
   // M0 on the CPU in one pass (engine/cumulative_motion.h, the same bits as ATen's cumsum + cast);
   // PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
-  const char* m0_env = std::getenv("PRIORMOTION_M0_ATEN");
-  m0_fused_ = t.device.is_cpu() && !(m0_env && std::string(m0_env) == "1");
+  m0_fused_ = t.device.is_cpu() && !env_is_one("PRIORMOTION_M0_ATEN");
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
-  const char* tsa_env = std::getenv("PRIORMOTION_TSA_ATEN");
-  tsa_fused_ = t.device.is_cpu() && !(tsa_env && std::string(tsa_env) == "1") &&
+  tsa_fused_ = !env_is_one("PRIORMOTION_TSA_ATEN") &&
                tsa_tokens_supported(t.device, t.dtype, cfg.pattern_channels);
   auto [w1, b1] = w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3});
   auto [w2, b2] = w.fold(p + "local_motion.conv3d_2", p + "local_motion.bn3d_2", {c2, c1, 3, 3, 3});

@@ -7,6 +7,8 @@
 #include <c10/util/Exception.h>
 #include <c10/util/Half.h>
 
+#include "common/check.h"
+
 #if defined(__x86_64__)
 #include <immintrin.h>
 
@@ -17,9 +19,6 @@
 
 namespace priormotion::engine {
 namespace {
-
-
-[[maybe_unused]] bool float_type(at::ScalarType t) { return t == at::kFloat || t == at::kBFloat16 || t == at::kHalf; }
 
 #if defined(__x86_64__)
 template <typename T, int NV>
@@ -87,7 +86,7 @@ void dispatch(at::ScalarType dt, int64_t d, const F& f) {
 bool tsa_tokens_supported(c10::Device device, at::ScalarType dtype, int64_t d) {
 #if defined(__x86_64__)
   const int64_t nv = d / 16;
-  return device.is_cpu() && float_type(dtype) && avx512::supported() && d % 16 == 0 &&
+  return device.is_cpu() && is_float_type(dtype) && avx512::supported() && d % 16 == 0 &&
          (nv == 1 || nv == 2 || nv == 3 || nv == 4 || nv == 8 || nv == 12 || nv == 16);
 #else
   (void)device;
