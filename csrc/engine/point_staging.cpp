@@ -95,7 +95,7 @@ struct Segment {
 // rows (3 MB), above that 8 chunks of at least 128k.
 constexpr int64_t kOneChunkRows = 262144;
 // $PRIORMOTION_STAGING_CHUNK_ROWS (read once) replaces it, for measurements: a huge value is one
-// pack, then one copy.
+// pack, then one copy; 0, a negative value or text keeps the default.
 [[maybe_unused]] int64_t chunk_rows(int64_t rows) {
   static const int64_t fixed = [] {
     const char* v = std::getenv("PRIORMOTION_STAGING_CHUNK_ROWS");
