@@ -14,6 +14,8 @@ Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attent
   sgru_rollout        20 steps + the Z0 halves (dspg.SGRU.forward)
   upsample_concat     STPN 8_1: nearest x2 of (1, 64, 128, 128) | max of (5, 32, 256, 256)
   motion_postprocess  (1, 20, 2, 256, 256) increments, 5 classes, 2 states
+  occupancy_conv      MotionNet's conv_pre_1 on the bundled frame's (1, 5, 256, 256, 13) grid
+                      (eager: cast + channels-last conv2d + ReLU, what the model runs)
 Implementations: ours (the native op; "unavailable" where this build has no kernel for the
 device), torch_eager (the plain PyTorch reference), torch_compile (of the reference: max-autotune
 on CUDA, Inductor freezing on CPU; compile time excluded, in the note), sdpa_<backend> (attention,

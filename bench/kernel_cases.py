@@ -25,7 +25,7 @@ from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
 from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference,  # noqa: E402
-                                lstm_final_state, lstm_final_state_reference,
+                                lstm_final_state, lstm_final_state_reference, occupancy_conv,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
                                 upsample_concat_reference, voxel_scatter, voxel_scatter_reference)
@@ -37,7 +37,8 @@ NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "ssa_shift0": "window_attention.ssa", "ssa_shift4": "window_attention.ssa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
-         "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state"}
+         "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
+         "occupancy_conv": "occupancy_conv"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",)}  # ops with fewer dtypes than the suite's
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
@@ -285,6 +286,36 @@ def build_lstm_final_state(dtype: str, dev: torch.device) -> Case:
     return Case("lstm_final_state", f"{n} rows x {t} steps, I {i}, H {h}", nbytes, flops,
                 (lstm_final_state_reference, (x, *w)), {"ours": ours, "torch_lstm": torch_lstm},
                 tol=1e-5)
+
+
+def build_occupancy_conv(dtype: str, dev: torch.device) -> Case:
+    """MotionNet's conv_pre_1 (13 -> 32, 3x3, ReLU) on the bundled frame's 5 occupancy grids.
+    The baseline is what the model does: the grid cast to the dtype, a channels-last conv2d
+    (cuDNN / oneDNN) and a ReLU."""
+    import torch.nn.functional as F
+    dt, c = DTYPES[dtype], 32
+    sweeps, _ = load_sweeps()
+    pts = [torch.from_numpy(s).to(dev) for s in sweeps]
+    bev = voxel_scatter(pts, dtype=torch.bool, layout="bev")[None]  # (1, 5, 256, 256, 13)
+    _, t, h, w, z = bev.shape
+    g = torch.Generator().manual_seed(7)
+    wt = (torch.randn(c, z, 3, 3, generator=g) / 6).to(dev)
+    bias = (0.1 * torch.randn(c, generator=g)).to(dev)
+    wd, bd = wt.to(dt), bias.to(dt)
+
+    def dense(grid):
+        x = grid.to(dt).view(t, h, w, z).permute(0, 3, 1, 2)  # channels-last (T, Z, H, W) view
+        return F.conv2d(x, wd, bd, padding=1).relu()
+
+    def ours():
+        _need_kernel("occupancy_conv", dev)
+        return lambda: occupancy_conv(bev, wt, bias, True, dt, backend="native")
+
+    nnz = int(bev.sum())
+    nbytes, flops = KR.occupancy_conv_cost(t, h, w, z, c, nnz, _elem(dtype))
+    return Case("occupancy_conv", f"conv_pre_1 {z}->{c} 3x3, {t}x{h}x{w}, {nnz} set voxels",
+                nbytes, flops, (dense, (bev,)), {"ours": ours},
+                tol={"fp32": 1e-3, "fp16": 1e-2, "bf16": 5e-2}[dtype])
 
 
 def build(key: str, dtype: str, dev: torch.device) -> Case:

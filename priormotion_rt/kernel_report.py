@@ -78,6 +78,13 @@ def upsample_concat_cost(b: int, c_low: int, c_skip: int, h: int, w: int, scale:
     return b * (c_low * h * w + frames * c_skip * big + (c_low + c_skip) * big) * elem, 0
 
 
+def occupancy_conv_cost(frames: int, h: int, w: int, z: int, c: int, nnz: int,
+                        elem: int) -> tuple[int, int]:
+    """Reads the bool grid once and writes the channels-last output; the adds that are done: each
+    set voxel adds its weight column to the C channels of its 9 neighbours."""
+    return frames * h * w * (z + c * elem), 9 * c * nnz
+
+
 def layer_norm_rows_cost(rows: int, c: int, elem: int) -> tuple[int, int]:
     """Reads x and writes y once (the weights are negligible); ~8 flops an element."""
     return 2 * rows * c * elem, 8 * rows * c

@@ -332,8 +332,8 @@ class Runtime:
         if self.profile:  # the two halves, each synchronised: stage times
             with timer("voxelize"):
                 grid = eng.voxelize(pts, tf)
-            with timer("frame"):
-                out = eng.frame(grid)
+            with timer("frame"):  # as run_points: the 0/1 grid as bool takes occupancy_conv
+                out = eng.frame(grid.view(torch.bool))
         else:
             with timer("voxelize+frame"):  # one engine call
                 out = eng.run_points(pts, tf)
@@ -373,7 +373,9 @@ class Runtime:
                                              None if transforms is None else transforms[i],
                                              device=self.device)
                                     for i, sw in enumerate(samples_sweeps)])
-            return self._run(grid, samples, seed, True, timings)
+            # voxelize's uint8 grid is 0/1: as bool the engines' first layer is occupancy_conv
+            # on every device, with no host sync to find that out
+            return self._run(grid.view(torch.bool), samples, seed, True, timings)
 
     def predict(self, sweeps: Sequence[Any], transforms: Any = None, samples: int = 0,
                 seed: int | None = None) -> Prediction:
@@ -390,4 +392,4 @@ class Runtime:
                 return self._predict_points(eng, [sweeps], None if transforms is None else [transforms])
             with _Timer(self.device, timings, self.profile)("voxelize"):
                 grid = voxelize(self._stage(list(sweeps), 0), transforms, device=self.device)
-            return self._run(grid[None], samples, seed, True, timings)
+            return self._run(grid[None].view(torch.bool), samples, seed, True, timings)  # as above

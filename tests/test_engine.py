@@ -54,14 +54,17 @@ def test_equals_the_python_plan(net, precision, dtype, phase_decoder):
     assert torch.equal(e_inc, inc) and torch.equal(e_cls, cls) and torch.equal(e_st, st)
 
 
-def test_fp32_matches_the_reference_and_float_bev(net):
+@pytest.mark.parametrize("device", DEVICES)
+def test_fp32_matches_the_reference_and_float_bev(net, device):
+    """bool grids take occupancy_conv (CPU and CUDA; 0/1 uint8 too on the CPU), float grids and
+    uint8 counts the dense first convolution: all within fp32 rounding of the reference."""
     bev = _bev(1, 32, 32, seed=5)
-    eng = _engine(net.state_dict(), "fp32")
+    eng = _engine(net.state_dict(), "fp32", device)
     with torch.inference_mode():
         inc, cls, st = net(bev)
-        for grid in (bev, bev.float(), bev.to(torch.uint8) * 2):  # sparse path, dense path x2
+        for grid in (bev, bev.to(torch.uint8), bev.float(), bev.to(torch.uint8) * 2):
             ref = net(grid) if grid.dtype != torch.bool else (inc, cls, st)
-            e_inc, e_cls, e_st = eng.run(grid)
+            e_inc, e_cls, e_st = (t.cpu() for t in eng.run(grid.to(device)))
             assert (e_inc.reshape(-1, 2, 32, 32) - ref[0]).abs().max() <= 1e-4
             assert (e_cls - ref[1]).abs().max() <= 1e-4 and (e_st - ref[2]).abs().max() <= 1e-4
 

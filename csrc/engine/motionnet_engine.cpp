@@ -117,9 +117,14 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
     head_splits_.push_back(out);
   }
   head1_ = PackedConv(at::cat(w1), at::cat(b1), {1, 1}, {1, 1}, dtype, dev, tf32);
-  at::Tensor wd = at::zeros({47, 96, 1, 1}, w2[0].options());  // block-diagonal 96 -> 47
+  // Block-diagonal 96 -> 47 1x1. On CUDA with one zero output channel more: cuDNN runs 47
+  // channels-last channels through a channel-padding pass and an align-1 GEMM (16 + 6 us at
+  // 256 x 256 on an H100), 48 through its aligned kernels; heads_locked slices the 47 off.
+  const int64_t rows = dev.is_cuda() ? 48 : 47;
+  at::Tensor wd = at::zeros({rows, 96, 1, 1}, w2[0].options());
   for (int64_t i = 0, o = 0; i < 3; o += head_splits_[i], ++i)
     wd.slice(0, o, o + head_splits_[i]).slice(1, 32 * i, 32 * (i + 1)).copy_(w2[i]);
+  b2.push_back(at::zeros({rows - 47}, b2[0].options()));
   head2_ = PackedConv(wd, at::cat(b2), {1, 1}, {0, 0}, dtype, dev, tf32);
 }
 
@@ -195,12 +200,13 @@ at::Tensor MotionNetEngine::features_locked(const at::Tensor& bev_in) {
   check_bev(bev_in, false);
   const at::Tensor bev = bev_in.contiguous();
   const int64_t b = bev.size(0), t = bev.size(1), h = bev.size(2), w = bev.size(3), z = bev.size(4);
-  // Occupancy grids take the sparse first layer on the CPU; telling 0/1 uint8 from counts needs
-  // the max, a host sync the CUDA path (graph-captured) must not make, so CUDA runs it dense.
-  const bool binary = opt_.device.is_cpu() &&
-                      (bev.scalar_type() == at::kBool ||
-                       (bev.scalar_type() == at::kByte &&
-                        (bev.numel() == 0 || bev.max().item<int64_t>() <= 1)));
+  // Occupancy grids take the sparse first layer, priormotion::occupancy_conv. A bool grid is one by
+  // its dtype (run_points hands over its voxel_scatter grid as bool); telling a 0/1 uint8 grid from
+  // counts needs the max, a host sync that the CUDA path (graph-captured) must not make, so CUDA
+  // runs uint8 grids dense.
+  const bool binary = bev.scalar_type() == at::kBool ||
+                      (opt_.device.is_cpu() && bev.scalar_type() == at::kByte &&
+                       (bev.numel() == 0 || bev.max().item<int64_t>() <= 1));
   // (B, T, H, W, Z) contiguous is the channels-last image (B*T, Z, H, W): a view, no copy.
   at::Tensor x = binary ? ops::occupancy_conv(bev, pre1_weight_, pre1_bias_, true, opt_.dtype)
                         : convs_.at("_pre_1")(
@@ -226,10 +232,10 @@ at::Tensor MotionNetEngine::features(const at::Tensor& bev) {
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> MotionNetEngine::heads_locked(
     const at::Tensor& feats) {
-  at::Tensor y = head2_(head1_(feats, true), false);  // (B, 47, H, W) channels-last
+  at::Tensor y = head2_(head1_(feats, true), false);  // (B, 47 or 48, H, W) channels-last
   const int64_t ncls = head_splits_[0], nmot = head_splits_[1];
   at::Tensor inc = y.slice(1, ncls, ncls + nmot).unflatten(1, {nmot / 2, 2});
-  return {inc, y.slice(1, 0, ncls), y.slice(1, ncls + nmot)};
+  return {inc, y.slice(1, 0, ncls), y.slice(1, ncls + nmot, ncls + nmot + head_splits_[2])};
 }
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> MotionNetEngine::run(const at::Tensor& bev) {
@@ -284,7 +290,9 @@ Frame MotionNetEngine::run_points(const std::vector<Sweeps>& samples,
                                   const std::optional<at::Tensor>& transforms,
                                   std::optional<c10::Stream> stream, bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
-  return run_frame_locked(frames_.voxelize(opt_, samples, transforms, stream), stream, copy_outputs);
+  // voxel_scatter's uint8 grid holds 0/1 only: as bool it takes occupancy_conv on every device.
+  return run_frame_locked(frames_.voxelize(opt_, samples, transforms, stream).view(at::kBool),
+                          stream, copy_outputs);
 }
 
 std::vector<std::string> MotionNetEngine::report() {
@@ -305,10 +313,11 @@ std::vector<std::string> MotionNetEngine::report() {
     r.push_back(line);
   }
   r.push_back(opt_.device.is_cpu()
-                  ? "conv_pre_1 on bool / 0-1 uint8 grids: priormotion::occupancy_conv (sparse); "
-                    "dense oneDNN conv otherwise"
-                  : "conv_pre_1: dense cuDNN conv on the grid cast to the engine dtype (no host "
-                    "sync to detect occupancy grids)");
+                  ? "conv_pre_1 on bool / 0-1 uint8 grids (run_points: bool): "
+                    "priormotion::occupancy_conv (sparse); dense oneDNN conv otherwise"
+                  : "conv_pre_1 on bool grids (run_points: bool): priormotion::occupancy_conv "
+                    "(sparse); dense cuDNN conv on other grids cast to the engine dtype (no host "
+                    "sync to tell 0/1 uint8 from counts)");
   r.push_back(phase_decoder_
                   ? "decoder: 2x2 corner conv at low resolution + priormotion::phase_shuffle, skip "
                     "half fused with the residual add"

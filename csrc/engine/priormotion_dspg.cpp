@@ -80,9 +80,14 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
     b2.push_back(cb2);
   }
   head1_ = conv(at::cat(w1), at::cat(b1), 1);
-  at::Tensor wd = at::zeros({cfg.num_classes + cfg.num_states, 2 * fc, 1, 1}, w2[0].options());
+  // On CUDA padded with zero output channels to a multiple of 8, as MotionNetEngine's heads: cuDNN
+  // takes 7 channels-last channels through a channel-padding pass and an align-1 GEMM.
+  const int64_t outs = cfg.num_classes + cfg.num_states;
+  const int64_t rows = t.device.is_cuda() ? (outs + 7) / 8 * 8 : outs;
+  at::Tensor wd = at::zeros({rows, 2 * fc, 1, 1}, w2[0].options());
   wd.slice(0, 0, cfg.num_classes).slice(1, 0, fc).copy_(w2[0]);
-  wd.slice(0, cfg.num_classes).slice(1, fc).copy_(w2[1]);
+  wd.slice(0, cfg.num_classes, outs).slice(1, fc).copy_(w2[1]);
+  b2.push_back(at::zeros({rows - outs}, b2[0].options()));
   head2_ = conv(wd, at::cat(b2), 0);
 }
 
@@ -127,8 +132,9 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   at::Tensor inc = at::stack(deltas, 1);  // (B, Tf, 2, H, W)
   // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads.
   at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
-  at::Tensor y = head2_(head1_(features + up, true), false);  // (B, 7, H, W) channels-last
-  return {inc, y.slice(1, 0, cfg_.num_classes), y.slice(1, cfg_.num_classes)};
+  at::Tensor y = head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
+  return {inc, y.slice(1, 0, cfg_.num_classes),
+          y.slice(1, cfg_.num_classes, cfg_.num_classes + cfg_.num_states)};
 }
 
 std::vector<std::string> DSpG::describe() const {
