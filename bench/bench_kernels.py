@@ -16,6 +16,8 @@ Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attent
   motion_postprocess  (1, 20, 2, 256, 256) increments, 5 classes, 2 states
   occupancy_conv      MotionNet's conv_pre_1 on the bundled frame's (1, 5, 256, 256, 13) grid
                       (eager: cast + channels-last conv2d + ReLU, what the model runs)
+  occupancy_stem      conv_pre_1 + conv_pre_2 fused (eager: both conv2d; "unfused": occupancy_conv
+                      + the library conv)
 Implementations: ours (the native op; "unavailable" where this build has no kernel for the
 device), torch_eager (the plain PyTorch reference), torch_compile (of the reference: max-autotune
 on CUDA, Inductor freezing on CPU; compile time excluded, in the note), sdpa_<backend> (attention,

@@ -26,6 +26,7 @@ from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
 from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference,  # noqa: E402
                                 lstm_final_state, lstm_final_state_reference, occupancy_conv,
+                                occupancy_stem,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
                                 upsample_concat_reference, voxel_scatter, voxel_scatter_reference)
@@ -38,7 +39,7 @@ NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
          "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
-         "occupancy_conv": "occupancy_conv"}
+         "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",)}  # ops with fewer dtypes than the suite's
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
@@ -74,6 +75,8 @@ def impl_names(key: str) -> tuple[str, ...]:
     base = ("ours", "torch_eager", "torch_compile")
     if key == "lstm_final_state":
         return base + ("torch_lstm",)
+    if key == "occupancy_stem":
+        return base + ("unfused",)
     return base + (SDPA if NAMES[key].startswith("window_attention.") else ())
 
 
@@ -315,6 +318,44 @@ def build_occupancy_conv(dtype: str, dev: torch.device) -> Case:
     nbytes, flops = KR.occupancy_conv_cost(t, h, w, z, c, nnz, _elem(dtype))
     return Case("occupancy_conv", f"conv_pre_1 {z}->{c} 3x3, {t}x{h}x{w}, {nnz} set voxels",
                 nbytes, flops, (dense, (bev,)), {"ours": ours},
+                tol={"fp32": 1e-3, "fp16": 1e-2, "bf16": 5e-2}[dtype])
+
+
+def build_occupancy_stem(dtype: str, dev: torch.device) -> Case:
+    """MotionNet's conv_pre_1 + conv_pre_2 (13 -> 32 -> 32, ReLU after each) on the bundled frame.
+    The baseline is what the model does: the grid cast to the dtype, two channels-last conv2d with
+    ReLU; "unfused" is occupancy_conv, then the library conv (the engine's route before the op)."""
+    import torch.nn.functional as F
+
+    from priormotion_rt.ops.occupancy_stem import occupancy_stem_unfused
+    dt, c = DTYPES[dtype], 32
+    sweeps, _ = load_sweeps()
+    pts = [torch.from_numpy(s).to(dev) for s in sweeps]
+    bev = voxel_scatter(pts, dtype=torch.bool, layout="bev")[None]  # (1, 5, 256, 256, 13)
+    _, t, h, w, z = bev.shape
+    g = torch.Generator().manual_seed(8)
+    w1, b1 = (torch.randn(c, z, 3, 3, generator=g) / 6).to(dev), (0.1 * torch.randn(c, generator=g)).to(dev)
+    w2, b2 = (torch.randn(c, c, 3, 3, generator=g) / 17).to(dev), (0.1 * torch.randn(c, generator=g)).to(dev)
+    cl = torch.channels_last
+    w1d, b1d = w1.to(dt).contiguous(memory_format=cl), b1.to(dt)
+    w2d, b2d = w2.to(dt).contiguous(memory_format=cl), b2.to(dt)
+
+    def dense(grid):
+        x = grid.to(dt).view(t, h, w, z).permute(0, 3, 1, 2)  # channels-last (T, Z, H, W) view
+        return F.conv2d(F.conv2d(x, w1d, b1d, padding=1).relu(), w2d, b2d, padding=1).relu()
+
+    def ours():
+        _need_kernel("occupancy_stem", dev)
+        return lambda: occupancy_stem(bev, w1, b1, w2, b2, dt, backend="native")
+
+    def unfused():
+        _need_kernel("occupancy_conv", dev)
+        return lambda: occupancy_stem_unfused(bev, w1, b1, w2, b2, dt)
+
+    nnz = int(bev.sum())
+    nbytes, flops = KR.occupancy_stem_cost(t, h, w, z, c, c, nnz, _elem(dtype))
+    return Case("occupancy_stem", f"conv_pre_1+2 {z}->{c}->{c} 3x3, {t}x{h}x{w}, {nnz} set voxels",
+                nbytes, flops, (dense, (bev,)), {"ours": ours, "unfused": unfused},
                 tol={"fp32": 1e-3, "fp16": 1e-2, "bf16": 5e-2}[dtype])
 
 

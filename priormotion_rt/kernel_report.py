@@ -85,6 +85,14 @@ def occupancy_conv_cost(frames: int, h: int, w: int, z: int, c: int, nnz: int,
     return frames * h * w * (z + c * elem), 9 * c * nnz
 
 
+def occupancy_stem_cost(frames: int, h: int, w: int, z: int, c1: int, c2: int, nnz: int,
+                        elem: int) -> tuple[int, int]:
+    """Reads the bool grid once and writes the second layer's output (the first stays on chip);
+    the first layer's adds plus the second's dense 3x3 multiply-adds (2 flops each)."""
+    px = frames * h * w
+    return px * (z + c2 * elem), 9 * c1 * nnz + 2 * 9 * c1 * c2 * px
+
+
 def layer_norm_rows_cost(rows: int, c: int, elem: int) -> tuple[int, int]:
     """Reads x and writes y once (the weights are negligible); ~8 flops an element."""
     return 2 * rows * c * elem, 8 * rows * c

@@ -87,6 +87,10 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
       pre1_weight_ = w.to(dev, at::kFloat);
       pre1_bias_ = b.to(dev, at::kFloat);
     }
+    if (n == "_pre_2" && fused_stem()) {
+      pre2_weight_ = w.to(dev, at::kFloat);
+      pre2_bias_ = b.to(dev, at::kFloat);
+    }
     auto skip = kSkip.find(n);
     if (skip != kSkip.end()) {
       const int64_t up = s.cin - skip->second;
@@ -208,12 +212,16 @@ at::Tensor MotionNetEngine::features_locked(const at::Tensor& bev_in) {
                       (opt_.device.is_cpu() && bev.scalar_type() == at::kByte &&
                        (bev.numel() == 0 || bev.max().item<int64_t>() <= 1));
   // (B, T, H, W, Z) contiguous is the channels-last image (B*T, Z, H, W): a view, no copy.
-  at::Tensor x = binary ? ops::occupancy_conv(bev, pre1_weight_, pre1_bias_, true, opt_.dtype)
-                        : convs_.at("_pre_1")(
-                              bev.to(opt_.dtype).view({b * t, h, w, z}).permute({0, 3, 1, 2}),
-                              true);
   auto& c = convs_;
-  x = c.at("_pre_2")(x, true);
+  at::Tensor x;
+  if (binary && fused_stem()) {  // CUDA fp16/bf16: conv_pre_1 + conv_pre_2 in one kernel
+    x = ops::occupancy_stem(bev, pre1_weight_, pre1_bias_, pre2_weight_, pre2_bias_, opt_.dtype);
+  } else {
+    x = binary ? ops::occupancy_conv(bev, pre1_weight_, pre1_bias_, true, opt_.dtype)
+               : c.at("_pre_1")(bev.to(opt_.dtype).view({b * t, h, w, z}).permute({0, 3, 1, 2}),
+                                true);
+    x = c.at("_pre_2")(x, true);
+  }
   at::Tensor x1 = temporal(temporal1_, c.at("1_2")(c.at("1_1")(x, true), true), b);
   at::Tensor x2 = temporal(temporal2_, c.at("2_2")(c.at("2_1")(x1, true), true), b);
   at::Tensor x3 = c.at("3_2")(c.at("3_1")(x2, true), true);
@@ -315,9 +323,13 @@ std::vector<std::string> MotionNetEngine::report() {
   r.push_back(opt_.device.is_cpu()
                   ? "conv_pre_1 on bool / 0-1 uint8 grids (run_points: bool): "
                     "priormotion::occupancy_conv (sparse); dense oneDNN conv otherwise"
-                  : "conv_pre_1 on bool grids (run_points: bool): priormotion::occupancy_conv "
-                    "(sparse); dense cuDNN conv on other grids cast to the engine dtype (no host "
-                    "sync to tell 0/1 uint8 from counts)");
+                  : std::string(fused_stem()
+                                    ? "conv_pre_1 + conv_pre_2 on bool grids (run_points: bool): "
+                                      "priormotion::occupancy_stem (one fused kernel)"
+                                    : "conv_pre_1 on bool grids (run_points: bool): "
+                                      "priormotion::occupancy_conv (sparse)") +
+                        "; dense cuDNN conv on other grids cast to the engine dtype (no host sync "
+                        "to tell 0/1 uint8 from counts)");
   r.push_back(phase_decoder_
                   ? "decoder: 2x2 corner conv at low resolution + priormotion::phase_shuffle, skip "
                     "half fused with the residual add"

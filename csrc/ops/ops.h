@@ -87,6 +87,14 @@ at::Tensor fsd_decode(const at::Tensor& corners, const at::Tensor& base, const a
 at::Tensor occupancy_conv(const at::Tensor& bev, const at::Tensor& weight,
                           const std::optional<at::Tensor>& bias, bool relu, at::ScalarType dtype);
 
+// MotionNet's first two 3x3 convolutions (padding 1, ReLU after each): relu(conv2d(x1, w2, b2))
+// with x1 = occupancy_conv(bev, w1, b1, relu=true, dtype) (rounded to dtype), w2 (C2, C1, 3, 3)
+// and b2 (C2,) float32 rounded to dtype for the second convolution (its sums in fp32). Returns
+// (B*T, C2, H, W) channels-last in dtype. CUDA fp16/bf16 with C1 = C2 = 32: one fused kernel.
+at::Tensor occupancy_stem(const at::Tensor& bev, const at::Tensor& w1,
+                          const std::optional<at::Tensor>& b1, const at::Tensor& w2,
+                          const std::optional<at::Tensor>& b2, at::ScalarType dtype);
+
 // The full-resolution output of "conv3x3 after nearest x s" from its 2x2 corner convolution:
 // corners (B, s*s*C, h+1, w+1), phase blocks ordered (qy, qx, c) -> (B, C, h*s, w*s) channels-last,
 // pixel (Y, X) = block ((Y+1) % s, (X+1) % s) of corner ((Y+1) / s, (X+1) / s). A pure copy.

@@ -7,6 +7,7 @@ from .layer_norm_rows import layer_norm_rows, layer_norm_rows_reference
 from .lstm_final_state import lstm_final_state, lstm_final_state_reference
 from .motion_postprocess import motion_postprocess, motion_postprocess_reference
 from .occupancy_conv import occupancy_conv, occupancy_conv_reference
+from .occupancy_stem import occupancy_stem, occupancy_stem_reference
 from .phase_shuffle import phase_shuffle, phase_shuffle_reference
 from .sgru_step import (sgru_forward, sgru_rollout, sgru_rollout_reference, sgru_step,
                         sgru_step_reference, sgru_z_terms)
@@ -21,6 +22,7 @@ __all__ = ["motion_postprocess", "motion_postprocess_reference", "voxel_scatter"
            "sgru_rollout_reference", "sgru_z_terms", "sgru_forward", "window_attention_tsa",
            "window_attention_ssa", "window_attention_pca", "upsample_concat", "fsd_decode",
            "fsd_decode_reference", "fsd_corner_weight", "occupancy_conv",
-           "occupancy_conv_reference", "phase_shuffle", "phase_shuffle_reference",
+           "occupancy_conv_reference", "occupancy_stem", "occupancy_stem_reference", "phase_shuffle",
+           "phase_shuffle_reference",
            "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",
            "lstm_final_state", "lstm_final_state_reference"]

@@ -21,30 +21,14 @@
 
 #include <cstring>
 
+#include "common/cuda_mma.cuh"
 #include "ops/window_attention/cuda/window_attention_problems.cuh"
 
 namespace priormotion::window_attention_cuda {
 
 constexpr int kMmaMaxWarps = 16;
 
-// D (16x8 fp32) += A (16x16, row) * B (16x8, col); A/B fragments as packed pairs of T.
-template <typename T>
-__device__ __forceinline__ void mma_16816(float (&c)[4], const uint32_t (&a)[4], uint32_t b0,
-                                          uint32_t b1) {
-  if constexpr (std::is_same_v<T, __half>) {
-    asm volatile(
-        "mma.sync.aligned.m16n8k16.row.col.f32.f16.f16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
-        "{%8,%9}, {%0,%1,%2,%3};\n"
-        : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
-        : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
-  } else {
-    asm volatile(
-        "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
-        "{%8,%9}, {%0,%1,%2,%3};\n"
-        : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
-        : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
-  }
-}
+using cuda_mma::mma_16816;  // csrc/common/cuda_mma.cuh
 
 // Two floats -> a packed pair of T (lo in the low half, the lower column), and the rounded values.
 template <typename T>

@@ -1,0 +1,270 @@
+// SPDX-License-Identifier: Apache-2.0
+// CUDA kernel of occupancy_stem, fp16/bf16 with C1 = C2 = 32 (MotionNet's conv_pre_1 + conv_pre_2);
+// other shapes and float32 run the composite (occupancy_conv, then cuDNN).
+//
+// A CTA loops over 16 x 16 output tiles of one frame (persistent: the weights are staged once):
+//   1. the 16-bit height mask of each of the tile's (16+4)^2 cells (the bytes of a grid row are
+//      contiguous, so the loads coalesce);
+//   2. x1 = conv_pre_1 on the (16+2)^2 halo pixels, exactly as occupancy_conv (bias, then the set
+//      voxels' weights tap-major and bin-ascending, fp32, ReLU, one rounding to T), zero outside
+//      the image (conv_pre_2's padding), into shared memory [pixel][32 + 8] (the +8: the 8 rows an
+//      ldmatrix reads fall in distinct banks);
+//   3. conv_pre_2 as an implicit GEMM on tensor cores: each warp owns 2 tile rows (M = 32 pixels)
+//      x 32 channels, K = 9 taps x 32 channels in 18 steps of mma.m16n8k16 (fp32 accumulators);
+//      the A rows of a tap are the halo pixels shifted by it (ldmatrix), B is w2 as [n][k] rows;
+//   4. bias + ReLU, rounded to T, staged in shared memory and stored as contiguous 16-byte rows.
+// So the (B*T, 32, H, W) x1 map (21 MB a 5-frame 256 x 256 frame in fp16) never goes to DRAM.
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <c10/util/BFloat16.h>
+#include <c10/util/Half.h>
+#include <cuda_bf16.h>
+#include <cuda_fp16.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <mutex>
+#include <set>
+
+#include "common/cuda_mma.cuh"
+#include "ops/occupancy_stem/occupancy_stem.h"
+
+namespace priormotion {
+namespace {
+
+using cuda_mma::ldmatrix_x4;
+using cuda_mma::mma_16816;
+using cuda_mma::pack2;
+
+constexpr int kC = 32;                     // channels of both layers
+constexpr int kTile = 16;                  // output tile kTile x kTile pixels
+constexpr int kHalo = kTile + 2;           // x1 pixels a tile reads (18 x 18)
+constexpr int kCells = kTile + 4;          // occupancy cells x1 reads (20 x 20)
+constexpr int kXS = kC + 8;                // x1 pixel stride, in elements (80 bytes)
+constexpr int kK = 9 * kC;                 // GEMM depth (288)
+constexpr int kKS = kK + 8;                // w2 row stride, in elements (592 bytes)
+constexpr int kWarps = 8, kThreads = 32 * kWarps;
+constexpr int kMaxBins = 16;
+
+struct Geometry {
+  int frames, H, W, Z, tiles_x, tiles_y;
+};
+
+// Shared memory, in bytes from the start (all offsets 16-byte aligned).
+struct Layout {
+  int table, b1, b2, w2, x1, mask, total;
+  __host__ __device__ explicit Layout(int Z) {
+    table = 0;                                   // float [9][Z][kC]
+    b1 = table + 9 * Z * kC * 4;                 // float [kC]
+    b2 = b1 + kC * 4;                            // float [kC]
+    w2 = b2 + kC * 4;                            // T [kC][kKS]
+    x1 = w2 + kC * kKS * 2;                      // T [kHalo * kHalo][kXS]; reused for the output
+    mask = x1 + kHalo * kHalo * kXS * 2;         // uint16 [kCells * kCells]
+    total = (mask + kCells * kCells * 2 + 15) / 16 * 16;
+  }
+};
+
+__device__ __forceinline__ float act(float v) { return v > 0.0f || v != v ? v : 0.0f; }  // keeps NaN
+
+template <typename T>  // __half or __nv_bfloat16
+__global__ void __launch_bounds__(kThreads)
+    occupancy_stem_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ table,
+                          const float* __restrict__ b1, const T* __restrict__ w2,
+                          const float* __restrict__ b2, T* __restrict__ out, Geometry g) {
+  extern __shared__ __align__(16) unsigned char smem[];
+  const Layout L(g.Z);
+  float* s_table = reinterpret_cast<float*>(smem + L.table);
+  float* s_b1 = reinterpret_cast<float*>(smem + L.b1);
+  float* s_b2 = reinterpret_cast<float*>(smem + L.b2);
+  T* s_w2 = reinterpret_cast<T*>(smem + L.w2);
+  T* s_x1 = reinterpret_cast<T*>(smem + L.x1);
+  uint16_t* s_mask = reinterpret_cast<uint16_t*>(smem + L.mask);
+  const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
+
+  for (int i = tid; i < 9 * g.Z * kC; i += kThreads) s_table[i] = table[i];
+  if (tid < kC) {
+    s_b1[tid] = b1[tid];
+    s_b2[tid] = b2[tid];
+  }
+  for (int i = tid; i < kC * kK / 8; i += kThreads) {  // w2 (kC, kK) -> rows of stride kKS
+    const int n = i / (kK / 8), k8 = i % (kK / 8);
+    *reinterpret_cast<uint4*>(s_w2 + n * kKS + 8 * k8) =
+        *reinterpret_cast<const uint4*>(w2 + n * kK + 8 * k8);
+  }
+
+  const int tiles = g.frames * g.tiles_y * g.tiles_x;
+  for (int tile = blockIdx.x; tile < tiles; tile += gridDim.x) {
+    const int f = tile / (g.tiles_y * g.tiles_x), rem = tile % (g.tiles_y * g.tiles_x);
+    const int y0 = (rem / g.tiles_x) * kTile, x0 = (rem % g.tiles_x) * kTile;
+    const uint8_t* frame = bev + static_cast<int64_t>(f) * g.H * g.W * g.Z;
+    __syncthreads();  // the weights are staged; the previous tile's x1 and output are consumed
+    // 1. masks of cells (y0 - 2 + r, x0 - 2 + c)
+    for (int i = tid; i < kCells * kCells; i += kThreads) {
+      const int y = y0 - 2 + i / kCells, x = x0 - 2 + i % kCells;
+      uint32_t m = 0;
+      if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
+        const uint8_t* cell = frame + (static_cast<int64_t>(y) * g.W + x) * g.Z;
+        for (int z = 0; z < g.Z; ++z) m |= uint32_t(cell[z] != 0) << z;
+      }
+      s_mask[i] = static_cast<uint16_t>(m);
+    }
+    __syncthreads();
+    // 2. x1 at halo pixels (y0 - 1 + r, x0 - 1 + c), 8 channels per item
+    for (int i = tid; i < kHalo * kHalo * (kC / 8); i += kThreads) {
+      const int p = i / (kC / 8), c0 = (i % (kC / 8)) * 8;
+      const int r = p / kHalo, c = p % kHalo;
+      const int y = y0 - 1 + r, x = x0 - 1 + c;
+      uint4 packed = make_uint4(0, 0, 0, 0);  // outside the image: conv_pre_2's zero padding
+      if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
+        float acc[8];
+#pragma unroll
+        for (int k = 0; k < 8; ++k) acc[k] = s_b1[c0 + k];
+#pragma unroll
+        for (int tap = 0; tap < 9; ++tap) {
+          uint32_t m = s_mask[(r + tap / 3) * kCells + c + tap % 3];
+          while (m) {  // ascending bins, as occupancy_conv
+            const int z = __ffs(m) - 1;
+            m &= m - 1;
+            const float4* w = reinterpret_cast<const float4*>(s_table + (tap * g.Z + z) * kC + c0);
+            const float4 a = w[0], b = w[1];
+            acc[0] += a.x; acc[1] += a.y; acc[2] += a.z; acc[3] += a.w;
+            acc[4] += b.x; acc[5] += b.y; acc[6] += b.z; acc[7] += b.w;
+          }
+        }
+        packed = make_uint4(pack2<T>(act(acc[0]), act(acc[1])), pack2<T>(act(acc[2]), act(acc[3])),
+                            pack2<T>(act(acc[4]), act(acc[5])), pack2<T>(act(acc[6]), act(acc[7])));
+      }
+      *reinterpret_cast<uint4*>(s_x1 + p * kXS + c0) = packed;
+    }
+    __syncthreads();
+    // 3. this warp's tile rows 2w and 2w + 1: acc[m][n] = rows of 16 pixels x 8 channels
+    float acc[2][4][4] = {};
+    const int a_row = lane % 8 + 8 * ((lane / 8) % 2), a_k = 8 * (lane / 16);  // ldmatrix roles
+    const int b_n = lane % 8 + 8 * (lane / 16), b_k = 8 * ((lane / 8) % 2);
+#pragma unroll
+    for (int tap = 0; tap < 9; ++tap) {
+      const int dy = tap / 3, dx = tap % 3;
+#pragma unroll
+      for (int kc = 0; kc < kC / 16; ++kc) {
+        uint32_t a[2][4], b[2][4];
+#pragma unroll
+        for (int m = 0; m < 2; ++m)
+          ldmatrix_x4(a[m], s_x1 + ((2 * warp + m + dy) * kHalo + a_row + dx) * kXS + 16 * kc + a_k);
+#pragma unroll
+        for (int nh = 0; nh < 2; ++nh)  // channels 16 nh .. 16 nh + 15: b[nh] = {b0, b1} x 2 tiles
+          ldmatrix_x4(b[nh], s_w2 + (16 * nh + b_n) * kKS + tap * kC + 16 * kc + b_k);
+#pragma unroll
+        for (int m = 0; m < 2; ++m)
+#pragma unroll
+          for (int n = 0; n < 4; ++n)
+            mma_16816<T>(acc[m][n], a[m], b[n / 2][2 * (n % 2)], b[n / 2][2 * (n % 2) + 1]);
+      }
+    }
+    __syncthreads();  // every warp is done reading x1: its space takes the output rows
+    // 4. epilogue: rows (2w + m) x 16 pixels x 32 channels, staged at stride kXS
+    T* stage = s_x1 + warp * 2 * kTile * kXS;
+    const int gq = lane / 4, q = lane % 4;
+#pragma unroll
+    for (int m = 0; m < 2; ++m)
+#pragma unroll
+      for (int n = 0; n < 4; ++n) {
+        const int ch = 8 * n + 2 * q;
+        const float bl = s_b2[ch], bh = s_b2[ch + 1];
+        T* row0 = stage + (m * kTile + gq) * kXS + ch;
+        *reinterpret_cast<uint32_t*>(row0) =
+            pack2<T>(act(acc[m][n][0] + bl), act(acc[m][n][1] + bh));
+        *reinterpret_cast<uint32_t*>(row0 + 8 * kXS) =
+            pack2<T>(act(acc[m][n][2] + bl), act(acc[m][n][3] + bh));
+      }
+    __syncwarp();
+    // 2 rows x 16 pixels x 64 bytes = 128 chunks of 16 bytes, 4 per lane
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int chunk = lane + 32 * j, px = chunk / 4, part = chunk % 4;
+      const int m = px / kTile, x = x0 + px % kTile, y = y0 + 2 * warp + m;
+      if (y < g.H && x < g.W)
+        *reinterpret_cast<uint4*>(out + ((static_cast<int64_t>(f) * g.H + y) * g.W + x) * kC +
+                                  8 * part) =
+            *reinterpret_cast<const uint4*>(stage + px * kXS + 8 * part);
+    }
+  }
+}
+
+bool fused_applies(const at::Tensor& bev, const at::Tensor& w1, const at::Tensor& w2,
+                   at::ScalarType dtype) {
+  const int64_t frames = bev.size(0) * bev.size(1), H = bev.size(2), W = bev.size(3);
+  const int64_t tiles = frames * ((H + kTile - 1) / kTile) * ((W + kTile - 1) / kTile);
+  return (dtype == at::kHalf || dtype == at::kBFloat16) && w1.size(0) == kC && w2.size(0) == kC &&
+         bev.size(4) <= kMaxBins && H < (1 << 24) && W < (1 << 24) && tiles < (int64_t{1} << 31);
+}
+
+// Over 48 KB of dynamic shared memory needs the opt-in, per kernel and device (set once each).
+template <typename T>
+void allow_shared_memory(int device) {
+  static std::mutex mu;
+  static std::set<int> done;
+  std::lock_guard<std::mutex> lock(mu);
+  if (done.count(device)) return;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(occupancy_stem_kernel<T>,
+                                      cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                      Layout(kMaxBins).total));
+  done.insert(device);
+}
+
+template <typename T, typename Out>
+void launch(const at::Tensor& bev, const at::Tensor& table, const at::Tensor& b1,
+            const at::Tensor& w2, const at::Tensor& b2, at::Tensor& out) {
+  const int H = static_cast<int>(bev.size(2)), W = static_cast<int>(bev.size(3));
+  Geometry g{static_cast<int>(bev.size(0) * bev.size(1)), H, W, static_cast<int>(bev.size(4)),
+             (W + kTile - 1) / kTile, (H + kTile - 1) / kTile};
+  const Layout L(g.Z);
+  allow_shared_memory<T>(bev.device().index());
+  int sms = 0, per_sm = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, bev.device().index()));
+  C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, occupancy_stem_kernel<T>,
+                                                               kThreads, L.total));
+  const int64_t tiles = int64_t(g.frames) * g.tiles_x * g.tiles_y;
+  const int blocks = static_cast<int>(std::min<int64_t>(tiles, int64_t(sms) * std::max(per_sm, 1)));
+  occupancy_stem_kernel<T><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
+      reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), table.const_data_ptr<float>(),
+      b1.const_data_ptr<float>(), reinterpret_cast<const T*>(w2.const_data_ptr<Out>()),
+      b2.const_data_ptr<float>(), reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1,
+                               const std::optional<at::Tensor>& b1_in, const at::Tensor& w2_in,
+                               const std::optional<at::Tensor>& b2_in, at::ScalarType dtype) {
+  occupancy_stem_detail::check_inputs(bev_in, w1, b1_in, w2_in, b2_in, dtype);
+  TORCH_CHECK(bev_in.is_cuda(), "bev must be a CUDA tensor here, got ", describe(bev_in));
+  c10::cuda::CUDAGuard guard(bev_in.device());
+  if (!fused_applies(bev_in, w1, w2_in, dtype))
+    return occupancy_stem_detail::composite(bev_in, w1, b1_in, w2_in, b2_in, dtype);
+  const at::Tensor bev = bev_in.contiguous();
+  const int64_t frames = bev.size(0) * bev.size(1), H = bev.size(2), W = bev.size(3);
+  at::Tensor out = at::empty({frames, kC, H, W}, bev.options().dtype(dtype),
+                             at::MemoryFormat::ChannelsLast);
+  if (out.numel() == 0) return out;
+  const at::TensorOptions f32 = w1.options();
+  const at::Tensor table = w1.permute({2, 3, 1, 0}).contiguous();  // [ky][kx][z][c]
+  const at::Tensor b1 = b1_in.has_value() ? b1_in->contiguous() : at::zeros({kC}, f32);
+  // w2 as GEMM rows [n][tap][cin] in T; b2 rounded to T (as the composite's), added in fp32.
+  const at::Tensor w2 = w2_in.permute({0, 2, 3, 1}).to(dtype).contiguous();
+  const at::Tensor b2 = b2_in.has_value() ? b2_in->to(dtype).to(at::kFloat).contiguous()
+                                          : at::zeros({kC}, f32);
+  if (dtype == at::kHalf)
+    launch<__half, c10::Half>(bev, table, b1, w2, b2, out);
+  else
+    launch<__nv_bfloat16, c10::BFloat16>(bev, table, b1, w2, b2, out);
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(priormotion, CUDA, m) { m.impl("occupancy_stem", &occupancy_stem_cuda); }
+
+}  // namespace priormotion

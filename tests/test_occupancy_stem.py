@@ -1,0 +1,117 @@
+# SPDX-License-Identifier: Apache-2.0
+"""occupancy_stem: MotionNet's conv_pre_1 + conv_pre_2 (fused on CUDA) against its float64
+reference and against the two layers run separately."""
+import pytest
+import torch
+
+from priormotion_rt.ops import occupancy_stem, occupancy_stem_reference
+from priormotion_rt.ops.occupancy_stem import occupancy_stem_unfused
+
+from conftest import DEVICES
+
+# Max |out - reference| relative to max |reference|: fp32 is the sum order only; fp16/bf16 one
+# rounding of the output (the reference rounds x1 and the weights exactly as the op does).
+TOL = {torch.float32: 1e-5, torch.bfloat16: 8e-3, torch.float16: 1e-3}
+
+
+def _case(b, t, h, w, z, c1, c2, density, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    bev = torch.rand(b, t, h, w, z, generator=g) < density
+    w1 = torch.randn(c1, z, 3, 3, generator=g) / 4
+    w2 = torch.randn(c2, c1, 3, 3, generator=g) / 12
+    return bev, w1, torch.randn(c1, generator=g) / 4, w2, torch.randn(c2, generator=g) / 4
+
+
+def _err(out, truth):
+    return ((out.cpu().double() - truth.double()).abs().max() / truth.double().abs().max()).item()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", list(TOL))
+@pytest.mark.parametrize("b, t, h, w, c1, c2, density", [
+    (1, 5, 48, 64, 32, 32, 0.02),  # MotionNet's layers (CUDA fp16/bf16: the fused kernel)
+    (2, 3, 21, 45, 32, 32, 0.3),   # partial 16 x 16 tiles, several frames
+    (1, 2, 1, 1, 32, 32, 1.0),     # one pixel: every tap but the centre is padding
+    (1, 2, 17, 9, 16, 24, 0.2),    # other channels: the composite
+])
+def test_matches_the_reference(device, dtype, b, t, h, w, c1, c2, density):
+    bev, w1, b1, w2, b2 = _case(b, t, h, w, 13, c1, c2, density)
+    args = [x.to(device) for x in (bev, w1, b1, w2, b2)]
+    out = occupancy_stem(*args, dtype, backend="native")
+    assert out.shape == (b * t, c2, h, w) and out.dtype == dtype and out.device.type == device
+    assert out.is_contiguous(memory_format=torch.channels_last)
+    assert _err(out, occupancy_stem_reference(bev, w1, b1, w2, b2, torch.float64)) <= 2 * TOL[dtype]
+    assert _err(out, occupancy_stem_reference(bev, w1, b1, w2, b2, dtype)) <= TOL[dtype]
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_fused_equals_the_two_layers(dtype):
+    """The fused kernel's x1 is occupancy_conv's, bit for bit, so it differs from the unfused
+    layers (occupancy_conv + cuDNN) only in conv_pre_2's sum order: within one output rounding."""
+    bev, w1, b1, w2, b2 = (x.cuda() for x in _case(1, 5, 64, 96, 13, 32, 32, 0.05, seed=3))
+    fused = occupancy_stem(bev, w1, b1, w2, b2, dtype, backend="native")
+    two = occupancy_stem_unfused(bev, w1, b1, w2, b2, dtype)
+    assert _err(fused, two.cpu()) <= TOL[dtype]
+
+
+@pytest.mark.cuda
+def test_fused_no_bias_nan_and_uint8():
+    """No biases; a NaN weight gives NaN exactly where it is read (the ReLU keeps NaN); uint8
+    values > 1 count as occupied."""
+    bev, w1, _, w2, _ = _case(1, 2, 32, 32, 13, 32, 32, 0.05, seed=4)
+    w2[5, 7, 1, 1] = float("nan")  # channel 5 reads x1 channel 7 at the centre tap
+    out = occupancy_stem(bev.cuda(), w1.cuda(), None, w2.cuda(), None, torch.float16, backend="native")
+    ref = occupancy_stem_reference(bev, w1, None, w2, None, torch.float16)
+    assert torch.equal(out.isnan().cpu(), ref.isnan())
+    assert out.isnan().any()
+    as_u8 = occupancy_stem((bev.to(torch.uint8) * 9).cuda(), w1.cuda(), None, w2.cuda(), None,
+                           torch.float16, backend="native")
+    assert torch.equal(as_u8.cpu().view(torch.int16), out.cpu().view(torch.int16))
+
+
+@pytest.mark.cuda
+def test_fused_in_a_cuda_graph():
+    bev, w1, b1, w2, b2 = (x.cuda() for x in _case(1, 5, 32, 32, 13, 32, 32, 0.05, seed=5))
+    eager = occupancy_stem(bev, w1, b1, w2, b2, torch.float16, backend="native")
+    g = torch.cuda.CUDAGraph()
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        occupancy_stem(bev, w1, b1, w2, b2, torch.float16, backend="native")
+        with torch.cuda.graph(g, stream=s):
+            out = occupancy_stem(bev, w1, b1, w2, b2, torch.float16, backend="native")
+    torch.cuda.current_stream().wait_stream(s)
+    g.replay()
+    torch.cuda.synchronize()
+    assert torch.equal(out, eager)
+
+
+def test_empty_and_opcheck():
+    bev, w1, b1, w2, b2 = _case(1, 2, 5, 6, 13, 4, 3, 0.2)
+    assert occupancy_stem(bev[:0], w1, b1, w2, b2, backend="native").shape == (0, 3, 5, 6)
+    torch.library.opcheck(torch.ops.priormotion.occupancy_stem.default,
+                          (bev, w1, b1, w2, b2, torch.float32))
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("make, match", [
+    (lambda a: (a[0].float(), *a[1:]), "bool or uint8"),
+    (lambda a: (a[0], a[1], a[2], a[3][:, :16], a[4]), "w2 must be"),
+    (lambda a: (a[0], a[1], a[2], a[3].double(), a[4]), "w2 must be float32"),
+    (lambda a: (a[0], a[1], a[2], a[3], a[4][:5]), "b2 must be"),
+    (lambda a: (a[0], a[1][:, :12], a[2], a[3], a[4]), "weight must be"),
+])
+def test_bad_inputs_name_the_argument(device, make, match):
+    args = [x.to(device) for x in _case(1, 2, 8, 8, 13, 32, 32, 0.1)]
+    with pytest.raises(RuntimeError, match=match):
+        occupancy_stem(*make(args), torch.float16 if device == "cuda" else torch.float32,
+                       backend="native")
+
+
+@pytest.mark.cuda
+def test_weights_on_another_device_are_refused():
+    bev, w1, b1, w2, b2 = _case(1, 2, 8, 8, 13, 32, 32, 0.1)
+    with pytest.raises(RuntimeError, match="w2 must be float32 on bev's device"):
+        occupancy_stem(bev.cuda(), w1.cuda(), b1.cuda(), w2, b2.cuda(), torch.float16,
+                       backend="native")
