@@ -87,17 +87,25 @@ __device__ __forceinline__ void store8(c10::BFloat16* dst, const float (&v)[8]) 
   *reinterpret_cast<uint4*>(dst) = u;
 }
 
+// weight: the caller's (Cout, Z, 3, 3) float32, contiguous; bias: (Cout,) or nullptr. They are
+// laid out in shared memory here (no per-call layout kernels: the engines replay this in a graph).
 template <typename T>
 __global__ void __launch_bounds__(kThreads)
-    tiled_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ table,
-                 const float* __restrict__ bias, bool relu, T* __restrict__ out, Geometry g) {
+    tiled_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ weight,
+                 const float* __restrict__ bias_in, bool relu, T* __restrict__ out, Geometry g) {
   extern __shared__ float4 smem4[];  // float4: the table rows are read as float4
-  float* s_table = reinterpret_cast<float*>(smem4);
-  const int table_len = 9 * static_cast<int>(g.Z * g.C);
-  uint16_t* s_mask = reinterpret_cast<uint16_t*>(s_table + table_len);
-  for (int i = threadIdx.x; i < table_len; i += kThreads) s_table[i] = table[i];
-
+  float* s_table = reinterpret_cast<float*>(smem4);  // [(tap*Z + z)*C + c]
   const int Z = static_cast<int>(g.Z), C = static_cast<int>(g.C), groups = C / 8;
+  const int table_len = 9 * Z * C;
+  float* s_bias = s_table + table_len;
+  uint16_t* s_mask = reinterpret_cast<uint16_t*>(s_bias + C);
+  for (int i = threadIdx.x; i < table_len; i += kThreads) {  // coalesced reads of weight[c][z][tap]
+    const int c = i / (9 * Z), z = (i / 9) % Z, tap = i % 9;
+    s_table[(tap * Z + z) * C + c] = weight[i];
+  }
+  for (int c = threadIdx.x; c < C; c += kThreads) s_bias[c] = bias_in ? bias_in[c] : 0.0f;
+  const float* bias = s_bias;
+
   const int64_t y0 = int64_t(blockIdx.y) * kTileY, x0 = int64_t(blockIdx.x) * kTileX;
   for (int64_t f = blockIdx.z; f < g.frames; f += gridDim.z) {
     __syncthreads();  // the previous frame's masks are read; the table is staged
@@ -137,11 +145,11 @@ __global__ void __launch_bounds__(kThreads)
 }
 
 int64_t tiled_smem_bytes(const Geometry& g) {
-  return 9 * g.Z * g.C * int64_t(sizeof(float)) + kHaloY * kHaloX * int64_t(sizeof(uint16_t));
+  return (9 * g.Z + 1) * g.C * int64_t(sizeof(float)) + kHaloY * kHaloX * int64_t(sizeof(uint16_t));
 }
 
 bool tiled_applies(const Geometry& g) {
-  return g.C % 8 == 0 && 9 * g.Z * g.C * int64_t(sizeof(float)) <= kMaxTableBytes;
+  return g.C % 8 == 0 && (9 * g.Z + 1) * g.C * int64_t(sizeof(float)) <= kMaxTableBytes;
 }
 
 at::Tensor occupancy_conv_cuda(const at::Tensor& bev_in, const at::Tensor& weight,
@@ -156,23 +164,25 @@ at::Tensor occupancy_conv_cuda(const at::Tensor& bev_in, const at::Tensor& weigh
   at::Tensor out = at::empty({g.frames, g.C, H, W}, bev.options().dtype(dtype), kCL);
   const int64_t total = out.numel();
   if (total == 0) return out;
-  const at::Tensor table = weight.permute({2, 3, 1, 0}).contiguous();
-  const at::Tensor bias = bias_in.has_value() ? bias_in->contiguous()
-                                              : at::zeros({g.C}, weight.options());
   auto stream = c10::cuda::getCurrentCUDAStream();
   const auto* bev_p = reinterpret_cast<const uint8_t*>(bev.const_data_ptr());
-  const bool tiled = tiled_applies(g);
+  const bool tiled = tiled_applies(g) && (H + kTileY - 1) / kTileY <= 65535;
+  // The tiled kernel lays the weights out itself: a contiguous weight costs no kernel here.
+  const at::Tensor wc = weight.contiguous();
+  const std::optional<at::Tensor> bc =
+      bias_in.has_value() ? std::optional<at::Tensor>(bias_in->contiguous()) : std::nullopt;
   const auto launch = [&](auto tag) {
     using Out = decltype(tag);
     if (tiled) {
       const dim3 grid(static_cast<unsigned>((W + kTileX - 1) / kTileX),
                       static_cast<unsigned>((H + kTileY - 1) / kTileY),
                       static_cast<unsigned>(std::min<int64_t>(g.frames, 65535)));
-      TORCH_CHECK(grid.y <= 65535, "occupancy_conv: bev grid H = ", H, " is too large");
       tiled_kernel<Out><<<grid, kThreads, tiled_smem_bytes(g), stream>>>(
-          bev_p, table.const_data_ptr<float>(), bias.const_data_ptr<float>(), relu,
+          bev_p, wc.const_data_ptr<float>(), bc ? bc->const_data_ptr<float>() : nullptr, relu,
           out.mutable_data_ptr<Out>(), g);
     } else {
+      const at::Tensor table = weight.permute({2, 3, 1, 0}).contiguous();
+      const at::Tensor bias = bc ? *bc : at::zeros({g.C}, weight.options());
       const int threads = 256;
       const int blocks = static_cast<int>(std::min<int64_t>((total + threads - 1) / threads, 8192));
       naive_kernel<Out><<<blocks, threads, 0, stream>>>(bev_p, table.const_data_ptr<float>(),

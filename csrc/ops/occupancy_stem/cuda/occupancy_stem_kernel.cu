@@ -70,10 +70,22 @@ struct Layout {
 
 __device__ __forceinline__ float act(float v) { return v > 0.0f || v != v ? v : 0.0f; }  // keeps NaN
 
+__device__ __forceinline__ __half to_t(float v, __half) { return __float2half_rn(v); }
+__device__ __forceinline__ __nv_bfloat16 to_t(float v, __nv_bfloat16) {
+  return __float2bfloat16_rn(v);
+}
+__device__ __forceinline__ float rounded(float v, __half) { return __half2float(to_t(v, __half{})); }
+__device__ __forceinline__ float rounded(float v, __nv_bfloat16) {
+  return __bfloat162float(to_t(v, __nv_bfloat16{}));
+}
+
+// w1 (32, Z, 3, 3), w2 (32, 32, 3, 3): the caller's float32 weights, contiguous; b1, b2: (32,) or
+// nullptr. Each CTA lays them out in shared memory (w2 and b2 rounded to T) once, so a call
+// launches nothing but this kernel (the engines replay it in a CUDA graph).
 template <typename T>  // __half or __nv_bfloat16
 __global__ void __launch_bounds__(kThreads)
-    occupancy_stem_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ table,
-                          const float* __restrict__ b1, const T* __restrict__ w2,
+    occupancy_stem_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ w1,
+                          const float* __restrict__ b1, const float* __restrict__ w2,
                           const float* __restrict__ b2, T* __restrict__ out, Geometry g) {
   extern __shared__ __align__(16) unsigned char smem[];
   const Layout L(g.Z);
@@ -85,15 +97,17 @@ __global__ void __launch_bounds__(kThreads)
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(smem + L.mask);
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
 
-  for (int i = tid; i < 9 * g.Z * kC; i += kThreads) s_table[i] = table[i];
-  if (tid < kC) {
-    s_b1[tid] = b1[tid];
-    s_b2[tid] = b2[tid];
+  for (int i = tid; i < 9 * g.Z * kC; i += kThreads) {  // w1[c][z][tap] -> [(tap*Z + z)*C + c]
+    const int c = i / (9 * g.Z), z = (i / 9) % g.Z, tap = i % 9;
+    s_table[(tap * g.Z + z) * kC + c] = w1[i];
   }
-  for (int i = tid; i < kC * kK / 8; i += kThreads) {  // w2 (kC, kK) -> rows of stride kKS
-    const int n = i / (kK / 8), k8 = i % (kK / 8);
-    *reinterpret_cast<uint4*>(s_w2 + n * kKS + 8 * k8) =
-        *reinterpret_cast<const uint4*>(w2 + n * kK + 8 * k8);
+  if (tid < kC) {
+    s_b1[tid] = b1 ? b1[tid] : 0.0f;
+    s_b2[tid] = b2 ? rounded(b2[tid], T{}) : 0.0f;
+  }
+  for (int i = tid; i < kC * kK; i += kThreads) {  // w2[n][cin][tap] -> GEMM rows [n][tap*C + cin]
+    const int n = i / kK, cin = (i / 9) % kC, tap = i % 9;
+    s_w2[n * kKS + tap * kC + cin] = to_t(w2[i], T{});
   }
 
   const int tiles = g.frames * g.tiles_y * g.tiles_x;
@@ -215,9 +229,13 @@ void allow_shared_memory(int device) {
   done.insert(device);
 }
 
+const float* ptr_or_null(const std::optional<at::Tensor>& t) {
+  return t.has_value() ? t->const_data_ptr<float>() : nullptr;
+}
+
 template <typename T, typename Out>
-void launch(const at::Tensor& bev, const at::Tensor& table, const at::Tensor& b1,
-            const at::Tensor& w2, const at::Tensor& b2, at::Tensor& out) {
+void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
+            const at::Tensor& w2, const std::optional<at::Tensor>& b2, at::Tensor& out) {
   const int H = static_cast<int>(bev.size(2)), W = static_cast<int>(bev.size(3));
   Geometry g{static_cast<int>(bev.size(0) * bev.size(1)), H, W, static_cast<int>(bev.size(4)),
              (W + kTile - 1) / kTile, (H + kTile - 1) / kTile};
@@ -230,36 +248,35 @@ void launch(const at::Tensor& bev, const at::Tensor& table, const at::Tensor& b1
   const int64_t tiles = int64_t(g.frames) * g.tiles_x * g.tiles_y;
   const int blocks = static_cast<int>(std::min<int64_t>(tiles, int64_t(sms) * std::max(per_sm, 1)));
   occupancy_stem_kernel<T><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
-      reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), table.const_data_ptr<float>(),
-      b1.const_data_ptr<float>(), reinterpret_cast<const T*>(w2.const_data_ptr<Out>()),
-      b2.const_data_ptr<float>(), reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
+      reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
+      ptr_or_null(b1), w2.const_data_ptr<float>(), ptr_or_null(b2),
+      reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
-at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1,
+at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1_in,
                                const std::optional<at::Tensor>& b1_in, const at::Tensor& w2_in,
                                const std::optional<at::Tensor>& b2_in, at::ScalarType dtype) {
-  occupancy_stem_detail::check_inputs(bev_in, w1, b1_in, w2_in, b2_in, dtype);
+  occupancy_stem_detail::check_inputs(bev_in, w1_in, b1_in, w2_in, b2_in, dtype);
   TORCH_CHECK(bev_in.is_cuda(), "bev must be a CUDA tensor here, got ", describe(bev_in));
   c10::cuda::CUDAGuard guard(bev_in.device());
-  if (!fused_applies(bev_in, w1, w2_in, dtype))
-    return occupancy_stem_detail::composite(bev_in, w1, b1_in, w2_in, b2_in, dtype);
+  if (!fused_applies(bev_in, w1_in, w2_in, dtype))
+    return occupancy_stem_detail::composite(bev_in, w1_in, b1_in, w2_in, b2_in, dtype);
   const at::Tensor bev = bev_in.contiguous();
   const int64_t frames = bev.size(0) * bev.size(1), H = bev.size(2), W = bev.size(3);
   at::Tensor out = at::empty({frames, kC, H, W}, bev.options().dtype(dtype),
                              at::MemoryFormat::ChannelsLast);
   if (out.numel() == 0) return out;
-  const at::TensorOptions f32 = w1.options();
-  const at::Tensor table = w1.permute({2, 3, 1, 0}).contiguous();  // [ky][kx][z][c]
-  const at::Tensor b1 = b1_in.has_value() ? b1_in->contiguous() : at::zeros({kC}, f32);
-  // w2 as GEMM rows [n][tap][cin] in T; b2 rounded to T (as the composite's), added in fp32.
-  const at::Tensor w2 = w2_in.permute({0, 2, 3, 1}).to(dtype).contiguous();
-  const at::Tensor b2 = b2_in.has_value() ? b2_in->to(dtype).to(at::kFloat).contiguous()
-                                          : at::zeros({kC}, f32);
+  // Contiguous weights (the engines') cost nothing here: the kernel lays them out itself.
+  const auto contig = [](const std::optional<at::Tensor>& t) {
+    return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
+  };
+  const at::Tensor w1 = w1_in.contiguous(), w2 = w2_in.contiguous();
+  const std::optional<at::Tensor> b1 = contig(b1_in), b2 = contig(b2_in);
   if (dtype == at::kHalf)
-    launch<__half, c10::Half>(bev, table, b1, w2, b2, out);
+    launch<__half, c10::Half>(bev, w1, b1, w2, b2, out);
   else
-    launch<__nv_bfloat16, c10::BFloat16>(bev, table, b1, w2, b2, out);
+    launch<__nv_bfloat16, c10::BFloat16>(bev, w1, b1, w2, b2, out);
   return out;
 }
 
