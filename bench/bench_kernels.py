@@ -16,6 +16,8 @@ Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attent
   motion_postprocess  (1, 20, 2, 256, 256) increments, 5 classes, 2 states
   occupancy_conv      MotionNet's conv_pre_1 on the bundled frame's (1, 5, 256, 256, 13) grid
                       (eager: cast + channels-last conv2d + ReLU, what the model runs)
+  motion_heads        MotionNet's heads + post-processing at 256 x 256 (eager: both conv2d, the
+                      casts, the reference post-processing; "unfused": with the native one)
   occupancy_stem      conv_pre_1 + conv_pre_2 fused (eager: both conv2d; "unfused": occupancy_conv
                       + the library conv)
 Implementations: ours (the native op; "unavailable" where this build has no kernel for the

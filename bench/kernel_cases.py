@@ -24,7 +24,7 @@ from priormotion_rt import kernel_report as KR  # noqa: E402
 from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
-from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference,  # noqa: E402
+from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
                                 lstm_final_state, lstm_final_state_reference, occupancy_conv,
                                 occupancy_stem,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
@@ -39,7 +39,8 @@ NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
          "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
-         "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem"}
+         "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
+         "motion_heads": "motion_heads"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",)}  # ops with fewer dtypes than the suite's
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
@@ -75,7 +76,7 @@ def impl_names(key: str) -> tuple[str, ...]:
     base = ("ours", "torch_eager", "torch_compile")
     if key == "lstm_final_state":
         return base + ("torch_lstm",)
-    if key == "occupancy_stem":
+    if key in ("occupancy_stem", "motion_heads"):
         return base + ("unfused",)
     return base + (SDPA if NAMES[key].startswith("window_attention.") else ())
 
@@ -357,6 +358,44 @@ def build_occupancy_stem(dtype: str, dev: torch.device) -> Case:
     return Case("occupancy_stem", f"conv_pre_1+2 {z}->{c}->{c} 3x3, {t}x{h}x{w}, {nnz} set voxels",
                 nbytes, flops, (dense, (bev,)), {"ours": ours, "unfused": unfused},
                 tol={"fp32": 1e-3, "fp16": 1e-2, "bf16": 5e-2}[dtype])
+
+
+def build_motion_heads(dtype: str, dev: torch.device) -> Case:
+    """MotionNet's heads (32 -> 96 3x3 + ReLU, block-diagonal 96 -> 47 1x1) and post-processing at
+    256 x 256. The baseline is what the model does in PyTorch: both conv2d in the dtype, the
+    float32 casts and the reference post-processing; "unfused": the library convs, the casts and
+    the native motion_postprocess (the engine's route before the op). Rows compare the increments
+    and logits (a mask may flip at a threshold between sum orders)."""
+    import torch.nn.functional as F
+
+    from priormotion_rt.ops.motion_heads import _split, motion_heads_unfused
+    dt, hw, classes, steps = DTYPES[dtype], 256, 5, 20
+    g, cl = torch.Generator().manual_seed(9), torch.channels_last
+    feats = torch.relu(torch.randn(1, 32, hw, hw, generator=g)).to(dev, dt).contiguous(memory_format=cl)
+    cout = classes + 2 * steps + 2
+    w1, b1 = (torch.randn(96, 32, 3, 3, generator=g) / 12).to(dev), (torch.randn(96, generator=g) / 4).to(dev)
+    w2, b2 = (torch.randn(cout, 96, 1, 1, generator=g) / 8).to(dev), (torch.randn(cout, generator=g) / 4).to(dev)
+    w1d, b1d = w1.to(dt).contiguous(memory_format=cl), b1.to(dt)
+    w2d, b2d = w2.to(dt).contiguous(memory_format=cl), b2.to(dt)
+
+    def dense(x):
+        y = F.conv2d(torch.relu(F.conv2d(x, w1d, b1d, padding=1)), w2d, b2d).float()
+        inc, cls, st = _split(y, classes)
+        motion_postprocess_reference(inc, cls, st)
+        return inc, cls, st
+
+    def ours():
+        _need_kernel("motion_heads", dev)
+        return lambda: motion_heads(feats, w1, b1, w2, b2, classes, backend="native")[:3]
+
+    def unfused():
+        _need_kernel("motion_postprocess", dev)
+        return lambda: motion_heads_unfused(feats, w1, b1, w2, b2, classes)[:3]
+
+    nbytes, flops = KR.motion_heads_cost(1, 32, 96, cout, classes, steps, hw, hw, _elem(dtype))
+    return Case("motion_heads", f"32->96 3x3 + 96->{cout} 1x1 + post-processing, {hw}x{hw}",
+                nbytes, flops, (dense, (feats,)), {"ours": ours, "unfused": unfused},
+                tol={"fp32": 1e-3, "fp16": 2e-2, "bf16": 1e-1}[dtype])
 
 
 def build(key: str, dtype: str, dev: torch.device) -> Case:

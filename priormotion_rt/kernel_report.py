@@ -93,6 +93,15 @@ def occupancy_stem_cost(frames: int, h: int, w: int, z: int, c1: int, c2: int, n
     return px * (z + c2 * elem), 9 * c1 * nnz + 2 * 9 * c1 * c2 * px
 
 
+def motion_heads_cost(b: int, f: int, m: int, cout: int, classes: int, steps: int, h: int,
+                      w: int, elem: int) -> tuple[int, int]:
+    """Reads the features once; writes the float32 outputs (increments and displacement, the
+    logits) and the mask; the two convolutions' multiply-adds (2 flops each)."""
+    px = b * h * w
+    out = 4 * (2 * 2 * steps + classes + 2) + 1
+    return px * (f * elem + out), 2 * px * m * (9 * f + cout)
+
+
 def layer_norm_rows_cost(rows: int, c: int, elem: int) -> tuple[int, int]:
     """Reads x and writes y once (the weights are negligible); ~8 flops an element."""
     return 2 * rows * c * elem, 8 * rows * c

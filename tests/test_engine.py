@@ -237,6 +237,8 @@ def test_report_says_what_runs_where(net, device):
     rep = "\n".join(eng.report())
     assert ("cuDNN" if device == "cuda" else "oneDNN") in rep
     assert "motion_postprocess" in rep and ("CUDA graph captured" in rep) == (device == "cuda")
+    if device == "cuda":  # fp16: the fused stem (bool grid) and heads
+        assert "priormotion::occupancy_stem" in rep and "priormotion::motion_heads" in rep
 
 
 @pytest.mark.cuda

@@ -87,7 +87,7 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
       pre1_weight_ = w.to(dev, at::kFloat);
       pre1_bias_ = b.to(dev, at::kFloat);
     }
-    if (n == "_pre_2" && fused_stem()) {
+    if (n == "_pre_2" && fused_kernels()) {
       pre2_weight_ = w.to(dev, at::kFloat);
       pre2_bias_ = b.to(dev, at::kFloat);
     }
@@ -130,6 +130,12 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
     wd.slice(0, o, o + head_splits_[i]).slice(1, 32 * i, 32 * (i + 1)).copy_(w2[i]);
   b2.push_back(at::zeros({rows - 47}, b2[0].options()));
   head2_ = PackedConv(wd, at::cat(b2), {1, 1}, {0, 0}, dtype, dev, tf32);
+  if (fused_kernels()) {
+    heads_w1_ = at::cat(w1).to(dev, at::kFloat).contiguous();
+    heads_b1_ = at::cat(b1).to(dev, at::kFloat).contiguous();
+    heads_w2_ = wd.slice(0, 0, 47).to(dev, at::kFloat).contiguous();
+    heads_b2_ = at::cat(b2).slice(0, 0, 47).to(dev, at::kFloat).contiguous();
+  }
 }
 
 MotionNetEngine::MotionNetEngine(const StateDict& sd, at::ScalarType dtype,
@@ -214,7 +220,7 @@ at::Tensor MotionNetEngine::features_locked(const at::Tensor& bev_in) {
   // (B, T, H, W, Z) contiguous is the channels-last image (B*T, Z, H, W): a view, no copy.
   auto& c = convs_;
   at::Tensor x;
-  if (binary && fused_stem()) {  // CUDA fp16/bf16: conv_pre_1 + conv_pre_2 in one kernel
+  if (binary && fused_kernels()) {  // CUDA fp16/bf16: conv_pre_1 + conv_pre_2 in one kernel
     x = ops::occupancy_stem(bev, pre1_weight_, pre1_bias_, pre2_weight_, pre2_bias_, opt_.dtype);
   } else {
     x = binary ? ops::occupancy_conv(bev, pre1_weight_, pre1_bias_, true, opt_.dtype)
@@ -262,6 +268,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor> MotionNetEngine::run_
 }
 
 Frame MotionNetEngine::frame_locked(const at::Tensor& bev) {
+  if (fused_kernels()) {  // heads, float32 outputs and post-processing in one kernel
+    auto [inc, cls, state, disp, keep] =
+        ops::motion_heads(features_locked(bev), heads_w1_, heads_b1_, heads_w2_, heads_b2_,
+                          head_splits_[0], opt_.threshold);
+    return Frame{disp, keep, inc, cls, state};
+  }
   auto [inc, cls, state] = heads_locked(features_locked(bev));
   Frame f;
   f.increments = inc.to(at::kFloat);
@@ -323,7 +335,7 @@ std::vector<std::string> MotionNetEngine::report() {
   r.push_back(opt_.device.is_cpu()
                   ? "conv_pre_1 on bool / 0-1 uint8 grids (run_points: bool): "
                     "priormotion::occupancy_conv (sparse); dense oneDNN conv otherwise"
-                  : std::string(fused_stem()
+                  : std::string(fused_kernels()
                                     ? "conv_pre_1 + conv_pre_2 on bool grids (run_points: bool): "
                                       "priormotion::occupancy_stem (one fused kernel)"
                                     : "conv_pre_1 on bool grids (run_points: bool): "
@@ -334,7 +346,11 @@ std::vector<std::string> MotionNetEngine::report() {
                   ? "decoder: 2x2 corner conv at low resolution + priormotion::phase_shuffle, skip "
                     "half fused with the residual add"
                   : "decoder up/max/cat: priormotion::upsample_concat, then the conv");
-  r.push_back("post-processing (run_frame): priormotion::motion_postprocess");
+  r.push_back(fused_kernels()
+                  ? "heads + post-processing (run_frame): priormotion::motion_heads (one kernel: "
+                    "the heads, the float32 outputs, motion_postprocess's rules; run and "
+                    "run_with_features: the convs above)"
+                  : "post-processing (run_frame): priormotion::motion_postprocess");
   r.insert(r.end(), frames_.log().begin(), frames_.log().end());
   return r;
 }

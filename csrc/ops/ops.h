@@ -87,6 +87,17 @@ at::Tensor fsd_decode(const at::Tensor& corners, const at::Tensor& base, const a
 at::Tensor occupancy_conv(const at::Tensor& bev, const at::Tensor& weight,
                           const std::optional<at::Tensor>& bias, bool relu, at::ScalarType dtype);
 
+// MotionNet's heads and post-processing: y = conv1x1(relu(conv3x3(features, w1, b1)), w2, b2) in
+// the features' dtype (weights rounded to it), channels [0, C) class logits, [C, C + 2T) the
+// increments (T steps x 2), the last 2 state logits, widened to float32; then motion_postprocess.
+// Returns (increments (B, T, 2, H, W), class_logits (B, C, H, W), state_logits (B, 2, H, W),
+// displacement (B, T, 2, H, W), keep_mask (B, H, W)), contiguous. CUDA fp16/bf16 with F = 32,
+// M = 96, C + 2T + 2 <= 48: one fused kernel.
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> motion_heads(
+    const at::Tensor& features, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
+    const at::Tensor& w2, const std::optional<at::Tensor>& b2, int64_t num_classes,
+    double threshold);
+
 // MotionNet's first two 3x3 convolutions (padding 1, ReLU after each): relu(conv2d(x1, w2, b2))
 // with x1 = occupancy_conv(bev, w1, b1, relu=true, dtype) (rounded to dtype), w2 (C2, C1, 3, 3)
 // and b2 (C2,) float32 rounded to dtype for the second convolution (its sums in fp32). Returns

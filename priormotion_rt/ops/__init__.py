@@ -5,6 +5,7 @@ and a `<name>_reference` function that is the test oracle and the definition of 
 from .fsd_decode import fsd_corner_weight, fsd_decode, fsd_decode_reference
 from .layer_norm_rows import layer_norm_rows, layer_norm_rows_reference
 from .lstm_final_state import lstm_final_state, lstm_final_state_reference
+from .motion_heads import motion_heads, motion_heads_reference
 from .motion_postprocess import motion_postprocess, motion_postprocess_reference
 from .occupancy_conv import occupancy_conv, occupancy_conv_reference
 from .occupancy_stem import occupancy_stem, occupancy_stem_reference
@@ -16,7 +17,8 @@ from .window_attention import window_attention_pca, window_attention_ssa, window
 from .voxel_scatter import (DEFAULT_EXTENTS, DEFAULT_VOXEL_SIZE, voxel_indices, voxel_scatter,
                             voxel_scatter_reference, voxelize)
 
-__all__ = ["motion_postprocess", "motion_postprocess_reference", "voxel_scatter",
+__all__ = ["motion_heads", "motion_heads_reference", "motion_postprocess",
+           "motion_postprocess_reference", "voxel_scatter",
            "voxel_scatter_reference", "voxelize", "voxel_indices", "DEFAULT_VOXEL_SIZE",
            "DEFAULT_EXTENTS", "sgru_step", "sgru_step_reference", "sgru_rollout",
            "sgru_rollout_reference", "sgru_z_terms", "sgru_forward", "window_attention_tsa",
