@@ -292,15 +292,20 @@ def build_lstm_final_state(dtype: str, dev: torch.device) -> Case:
                 tol=1e-5)
 
 
+def _bundled_bev(dev: torch.device) -> torch.Tensor:
+    """The bundled frame's (1, 5, 256, 256, 13) bool occupancy grid on the device."""
+    sweeps, _ = load_sweeps()
+    pts = [torch.from_numpy(s).to(dev) for s in sweeps]
+    return voxel_scatter(pts, dtype=torch.bool, layout="bev")[None]
+
+
 def build_occupancy_conv(dtype: str, dev: torch.device) -> Case:
     """MotionNet's conv_pre_1 (13 -> 32, 3x3, ReLU) on the bundled frame's 5 occupancy grids.
     The baseline is what the model does: the grid cast to the dtype, a channels-last conv2d
     (cuDNN / oneDNN) and a ReLU."""
     import torch.nn.functional as F
     dt, c = DTYPES[dtype], 32
-    sweeps, _ = load_sweeps()
-    pts = [torch.from_numpy(s).to(dev) for s in sweeps]
-    bev = voxel_scatter(pts, dtype=torch.bool, layout="bev")[None]  # (1, 5, 256, 256, 13)
+    bev = _bundled_bev(dev)
     _, t, h, w, z = bev.shape
     g = torch.Generator().manual_seed(7)
     wt = (torch.randn(c, z, 3, 3, generator=g) / 6).to(dev)
@@ -330,9 +335,7 @@ def build_occupancy_stem(dtype: str, dev: torch.device) -> Case:
 
     from priormotion_rt.ops.occupancy_stem import occupancy_stem_unfused
     dt, c = DTYPES[dtype], 32
-    sweeps, _ = load_sweeps()
-    pts = [torch.from_numpy(s).to(dev) for s in sweeps]
-    bev = voxel_scatter(pts, dtype=torch.bool, layout="bev")[None]  # (1, 5, 256, 256, 13)
+    bev = _bundled_bev(dev)
     _, t, h, w, z = bev.shape
     g = torch.Generator().manual_seed(8)
     w1, b1 = (torch.randn(c, z, 3, 3, generator=g) / 6).to(dev), (0.1 * torch.randn(c, generator=g)).to(dev)

@@ -28,9 +28,8 @@
 #include <torch/library.h>
 
 #include <algorithm>
-#include <mutex>
-#include <set>
 
+#include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
 #include "ops/motion_heads/motion_heads.h"
 
@@ -223,18 +222,6 @@ bool fused_applies(const at::Tensor& feats, const at::Tensor& w1, const at::Tens
          W < (1 << 24) && tiles < (int64_t{1} << 31);
 }
 
-// Over 48 KB of dynamic shared memory needs the opt-in, per kernel and device (set once each).
-template <typename T>
-void allow_shared_memory(int device) {
-  static std::mutex mu;
-  static std::set<int> done;
-  std::lock_guard<std::mutex> lock(mu);
-  if (done.count(device)) return;
-  C10_CUDA_CHECK(cudaFuncSetAttribute(motion_heads_kernel<T>,
-                                      cudaFuncAttributeMaxDynamicSharedMemorySize, Layout::total));
-  done.insert(device);
-}
-
 const float* ptr_or_null(const std::optional<at::Tensor>& t) {
   return t.has_value() ? t->const_data_ptr<float>() : nullptr;
 }
@@ -273,14 +260,11 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
             keep.mutable_data_ptr<bool>()};
   const auto launch = [&](auto tag, const auto* data) {
     using T = decltype(tag);
-    allow_shared_memory<T>(feats.device().index());
-    int sms = 0, per_sm = 0;
-    C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount,
-                                          feats.device().index()));
-    C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, motion_heads_kernel<T>,
-                                                                 kThreads, Layout::total));
-    const int64_t tiles = int64_t(g.B) * g.tiles_x * g.tiles_y;
-    const int blocks = static_cast<int>(std::min<int64_t>(tiles, int64_t(sms) * std::max(per_sm, 1)));
+    const void* kernel = reinterpret_cast<const void*>(motion_heads_kernel<T>);
+    const int dev = feats.device().index();
+    cuda_launch::allow_dynamic_shared_memory(kernel, Layout::total, dev);
+    const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, Layout::total, dev,
+                                                      int64_t(g.B) * g.tiles_x * g.tiles_y);
     motion_heads_kernel<T><<<blocks, kThreads, Layout::total, c10::cuda::getCurrentCUDAStream()>>>(
         reinterpret_cast<const T*>(data), w1.const_data_ptr<float>(), ptr_or_null(b1),
         w2.const_data_ptr<float>(), ptr_or_null(b2), o, g);

@@ -27,9 +27,8 @@
 #include <torch/library.h>
 
 #include <algorithm>
-#include <mutex>
-#include <set>
 
+#include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
 #include "ops/occupancy_stem/occupancy_stem.h"
 
@@ -216,19 +215,6 @@ bool fused_applies(const at::Tensor& bev, const at::Tensor& w1, const at::Tensor
          bev.size(4) <= kMaxBins && H < (1 << 24) && W < (1 << 24) && tiles < (int64_t{1} << 31);
 }
 
-// Over 48 KB of dynamic shared memory needs the opt-in, per kernel and device (set once each).
-template <typename T>
-void allow_shared_memory(int device) {
-  static std::mutex mu;
-  static std::set<int> done;
-  std::lock_guard<std::mutex> lock(mu);
-  if (done.count(device)) return;
-  C10_CUDA_CHECK(cudaFuncSetAttribute(occupancy_stem_kernel<T>,
-                                      cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                      Layout(kMaxBins).total));
-  done.insert(device);
-}
-
 const float* ptr_or_null(const std::optional<at::Tensor>& t) {
   return t.has_value() ? t->const_data_ptr<float>() : nullptr;
 }
@@ -240,13 +226,11 @@ void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at:
   Geometry g{static_cast<int>(bev.size(0) * bev.size(1)), H, W, static_cast<int>(bev.size(4)),
              (W + kTile - 1) / kTile, (H + kTile - 1) / kTile};
   const Layout L(g.Z);
-  allow_shared_memory<T>(bev.device().index());
-  int sms = 0, per_sm = 0;
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, bev.device().index()));
-  C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, occupancy_stem_kernel<T>,
-                                                               kThreads, L.total));
-  const int64_t tiles = int64_t(g.frames) * g.tiles_x * g.tiles_y;
-  const int blocks = static_cast<int>(std::min<int64_t>(tiles, int64_t(sms) * std::max(per_sm, 1)));
+  const void* kernel = reinterpret_cast<const void*>(occupancy_stem_kernel<T>);
+  const int dev = bev.device().index();
+  cuda_launch::allow_dynamic_shared_memory(kernel, Layout(kMaxBins).total, dev);
+  const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, L.total, dev,
+                                                    int64_t(g.frames) * g.tiles_x * g.tiles_y);
   occupancy_stem_kernel<T><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
       reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
       ptr_or_null(b1), w2.const_data_ptr<float>(), ptr_or_null(b2),

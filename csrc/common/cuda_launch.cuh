@@ -1,0 +1,34 @@
+// SPDX-License-Identifier: Apache-2.0
+// Host helpers for launching the persistent, shared-memory-heavy CUDA kernels.
+#pragma once
+
+#include <c10/cuda/CUDAException.h>
+#include <cuda_runtime_api.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <mutex>
+#include <set>
+#include <utility>
+
+namespace priormotion::cuda_launch {
+
+// More than 48 KB of dynamic shared memory needs an opt-in per kernel and device; set once each.
+inline void allow_dynamic_shared_memory(const void* kernel, int bytes, int device) {
+  static std::mutex mu;
+  static std::set<std::pair<const void*, int>> done;
+  std::lock_guard<std::mutex> lock(mu);
+  if (!done.insert({kernel, device}).second) return;
+  C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
+}
+
+// A persistent grid: as many CTAs as fit on the device at once, at most one per work item.
+inline int persistent_blocks(const void* kernel, int threads, int smem_bytes, int device,
+                             int64_t items) {
+  int sms = 0, per_sm = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
+  C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, threads, smem_bytes));
+  return static_cast<int>(std::min<int64_t>(items, int64_t(sms) * std::max(per_sm, 1)));
+}
+
+}  // namespace priormotion::cuda_launch
