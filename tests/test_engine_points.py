@@ -1,7 +1,7 @@
 # SPDX-License-Identifier: Apache-2.0
 """The engines' raw-point entries (csrc/engine/point_staging.h): voxelize(samples) equals
 pm.voxelize bit for bit (host and device points, poses, batches, empty and NaN sweeps) and
-run_points(samples) equals run_frame(pm.voxelize(...)) bit for bit, on the CPU and CUDA; bad input
+run_points(samples) equals run_frame(pm.voxelize(...) as bool) bit for bit, on the CPU and CUDA; bad input
 names the sample and sweep."""
 import numpy as np
 import pytest
@@ -131,7 +131,7 @@ def test_run_points_equals_run_frame_of_the_grid(mn_engine, device):
     a, b = _sweeps(4), _sweeps(5)
     tf = torch.from_numpy(np.stack([_poses(3), _poses(4)]))
     got = eng.run_points([_t(a), _t(b)], tf)
-    want = eng.run_frame(torch.stack([pm.voxelize(a, tf[0]), pm.voxelize(b, tf[1])]))
+    want = eng.run_frame(torch.stack([pm.voxelize(a, tf[0]), pm.voxelize(b, tf[1])]).bool())
     for g, w in zip(got, want):
         assert g.device.type == device and torch.equal(g, w)
 
@@ -148,7 +148,7 @@ def test_priormotion_run_points_equals_run_frame_of_the_grid(device):
                                        device)
     a = _sweeps(6)
     got = eng.run_points([_t(a)])
-    want = eng.run_frame(pm.voxelize(a)[None])
+    want = eng.run_frame(pm.voxelize(a)[None].bool())
     for g, w in zip(got, want):
         assert torch.equal(g, w)
 

@@ -25,7 +25,11 @@ def _case(b, h, w, f=32, m=96, classes=5, steps=20, seed=0, dtype=torch.float32)
 
 
 def _rel(out, ref):
-    return ((out.cpu().double() - ref.double()).abs().max() / ref.double().abs().max()).item()
+    """Relative max error over the finite entries; NaN/Inf must sit where the reference has them."""
+    out, ref = out.cpu().double(), ref.double()
+    assert torch.equal(out.isnan(), ref.isnan()) and torch.equal(out.isinf(), ref.isinf())
+    ok = torch.isfinite(ref)
+    return ((out[ok] - ref[ok]).abs().max() / ref[ok].abs().max()).item()
 
 
 def _check(out, ref, dtype, threshold=0.2):
@@ -101,6 +105,19 @@ def test_fused_in_a_cuda_graph():
     torch.cuda.synchronize()
     for a, e in zip(out, eager):
         assert torch.equal(a, e)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_weights_in_the_dtype_equal_float32_weights(device):
+    """The engine hands w1 (channels-last) and w2 over already in its dtype: the same bits as
+    float32 weights, which the op rounds to the dtype itself."""
+    dtype = torch.float16 if device == "cuda" else torch.bfloat16
+    feats, w1, b1, w2, b2 = (x.to(device) for x in _case(1, 16, 32, seed=7, dtype=dtype))
+    a = motion_heads(feats, w1, b1, w2, b2, 5, 0.2, backend="native")
+    b = motion_heads(feats, w1.to(dtype).contiguous(memory_format=torch.channels_last), b1,
+                     w2.to(dtype), b2, 5, 0.2, backend="native")
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
 
 
 def test_empty_and_opcheck():

@@ -61,24 +61,34 @@ def test_cpu_vector_rows_equal_the_scalar_path_bit_for_bit(dtype, c, relu):
 @pytest.mark.cuda
 @pytest.mark.parametrize("dtype", list(TOL))
 @pytest.mark.parametrize("b, t, h, w, c, density", [
-    (1, 5, 64, 64, 32, 0.02),  # MotionNet's layer: the tiled kernel (Cout % 8 == 0)
+    (1, 5, 64, 64, 32, 0.02),  # MotionNet's layer
     (2, 3, 21, 45, 96, 0.3),   # partial 8 x 32 tiles; the largest Cout whose table fits
-    (1, 2, 9, 70, 104, 0.3),   # the table does not fit shared memory: the per-element kernel
-    (1, 3, 12, 19, 17, 0.5),   # Cout % 8 != 0: the per-element kernel
 ])
 @pytest.mark.parametrize("relu", [True, False])
-def test_cuda_equals_cpu_bit_for_bit(dtype, b, t, h, w, c, density, relu):
-    """Every kernel adds the bias, then the set voxels' weights tap-major and bin-ascending, in
-    fp32, and rounds once: CUDA must give the CPU's bits, NaN and infinite sums included."""
+def test_cuda_tiled_kernel_equals_the_per_element_kernel(dtype, b, t, h, w, c, density, relu):
+    """Both CUDA kernels add the bias, then the set voxels' weights tap-major and bin-ascending,
+    in fp32, and round once. Cout % 8 == 0 runs the tiled kernel, other Cout the per-element one,
+    and output channels are independent: the op on all c channels must equal, bit for bit, the op
+    on slices of 9 and c - 9 channels, concatenated (NaN and infinite sums included). Against the
+    CPU (its own sum order) within the tolerance, with the same NaN and infinity pattern."""
     bev, wt, bias = _case(b, t, h, w, 13, c, density, seed=c)
     bev[:, :, :3, :4] = False  # some empty windows
     wt[1, 3, 1, 1], wt[2, 4, 0, 2], wt[2, 5, 2, 0] = float("inf"), float("inf"), float("-inf")
     bias[0], wt[0] = -0.0, -0.0
-    cpu = occupancy_conv(bev, wt, bias, relu, dtype, backend="native")
-    gpu = occupancy_conv(bev.cuda(), wt.cuda(), bias.cuda(), relu, dtype, backend="native")
-    assert gpu.is_contiguous(memory_format=torch.channels_last) and gpu.shape == cpu.shape
+    g = [x.cuda() for x in (bev, wt, bias)]
+    whole = occupancy_conv(g[0], g[1], g[2], relu, dtype, backend="native")
+    parts = torch.cat([occupancy_conv(g[0], g[1][:9], g[2][:9], relu, dtype, backend="native"),
+                       occupancy_conv(g[0], g[1][9:], g[2][9:], relu, dtype, backend="native")], 1)
+    assert whole.is_contiguous(memory_format=torch.channels_last) and whole.shape == (b * t, c, h, w)
     bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}[dtype]
-    assert torch.equal(gpu.cpu().contiguous().view(bits), cpu.contiguous().view(bits))
+    assert whole.isnan().any() and whole.isinf().any()
+    assert torch.equal(whole.contiguous().view(bits), parts.contiguous().view(bits))
+    cpu = occupancy_conv(bev, wt, bias, relu, dtype, backend="native")
+    gpu = whole.cpu()
+    assert torch.equal(gpu.isnan(), cpu.isnan()) and torch.equal(gpu.isinf(), cpu.isinf())
+    ok = torch.isfinite(cpu)
+    err = (gpu[ok].double() - cpu[ok].double()).abs().max() / cpu[ok].double().abs().max()
+    assert err <= TOL[dtype]
 
 
 def test_uint8_nonzero_is_occupied_and_no_bias():

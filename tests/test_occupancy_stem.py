@@ -87,6 +87,18 @@ def test_fused_in_a_cuda_graph():
     assert torch.equal(out, eager)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+def test_w2_in_the_dtype_equals_float32_w2(device):
+    """The engine hands w2 over already in its dtype (channels-last): the same bits as float32 w2,
+    which the op rounds to the dtype itself."""
+    dtype = torch.float16 if device == "cuda" else torch.bfloat16
+    bev, w1, b1, w2, b2 = (x.to(device) for x in _case(1, 2, 20, 36, 13, 32, 32, 0.05, seed=6))
+    a = occupancy_stem(bev, w1, b1, w2, b2, dtype, backend="native")
+    b = occupancy_stem(bev, w1, b1, w2.to(dtype).contiguous(memory_format=torch.channels_last), b2,
+                       dtype, backend="native")
+    assert torch.equal(a.cpu().view(torch.int16), b.cpu().view(torch.int16))
+
+
 def test_empty_and_opcheck():
     bev, w1, b1, w2, b2 = _case(1, 2, 5, 6, 13, 4, 3, 0.2)
     assert occupancy_stem(bev[:0], w1, b1, w2, b2, backend="native").shape == (0, 3, 5, 6)
@@ -112,6 +124,6 @@ def test_bad_inputs_name_the_argument(device, make, match):
 @pytest.mark.cuda
 def test_weights_on_another_device_are_refused():
     bev, w1, b1, w2, b2 = _case(1, 2, 8, 8, 13, 32, 32, 0.1)
-    with pytest.raises(RuntimeError, match="w2 must be float32 on bev's device"):
+    with pytest.raises(RuntimeError, match="w2 must be float32 or .* on bev's device"):
         occupancy_stem(bev.cuda(), w1.cuda(), b1.cuda(), w2, b2.cuda(), torch.float16,
                        backend="native")

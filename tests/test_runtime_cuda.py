@@ -88,16 +88,20 @@ def test_graph_replay_equals_eager(kind):
 @pytest.mark.parametrize("kind", ["motionnet", "priormotion"])
 def test_points_through_the_engine_match_the_grid(kind):
     """predict/predict_many from raw points (the engine's run_points: one pinned copy, voxel scatter
-    on the device, the graph replay) equal predict_bev of pm.voxelize's grid, with poses, frame
-    after frame (the pinned buffer is reused), and with profile's per-stage timings."""
+    on the device, the graph replay) equal predict_bev of pm.voxelize's grid as bool (0/1 grids
+    handed over as bool take the occupancy layers, as the points path does), with poses, frame
+    after frame (the pinned buffer is reused), and with profile's per-stage timings; the uint8
+    grid (dense first layers) agrees within fp16 rounding."""
     rng = np.random.default_rng(0)
     sweeps = [np.c_[rng.uniform(-30, 30, (2000, 2)), rng.uniform(-2, 1, (2000, 1))].astype(np.float32)
               for _ in range(5)]
     tf = np.tile(np.eye(4), (5, 1, 1))
     tf[:, 0, 3] = np.linspace(-1.5, 0, 5)
     rt = pm.Runtime(_model(kind), device="cuda", precision="fp16")
-    want = rt.predict_bev(pm.voxelize(sweeps)[None])
-    want_tf = rt.predict_bev(pm.voxelize(sweeps, tf)[None])
+    want = rt.predict_bev(pm.voxelize(sweeps)[None].bool())
+    want_tf = rt.predict_bev(pm.voxelize(sweeps, tf)[None].bool())
+    dense = rt.predict_bev(pm.voxelize(sweeps)[None])
+    assert (dense.increments - want.increments).abs().max() <= 2e-2 * want.increments.abs().max()
     for _ in range(3):
         got = rt.predict(sweeps)
         assert set(got.timings_ms) == {"voxelize+frame"}
@@ -107,7 +111,7 @@ def test_points_through_the_engine_match_the_grid(kind):
     # A batch of 2 against predict_bev of the same 2 grids (cuDNN may pick other algorithms for
     # batch 2 than for batch 1, so batch-1 outputs are not the reference here).
     many = rt.predict_many([sweeps, sweeps], transforms=[np.eye(4)[None].repeat(5, 0), tf])
-    want_many = rt.predict_bev(torch.stack([pm.voxelize(sweeps), pm.voxelize(sweeps, tf)]))
+    want_many = rt.predict_bev(torch.stack([pm.voxelize(sweeps), pm.voxelize(sweeps, tf)]).bool())
     assert many.displacement.shape[0] == 2
     assert torch.equal(many.increments, want_many.increments)
     assert torch.equal(many.displacement, want_many.displacement)

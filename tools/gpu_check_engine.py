@@ -74,8 +74,8 @@ def engine_small():
             check(f"engine voxelize (pinned pack, device scatter) == pm.voxelize, frame {frame}",
                   torch.equal(grid[0].cpu(), pm.voxelize(sweeps))
                   and torch.equal(grid[1].cpu(), pm.voxelize(sweeps[::-1])))
-        a, b = plan.run_points([pts]), plan.frame(pm.voxelize(sweeps)[None])
-        check("engine run_points == run_frame of pm.voxelize fp16", all(torch.equal(x, y) for x, y in zip(a, b)))
+        a, b = plan.run_points([pts]), plan.frame(pm.voxelize(sweeps)[None].bool())
+        check("engine run_points == run_frame of pm.voxelize (as bool) fp16", all(torch.equal(x, y) for x, y in zip(a, b)))
     model = build_priormotion(seed=3).eval()
     pbev = torch.rand(1, 5, 64, 64, 13) < 0.05
     a = pm.Runtime(model, device="cuda", precision="fp16").predict_bev(pbev)

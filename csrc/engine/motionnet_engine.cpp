@@ -87,8 +87,8 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
       pre1_weight_ = w.to(dev, at::kFloat);
       pre1_bias_ = b.to(dev, at::kFloat);
     }
-    if (n == "_pre_2" && fused_kernels()) {
-      pre2_weight_ = w.to(dev, at::kFloat);
+    if (n == "_pre_2" && fused_kernels()) {  // w2 in the run's dtype, channels-last: what the
+      pre2_weight_ = w.to(dev, dtype).contiguous(at::MemoryFormat::ChannelsLast);  // kernel reads
       pre2_bias_ = b.to(dev, at::kFloat);
     }
     auto skip = kSkip.find(n);
@@ -131,9 +131,11 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
   b2.push_back(at::zeros({rows - 47}, b2[0].options()));
   head2_ = PackedConv(wd, at::cat(b2), {1, 1}, {0, 0}, dtype, dev, tf32);
   if (fused_kernels()) {
-    heads_w1_ = at::cat(w1).to(dev, at::kFloat).contiguous();
+    // The weights in the run's dtype (w1 channels-last), as the kernel reads them: no per-frame
+    // conversion inside the graph.
+    heads_w1_ = at::cat(w1).to(dev, dtype).contiguous(at::MemoryFormat::ChannelsLast);
     heads_b1_ = at::cat(b1).to(dev, at::kFloat).contiguous();
-    heads_w2_ = wd.slice(0, 0, 47).to(dev, at::kFloat).contiguous();
+    heads_w2_ = wd.slice(0, 0, 47).to(dev, dtype).contiguous();
     heads_b2_ = at::cat(b2).slice(0, 0, 47).to(dev, at::kFloat).contiguous();
   }
 }

@@ -144,8 +144,10 @@ class MotionNetEngine {
   std::map<std::string, std::pair<PackedConv, PackedConv>> decoder_;  // corner, skip half
   PackedConv temporal1_, temporal2_, head1_, head2_;
   at::Tensor pre1_weight_, pre1_bias_;  // float32, for occupancy_conv
-  at::Tensor pre2_weight_, pre2_bias_;  // float32, for occupancy_stem (fused_kernels() only)
-  at::Tensor heads_w1_, heads_b1_, heads_w2_, heads_b2_;  // float32, for motion_heads (idem)
+  // For occupancy_stem and motion_heads (fused_kernels() only): weights in the run's dtype,
+  // biases float32.
+  at::Tensor pre2_weight_, pre2_bias_;
+  at::Tensor heads_w1_, heads_b1_, heads_w2_, heads_b2_;
   // CUDA in fp16/bf16: bool grids run conv_pre_1 + conv_pre_2 as priormotion::occupancy_stem, and
   // run_frame's heads + post-processing are priormotion::motion_heads.
   bool fused_kernels() const {

@@ -71,10 +71,6 @@ struct Layout {
 static_assert(Layout::w1 % 16 == 0 && Layout::w2 % 16 == 0 && Layout::b1 % 16 == 0,
               "16-byte aligned rows");
 
-__device__ __forceinline__ __half to_t(float v, __half) { return __float2half_rn(v); }
-__device__ __forceinline__ __nv_bfloat16 to_t(float v, __nv_bfloat16) {
-  return __float2bfloat16_rn(v);
-}
 __device__ __forceinline__ float rounded(float v, __half) { return __half2float(__float2half_rn(v)); }
 __device__ __forceinline__ float rounded(float v, __nv_bfloat16) {
   return __bfloat162float(__float2bfloat16_rn(v));
@@ -90,10 +86,12 @@ __device__ __forceinline__ int argmax(const float* v, int n) {
   return best;
 }
 
+// w1: (96, 3, 3, 32) = GEMM rows [n][tap*32 + cin] in T (the (96, 32, 3, 3) weight channels-last);
+// w2: (cout, 96) in T; both 16-byte aligned, copied into shared memory with 16-byte loads.
 template <typename T>  // __half or __nv_bfloat16
-__global__ void __launch_bounds__(kThreads)
-    motion_heads_kernel(const T* __restrict__ feats, const float* __restrict__ w1,
-                        const float* __restrict__ b1, const float* __restrict__ w2,
+__global__ void __launch_bounds__(kThreads, 2)  // 2 CTAs an SM (shared memory): <= 128 registers
+    motion_heads_kernel(const T* __restrict__ feats, const T* __restrict__ w1,
+                        const float* __restrict__ b1, const T* __restrict__ w2,
                         const float* __restrict__ b2, Outputs o, Geometry g) {
   extern __shared__ __align__(16) unsigned char smem[];
   T* s_x = reinterpret_cast<T*>(smem + Layout::x);
@@ -104,15 +102,21 @@ __global__ void __launch_bounds__(kThreads)
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
   float* s_y = reinterpret_cast<float*>(smem + Layout::y) + warp * kTX * kYS;
 
-  for (int i = tid; i < kM * kK1; i += kThreads) {  // w1[n][cin][tap] -> rows [n][tap*F + cin]
-    const int n = i / kK1, cin = (i / 9) % kF, tap = i % 9;
-    s_w1[n * kK1S + tap * kF + cin] = to_t(w1[i], T{});
+  #pragma unroll 4  // several loads in flight: each iteration waits on its global load
+  for (int i = tid; i < kM * kK1 / 8; i += kThreads) {  // rows of 288 -> stride kK1S
+    const int n = i / (kK1 / 8), k8 = i % (kK1 / 8);
+    *reinterpret_cast<uint4*>(s_w1 + n * kK1S + 8 * k8) =
+        *reinterpret_cast<const uint4*>(w1 + n * kK1 + 8 * k8);
   }
-  for (int i = tid; i < kN2 * kM; i += kThreads) {  // w2[n][k], zero rows past cout
-    const int n = i / kM, k = i % kM;
-    s_w2[n * kK2S + k] = to_t(n < g.cout ? w2[i] : 0.0f, T{});
+  #pragma unroll 4  // several loads in flight: each iteration waits on its global load
+  for (int i = tid; i < kN2 * kM / 8; i += kThreads) {  // rows of 96 -> stride kK2S, zero past cout
+    const int n = i / (kM / 8), k8 = i % (kM / 8);
+    *reinterpret_cast<uint4*>(s_w2 + n * kK2S + 8 * k8) =
+        n < g.cout ? *reinterpret_cast<const uint4*>(w2 + n * kM + 8 * k8) : make_uint4(0, 0, 0, 0);
   }
+  #pragma unroll 4  // several loads in flight: each iteration waits on its global load
   for (int i = tid; i < kM; i += kThreads) s_b1[i] = b1 ? rounded(b1[i], T{}) : 0.0f;
+  #pragma unroll 4  // several loads in flight: each iteration waits on its global load
   for (int i = tid; i < kN2; i += kThreads) s_b2[i] = b2 && i < g.cout ? rounded(b2[i], T{}) : 0.0f;
 
   const int a_row = lane % 8 + 8 * ((lane / 8) % 2), a_k = 8 * (lane / 16);  // ldmatrix roles
@@ -125,6 +129,7 @@ __global__ void __launch_bounds__(kThreads)
     const int y0 = (rem / g.tiles_x) * kTY, x0 = (rem % g.tiles_x) * kTX;
     __syncthreads();  // weights staged; the previous tile's features are consumed
     // 1. features (b, y0 - 1 + r, x0 - 1 + c), zero outside the image (the 3x3's padding)
+    #pragma unroll 4  // several loads in flight: each iteration waits on its global load
     for (int i = tid; i < kHY * kHX * (kF / 8); i += kThreads) {
       const int p = i / (kF / 8), part = i % (kF / 8);
       const int y = y0 - 1 + p / kHX, x = x0 - 1 + p % kHX;
@@ -222,6 +227,11 @@ bool fused_applies(const at::Tensor& feats, const at::Tensor& w1, const at::Tens
          W < (1 << 24) && tiles < (int64_t{1} << 31);
 }
 
+// The kernel reads the weights with 16-byte loads: a view at an odd offset is copied first.
+at::Tensor aligned(const at::Tensor& t) {
+  return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0 ? t : t.clone();
+}
+
 const float* ptr_or_null(const std::optional<at::Tensor>& t) {
   return t.has_value() ? t->const_data_ptr<float>() : nullptr;
 }
@@ -238,9 +248,12 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
   if (!fused_applies(feats_in, w1_in, w2_in))
     return motion_heads_detail::composite(feats_in, w1_in, b1_in, w2_in, b2_in, num_classes,
                                           threshold);
-  // Channels-last features and contiguous weights (the engine's) cost no kernel here.
-  const at::Tensor feats = feats_in.contiguous(at::MemoryFormat::ChannelsLast);
-  const at::Tensor w1 = w1_in.contiguous(), w2 = w2_in.contiguous();
+  // Channels-last features and the weights in their dtype, w1 channels-last (the engine's) cost no
+  // kernel here; others are converted once per call.
+  const auto cl = at::MemoryFormat::ChannelsLast;
+  const at::Tensor feats = feats_in.contiguous(cl);
+  const at::Tensor w1 = aligned(w1_in.to(feats.scalar_type()).contiguous(cl));
+  const at::Tensor w2 = aligned(w2_in.to(feats.scalar_type()).contiguous());
   const auto contig = [](const std::optional<at::Tensor>& t) {
     return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
   };
@@ -266,8 +279,8 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
     const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, Layout::total, dev,
                                                       int64_t(g.B) * g.tiles_x * g.tiles_y);
     motion_heads_kernel<T><<<blocks, kThreads, Layout::total, c10::cuda::getCurrentCUDAStream()>>>(
-        reinterpret_cast<const T*>(data), w1.const_data_ptr<float>(), ptr_or_null(b1),
-        w2.const_data_ptr<float>(), ptr_or_null(b2), o, g);
+        reinterpret_cast<const T*>(data), reinterpret_cast<const T*>(w1.const_data_ptr()),
+        ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), ptr_or_null(b2), o, g);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   if (feats.scalar_type() == at::kHalf)

@@ -1,7 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 // CUDA kernels of occupancy_conv. Both add, per output element, the bias and then the weight of
-// every set voxel in tap-major, then bin order, in fp32, and round once to the output dtype: the
-// order of the CPU kernel, so the three give the same bits (tests/test_occupancy_conv.py).
+// every set voxel in tap-major, then bin order, in fp32, and round once to the output dtype, so the
+// two give the same bits (tests/test_occupancy_conv.py; the CPU kernel sums in its own order).
 //
 // tiled_kernel (Cout % 8 == 0 and the weight table fits in shared memory; MotionNet's 13 -> 32):
 // a block owns an 8 x 32 pixel tile of one frame. It turns the (tile + 1-pixel halo) cells' Z
@@ -66,6 +66,7 @@ __global__ void naive_kernel(const uint8_t* __restrict__ bev,
 }
 
 constexpr int kTileY = 8, kTileX = 32, kThreads = 256;
+constexpr int kMaxBins = static_cast<int>(occupancy_conv_detail::kMaxBins);
 constexpr int kHaloY = kTileY + 2, kHaloX = kTileX + 2;
 constexpr int kMaxTableBytes = 48 * 1024 - kHaloY * kHaloX * 2;  // default dynamic smem limit
 
@@ -99,6 +100,7 @@ __global__ void __launch_bounds__(kThreads)
   const int table_len = 9 * Z * C;
   float* s_bias = s_table + table_len;
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(s_bias + C);
+  #pragma unroll 4  // several loads in flight: each iteration waits on its global load
   for (int i = threadIdx.x; i < table_len; i += kThreads) {  // coalesced reads of weight[c][z][tap]
     const int c = i / (9 * Z), z = (i / 9) % Z, tap = i % 9;
     s_table[(tap * Z + z) * C + c] = weight[i];
@@ -109,12 +111,15 @@ __global__ void __launch_bounds__(kThreads)
   const int64_t y0 = int64_t(blockIdx.y) * kTileY, x0 = int64_t(blockIdx.x) * kTileX;
   for (int64_t f = blockIdx.z; f < g.frames; f += gridDim.z) {
     __syncthreads();  // the previous frame's masks are read; the table is staged
+    #pragma unroll 4  // several loads in flight: each iteration waits on its global load
     for (int i = threadIdx.x; i < kHaloY * kHaloX; i += kThreads) {
       const int64_t yy = y0 + i / kHaloX - 1, xx = x0 + i % kHaloX - 1;
       uint32_t m = 0;
       if (yy >= 0 && yy < g.H && xx >= 0 && xx < g.W) {
         const uint8_t* cell = bev + ((f * g.H + yy) * g.W + xx) * g.Z;
-        for (int z = 0; z < Z; ++z) m |= uint32_t(cell[z] != 0) << z;
+        #pragma unroll  // the (up to 16) byte loads issued together, not one latency each
+        for (int z = 0; z < kMaxBins; ++z)
+          if (z < Z) m |= uint32_t(cell[z] != 0) << z;
       }
       s_mask[i] = static_cast<uint16_t>(m);
     }

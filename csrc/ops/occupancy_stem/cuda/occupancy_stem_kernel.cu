@@ -69,22 +69,19 @@ struct Layout {
 
 __device__ __forceinline__ float act(float v) { return v > 0.0f || v != v ? v : 0.0f; }  // keeps NaN
 
-__device__ __forceinline__ __half to_t(float v, __half) { return __float2half_rn(v); }
-__device__ __forceinline__ __nv_bfloat16 to_t(float v, __nv_bfloat16) {
-  return __float2bfloat16_rn(v);
-}
-__device__ __forceinline__ float rounded(float v, __half) { return __half2float(to_t(v, __half{})); }
+__device__ __forceinline__ float rounded(float v, __half) { return __half2float(__float2half_rn(v)); }
 __device__ __forceinline__ float rounded(float v, __nv_bfloat16) {
-  return __bfloat162float(to_t(v, __nv_bfloat16{}));
+  return __bfloat162float(__float2bfloat16_rn(v));
 }
 
-// w1 (32, Z, 3, 3), w2 (32, 32, 3, 3): the caller's float32 weights, contiguous; b1, b2: (32,) or
-// nullptr. Each CTA lays them out in shared memory (w2 and b2 rounded to T) once, so a call
-// launches nothing but this kernel (the engines replay it in a CUDA graph).
+// w1 (32, Z, 3, 3) float32 contiguous; w2 (32, 3, 3, 32) = GEMM rows [n][tap*32 + cin] in T (the
+// (32, 32, 3, 3) weight channels-last), 16-byte aligned; b1, b2: (32,) float32 or nullptr. Each
+// CTA lays them out in shared memory (b2 rounded to T) once, so a call launches nothing but this
+// kernel (the engines replay it in a CUDA graph).
 template <typename T>  // __half or __nv_bfloat16
 __global__ void __launch_bounds__(kThreads)
     occupancy_stem_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ w1,
-                          const float* __restrict__ b1, const float* __restrict__ w2,
+                          const float* __restrict__ b1, const T* __restrict__ w2,
                           const float* __restrict__ b2, T* __restrict__ out, Geometry g) {
   extern __shared__ __align__(16) unsigned char smem[];
   const Layout L(g.Z);
@@ -96,6 +93,7 @@ __global__ void __launch_bounds__(kThreads)
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(smem + L.mask);
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
 
+  #pragma unroll 4  // several loads in flight: each iteration waits on its global load
   for (int i = tid; i < 9 * g.Z * kC; i += kThreads) {  // w1[c][z][tap] -> [(tap*Z + z)*C + c]
     const int c = i / (9 * g.Z), z = (i / 9) % g.Z, tap = i % 9;
     s_table[(tap * g.Z + z) * kC + c] = w1[i];
@@ -104,9 +102,11 @@ __global__ void __launch_bounds__(kThreads)
     s_b1[tid] = b1 ? b1[tid] : 0.0f;
     s_b2[tid] = b2 ? rounded(b2[tid], T{}) : 0.0f;
   }
-  for (int i = tid; i < kC * kK; i += kThreads) {  // w2[n][cin][tap] -> GEMM rows [n][tap*C + cin]
-    const int n = i / kK, cin = (i / 9) % kC, tap = i % 9;
-    s_w2[n * kKS + tap * kC + cin] = to_t(w2[i], T{});
+  #pragma unroll 4  // several loads in flight: each iteration waits on its global load
+  for (int i = tid; i < kC * kK / 8; i += kThreads) {  // rows of 288 -> stride kKS
+    const int n = i / (kK / 8), k8 = i % (kK / 8);
+    *reinterpret_cast<uint4*>(s_w2 + n * kKS + 8 * k8) =
+        *reinterpret_cast<const uint4*>(w2 + n * kK + 8 * k8);
   }
 
   const int tiles = g.frames * g.tiles_y * g.tiles_x;
@@ -116,17 +116,21 @@ __global__ void __launch_bounds__(kThreads)
     const uint8_t* frame = bev + static_cast<int64_t>(f) * g.H * g.W * g.Z;
     __syncthreads();  // the weights are staged; the previous tile's x1 and output are consumed
     // 1. masks of cells (y0 - 2 + r, x0 - 2 + c)
+    #pragma unroll 4  // several loads in flight: each iteration waits on its global load
     for (int i = tid; i < kCells * kCells; i += kThreads) {
       const int y = y0 - 2 + i / kCells, x = x0 - 2 + i % kCells;
       uint32_t m = 0;
       if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
         const uint8_t* cell = frame + (static_cast<int64_t>(y) * g.W + x) * g.Z;
-        for (int z = 0; z < g.Z; ++z) m |= uint32_t(cell[z] != 0) << z;
+        #pragma unroll  // the (up to 16) byte loads issued together, not one latency each
+        for (int z = 0; z < kMaxBins; ++z)
+          if (z < g.Z) m |= uint32_t(cell[z] != 0) << z;
       }
       s_mask[i] = static_cast<uint16_t>(m);
     }
     __syncthreads();
     // 2. x1 at halo pixels (y0 - 1 + r, x0 - 1 + c), 8 channels per item
+    #pragma unroll 4  // several loads in flight: each iteration waits on its global load
     for (int i = tid; i < kHalo * kHalo * (kC / 8); i += kThreads) {
       const int p = i / (kC / 8), c0 = (i % (kC / 8)) * 8;
       const int r = p / kHalo, c = p % kHalo;
@@ -233,7 +237,7 @@ void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at:
                                                     int64_t(g.frames) * g.tiles_x * g.tiles_y);
   occupancy_stem_kernel<T><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
       reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
-      ptr_or_null(b1), w2.const_data_ptr<float>(), ptr_or_null(b2),
+      ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), ptr_or_null(b2),
       reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
@@ -251,11 +255,13 @@ at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1_in
   at::Tensor out = at::empty({frames, kC, H, W}, bev.options().dtype(dtype),
                              at::MemoryFormat::ChannelsLast);
   if (out.numel() == 0) return out;
-  // Contiguous weights (the engines') cost nothing here: the kernel lays them out itself.
+  // A contiguous float32 w1 and w2 in dtype, channels-last (the engine's), cost no kernel here.
   const auto contig = [](const std::optional<at::Tensor>& t) {
     return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
   };
-  const at::Tensor w1 = w1_in.contiguous(), w2 = w2_in.contiguous();
+  const at::Tensor w1 = w1_in.contiguous();
+  at::Tensor w2 = w2_in.to(dtype).contiguous(at::MemoryFormat::ChannelsLast);
+  if (reinterpret_cast<uintptr_t>(w2.const_data_ptr()) % 16 != 0) w2 = w2.clone();  // 16-byte loads
   const std::optional<at::Tensor> b1 = contig(b1_in), b2 = contig(b2_in);
   if (dtype == at::kHalf)
     launch<__half, c10::Half>(bev, w1, b1, w2, b2, out);
