@@ -24,8 +24,9 @@ from priormotion_rt import kernel_report as KR  # noqa: E402
 from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
-from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference,  # noqa: E402
-                                lstm_final_state, lstm_final_state_reference,
+from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
+                                lstm_final_state, lstm_final_state_reference, occupancy_conv,
+                                occupancy_stem,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
                                 upsample_concat_reference, voxel_scatter, voxel_scatter_reference)
@@ -37,7 +38,9 @@ NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "ssa_shift0": "window_attention.ssa", "ssa_shift4": "window_attention.ssa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
-         "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state"}
+         "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
+         "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
+         "motion_heads": "motion_heads"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",)}  # ops with fewer dtypes than the suite's
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
@@ -73,6 +76,8 @@ def impl_names(key: str) -> tuple[str, ...]:
     base = ("ours", "torch_eager", "torch_compile")
     if key == "lstm_final_state":
         return base + ("torch_lstm",)
+    if key in ("occupancy_stem", "motion_heads"):
+        return base + ("unfused",)
     return base + (SDPA if NAMES[key].startswith("window_attention.") else ())
 
 
@@ -285,6 +290,115 @@ def build_lstm_final_state(dtype: str, dev: torch.device) -> Case:
     return Case("lstm_final_state", f"{n} rows x {t} steps, I {i}, H {h}", nbytes, flops,
                 (lstm_final_state_reference, (x, *w)), {"ours": ours, "torch_lstm": torch_lstm},
                 tol=1e-5)
+
+
+def _bundled_bev(dev: torch.device) -> torch.Tensor:
+    """The bundled frame's (1, 5, 256, 256, 13) bool occupancy grid on the device."""
+    sweeps, _ = load_sweeps()
+    pts = [torch.from_numpy(s).to(dev) for s in sweeps]
+    return voxel_scatter(pts, dtype=torch.bool, layout="bev")[None]
+
+
+def build_occupancy_conv(dtype: str, dev: torch.device) -> Case:
+    """MotionNet's conv_pre_1 (13 -> 32, 3x3, ReLU) on the bundled frame's 5 occupancy grids.
+    The baseline is what the model does: the grid cast to the dtype, a channels-last conv2d
+    (cuDNN / oneDNN) and a ReLU."""
+    import torch.nn.functional as F
+    dt, c = DTYPES[dtype], 32
+    bev = _bundled_bev(dev)
+    _, t, h, w, z = bev.shape
+    g = torch.Generator().manual_seed(7)
+    wt = (torch.randn(c, z, 3, 3, generator=g) / 6).to(dev)
+    bias = (0.1 * torch.randn(c, generator=g)).to(dev)
+    wd, bd = wt.to(dt), bias.to(dt)
+
+    def dense(grid):
+        x = grid.to(dt).view(t, h, w, z).permute(0, 3, 1, 2)  # channels-last (T, Z, H, W) view
+        return F.conv2d(x, wd, bd, padding=1).relu()
+
+    def ours():
+        _need_kernel("occupancy_conv", dev)
+        return lambda: occupancy_conv(bev, wt, bias, True, dt, backend="native")
+
+    nnz = int(bev.sum())
+    nbytes, flops = KR.occupancy_conv_cost(t, h, w, z, c, nnz, _elem(dtype))
+    return Case("occupancy_conv", f"conv_pre_1 {z}->{c} 3x3, {t}x{h}x{w}, {nnz} set voxels",
+                nbytes, flops, (dense, (bev,)), {"ours": ours},
+                tol={"fp32": 1e-3, "fp16": 1e-2, "bf16": 5e-2}[dtype])
+
+
+def build_occupancy_stem(dtype: str, dev: torch.device) -> Case:
+    """MotionNet's conv_pre_1 + conv_pre_2 (13 -> 32 -> 32, ReLU after each) on the bundled frame.
+    The baseline is what the model does: the grid cast to the dtype, two channels-last conv2d with
+    ReLU; "unfused" is occupancy_conv, then the library conv (the engine's route before the op)."""
+    import torch.nn.functional as F
+
+    from priormotion_rt.ops.occupancy_stem import occupancy_stem_unfused
+    dt, c = DTYPES[dtype], 32
+    bev = _bundled_bev(dev)
+    _, t, h, w, z = bev.shape
+    g = torch.Generator().manual_seed(8)
+    w1, b1 = (torch.randn(c, z, 3, 3, generator=g) / 6).to(dev), (0.1 * torch.randn(c, generator=g)).to(dev)
+    w2, b2 = (torch.randn(c, c, 3, 3, generator=g) / 17).to(dev), (0.1 * torch.randn(c, generator=g)).to(dev)
+    cl = torch.channels_last
+    w1d, b1d = w1.to(dt).contiguous(memory_format=cl), b1.to(dt)
+    w2d, b2d = w2.to(dt).contiguous(memory_format=cl), b2.to(dt)
+
+    def dense(grid):
+        x = grid.to(dt).view(t, h, w, z).permute(0, 3, 1, 2)  # channels-last (T, Z, H, W) view
+        return F.conv2d(F.conv2d(x, w1d, b1d, padding=1).relu(), w2d, b2d, padding=1).relu()
+
+    def ours():
+        _need_kernel("occupancy_stem", dev)
+        return lambda: occupancy_stem(bev, w1, b1, w2, b2, dt, backend="native")
+
+    def unfused():
+        _need_kernel("occupancy_conv", dev)
+        return lambda: occupancy_stem_unfused(bev, w1, b1, w2, b2, dt)
+
+    nnz = int(bev.sum())
+    nbytes, flops = KR.occupancy_stem_cost(t, h, w, z, c, c, nnz, _elem(dtype))
+    return Case("occupancy_stem", f"conv_pre_1+2 {z}->{c}->{c} 3x3, {t}x{h}x{w}, {nnz} set voxels",
+                nbytes, flops, (dense, (bev,)), {"ours": ours, "unfused": unfused},
+                tol={"fp32": 1e-3, "fp16": 1e-2, "bf16": 5e-2}[dtype])
+
+
+def build_motion_heads(dtype: str, dev: torch.device) -> Case:
+    """MotionNet's heads (32 -> 96 3x3 + ReLU, block-diagonal 96 -> 47 1x1) and post-processing at
+    256 x 256. The baseline is what the model does in PyTorch: both conv2d in the dtype, the
+    float32 casts and the reference post-processing; "unfused": the library convs, the casts and
+    the native motion_postprocess (the engine's route before the op). Rows compare the increments
+    and logits (a mask may flip at a threshold between sum orders)."""
+    import torch.nn.functional as F
+
+    from priormotion_rt.ops.motion_heads import _split, motion_heads_unfused
+    dt, hw, classes, steps = DTYPES[dtype], 256, 5, 20
+    g, cl = torch.Generator().manual_seed(9), torch.channels_last
+    feats = torch.relu(torch.randn(1, 32, hw, hw, generator=g)).to(dev, dt).contiguous(memory_format=cl)
+    cout = classes + 2 * steps + 2
+    w1, b1 = (torch.randn(96, 32, 3, 3, generator=g) / 12).to(dev), (torch.randn(96, generator=g) / 4).to(dev)
+    w2, b2 = (torch.randn(cout, 96, 1, 1, generator=g) / 8).to(dev), (torch.randn(cout, generator=g) / 4).to(dev)
+    w1d, b1d = w1.to(dt).contiguous(memory_format=cl), b1.to(dt)
+    w2d, b2d = w2.to(dt).contiguous(memory_format=cl), b2.to(dt)
+
+    def dense(x):
+        y = F.conv2d(torch.relu(F.conv2d(x, w1d, b1d, padding=1)), w2d, b2d).float()
+        inc, cls, st = _split(y, classes)
+        motion_postprocess_reference(inc, cls, st)
+        return inc, cls, st
+
+    def ours():
+        _need_kernel("motion_heads", dev)
+        return lambda: motion_heads(feats, w1, b1, w2, b2, classes, backend="native")[:3]
+
+    def unfused():
+        _need_kernel("motion_postprocess", dev)
+        return lambda: motion_heads_unfused(feats, w1, b1, w2, b2, classes)[:3]
+
+    nbytes, flops = KR.motion_heads_cost(1, 32, 96, cout, classes, steps, hw, hw, _elem(dtype))
+    return Case("motion_heads", f"32->96 3x3 + 96->{cout} 1x1 + post-processing, {hw}x{hw}",
+                nbytes, flops, (dense, (feats,)), {"ours": ours, "unfused": unfused},
+                tol={"fp32": 1e-3, "fp16": 2e-2, "bf16": 1e-1}[dtype])
 
 
 def build(key: str, dtype: str, dev: torch.device) -> Case:

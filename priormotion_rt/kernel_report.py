@@ -78,6 +78,30 @@ def upsample_concat_cost(b: int, c_low: int, c_skip: int, h: int, w: int, scale:
     return b * (c_low * h * w + frames * c_skip * big + (c_low + c_skip) * big) * elem, 0
 
 
+def occupancy_conv_cost(frames: int, h: int, w: int, z: int, c: int, nnz: int,
+                        elem: int) -> tuple[int, int]:
+    """Reads the bool grid once and writes the channels-last output; the adds that are done: each
+    set voxel adds its weight column to the C channels of its 9 neighbours."""
+    return frames * h * w * (z + c * elem), 9 * c * nnz
+
+
+def occupancy_stem_cost(frames: int, h: int, w: int, z: int, c1: int, c2: int, nnz: int,
+                        elem: int) -> tuple[int, int]:
+    """Reads the bool grid once and writes the second layer's output (the first stays on chip);
+    the first layer's adds plus the second's dense 3x3 multiply-adds (2 flops each)."""
+    px = frames * h * w
+    return px * (z + c2 * elem), 9 * c1 * nnz + 2 * 9 * c1 * c2 * px
+
+
+def motion_heads_cost(b: int, f: int, m: int, cout: int, classes: int, steps: int, h: int,
+                      w: int, elem: int) -> tuple[int, int]:
+    """Reads the features once; writes the float32 outputs (increments and displacement, the
+    logits) and the mask; the two convolutions' multiply-adds (2 flops each)."""
+    px = b * h * w
+    out = 4 * (2 * 2 * steps + classes + 2) + 1
+    return px * (f * elem + out), 2 * px * m * (9 * f + cout)
+
+
 def layer_norm_rows_cost(rows: int, c: int, elem: int) -> tuple[int, int]:
     """Reads x and writes y once (the weights are negligible); ~8 flops an element."""
     return 2 * rows * c * elem, 8 * rows * c

@@ -144,6 +144,15 @@ class MotionNetEngine {
   std::map<std::string, std::pair<PackedConv, PackedConv>> decoder_;  // corner, skip half
   PackedConv temporal1_, temporal2_, head1_, head2_;
   at::Tensor pre1_weight_, pre1_bias_;  // float32, for occupancy_conv
+  // For occupancy_stem and motion_heads (fused_kernels() only): weights in the run's dtype,
+  // biases float32.
+  at::Tensor pre2_weight_, pre2_bias_;
+  at::Tensor heads_w1_, heads_b1_, heads_w2_, heads_b2_;
+  // CUDA in fp16/bf16: bool grids run conv_pre_1 + conv_pre_2 as priormotion::occupancy_stem, and
+  // run_frame's heads + post-processing are priormotion::motion_heads.
+  bool fused_kernels() const {
+    return opt_.device.is_cuda() && (opt_.dtype == at::kHalf || opt_.dtype == at::kBFloat16);
+  }
   std::vector<int64_t> head_splits_;    // classes, 2 * steps, states
   FrameRunner frames_;
   std::mutex mutex_;
