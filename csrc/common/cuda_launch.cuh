@@ -2,12 +2,14 @@
 // Host helpers for launching the persistent, shared-memory-heavy CUDA kernels.
 #pragma once
 
+#include <ATen/core/Tensor.h>
 #include <c10/cuda/CUDAException.h>
 #include <cuda_runtime_api.h>
 
 #include <algorithm>
 #include <cstdint>
 #include <mutex>
+#include <optional>
 #include <set>
 #include <utility>
 
@@ -29,6 +31,20 @@ inline int persistent_blocks(const void* kernel, int threads, int smem_bytes, in
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
   C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, threads, smem_bytes));
   return static_cast<int>(std::min<int64_t>(items, int64_t(sms) * std::max(per_sm, 1)));
+}
+
+// A kernel argument: the optional float32 tensor's data, or nullptr.
+inline const float* ptr_or_null(const std::optional<at::Tensor>& t) {
+  return t.has_value() ? t->const_data_ptr<float>() : nullptr;
+}
+
+inline std::optional<at::Tensor> contiguous_or_none(const std::optional<at::Tensor>& t) {
+  return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
+}
+
+// For kernels that read t with 16-byte loads: a view at an odd offset is copied first.
+inline at::Tensor aligned16(const at::Tensor& t) {
+  return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0 ? t : t.clone();
 }
 
 }  // namespace priormotion::cuda_launch

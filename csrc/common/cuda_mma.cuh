@@ -1,6 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
-// Tensor-core building blocks (sm_80+ mma.sync and ldmatrix) shared by the CUDA kernels, T is
-// __half or __nv_bfloat16. Fragment layouts of mma.m16n8k16 (lane = threadIdx.x % 32, g = lane / 4,
+// Tensor-core building blocks (sm_80+ mma.sync and ldmatrix) and the element helpers of the fused
+// kernels, T is __half or __nv_bfloat16. Fragment layouts of mma.m16n8k16 (lane = threadIdx.x % 32, g = lane / 4,
 // q = lane % 4): A (16x16, row-major) a0 = (g, 2q..2q+1), a1 = (g+8, 2q..), a2 = (g, 8+2q..),
 // a3 = (g+8, 8+2q..); B (16x8, col-major) b0 = (k 2q..2q+1, n g), b1 = (k 8+2q.., n g);
 // C (16x8 fp32) c0,c1 = (g, 2q..2q+1), c2,c3 = (g+8, 2q..).
@@ -56,6 +56,15 @@ __device__ __forceinline__ uint32_t pack2(float lo, float hi) {
     bits = *reinterpret_cast<const uint32_t*>(&h);
   }
   return bits;
+}
+
+// ReLU that keeps NaN (as at::relu; -0 -> +0).
+__device__ __forceinline__ float relu_keep_nan(float v) { return v > 0.0f || v != v ? v : 0.0f; }
+
+// v rounded to T (nearest even) and widened back: what a T tensor between two layers holds.
+__device__ __forceinline__ float rounded(float v, __half) { return __half2float(__float2half_rn(v)); }
+__device__ __forceinline__ float rounded(float v, __nv_bfloat16) {
+  return __bfloat162float(__float2bfloat16_rn(v));
 }
 
 }  // namespace priormotion::cuda_mma

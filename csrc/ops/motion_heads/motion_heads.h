@@ -53,10 +53,6 @@ inline int64_t check_inputs(const at::Tensor& feats, const at::Tensor& w1,
   return (w2.size(0) - num_classes - 2) / 2;
 }
 
-inline std::optional<at::Tensor> to_dtype(const std::optional<at::Tensor>& b, at::ScalarType t) {
-  return b.has_value() ? std::optional<at::Tensor>(b->to(t)) : std::nullopt;
-}
-
 // The layers one after the other: conv3x3 + ReLU and the 1x1 in the features' dtype (weights
 // rounded to it; the library's convolutions, no TF32), the logits widened to float32,
 // motion_postprocess.
@@ -65,10 +61,8 @@ inline Outputs composite(const at::Tensor& feats, const at::Tensor& w1,
                          const std::optional<at::Tensor>& b2, int64_t num_classes,
                          double threshold) {
   const int64_t steps = (w2.size(0) - num_classes - 2) / 2;
-  const at::ScalarType t = feats.scalar_type();
-  const auto cl = at::MemoryFormat::ChannelsLast;
-  const at::Tensor h = at::relu(exact_conv2d(feats, w1.to(t).contiguous(cl), to_dtype(b1, t), 1));
-  const at::Tensor y = exact_conv2d(h, w2.to(t).contiguous(cl), to_dtype(b2, t), 0).to(at::kFloat);
+  const at::Tensor h = at::relu(exact_conv2d(feats, w1, b1, 1));
+  const at::Tensor y = exact_conv2d(h, w2, b2, 0).to(at::kFloat);
   const int64_t B = y.size(0), H = y.size(2), W = y.size(3);
   at::Tensor cls = y.slice(1, 0, num_classes).contiguous();
   at::Tensor inc = y.slice(1, num_classes, num_classes + 2 * steps).contiguous().view(

@@ -41,10 +41,7 @@ inline at::Tensor composite(const at::Tensor& bev, const at::Tensor& w1,
                             const std::optional<at::Tensor>& b1, const at::Tensor& w2,
                             const std::optional<at::Tensor>& b2, at::ScalarType dtype) {
   const at::Tensor x = ops::occupancy_conv(bev, w1, b1, true, dtype);
-  const at::Tensor w = w2.to(dtype).contiguous(at::MemoryFormat::ChannelsLast);
-  const std::optional<at::Tensor> b =
-      b2.has_value() ? std::optional<at::Tensor>(b2->to(dtype)) : std::nullopt;
-  return at::relu(exact_conv2d(x, w, b, 1)).contiguous(at::MemoryFormat::ChannelsLast);
+  return at::relu(exact_conv2d(x, w2, b2, 1)).contiguous(at::MemoryFormat::ChannelsLast);
 }
 
 }  // namespace priormotion::occupancy_stem_detail

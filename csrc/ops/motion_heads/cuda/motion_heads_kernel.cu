@@ -3,8 +3,8 @@
 // 32-channel heads merged) and C + 2T + 2 <= 48 outputs; other shapes and float32 run the
 // composite (cuDNN, then motion_postprocess).
 //
-// A CTA loops over 8 x 16 pixel tiles (persistent: the weights are laid out in shared memory once,
-// rounded to T, straight from the caller's float32 tensors, so a call launches this kernel only):
+// A CTA loops over 8 x 16 pixel tiles (persistent: the weights, given in T by the engine, are copied
+// into shared memory once, so a call launches this kernel only):
 //   1. the tile's features with a 1-pixel halo -> shared memory [pixel][32 + 8];
 //   2. h = relu(conv3x3(x) + b1): each warp one tile row (M = 16 pixels) x 96 channels, K = 288 in
 //      18 steps of mma.m16n8k16, fp32 accumulators; h rounded to T as the unfused heads store it;
@@ -27,7 +27,6 @@
 #include <cuda_fp16.h>
 #include <torch/library.h>
 
-#include <algorithm>
 
 #include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
@@ -39,6 +38,8 @@ namespace {
 using cuda_mma::ldmatrix_x4;
 using cuda_mma::mma_16816;
 using cuda_mma::pack2;
+using cuda_mma::relu_keep_nan;
+using cuda_mma::rounded;
 
 constexpr int kF = 32, kM = 96, kN2 = 48;  // features, merged 3x3 outputs, 1x1 outputs (padded)
 constexpr int kTY = 8, kTX = 16;           // tile rows x pixels; warp w owns row w
@@ -71,11 +72,6 @@ struct Layout {
 static_assert(Layout::w1 % 16 == 0 && Layout::w2 % 16 == 0 && Layout::b1 % 16 == 0,
               "16-byte aligned rows");
 
-__device__ __forceinline__ float rounded(float v, __half) { return __half2float(__float2half_rn(v)); }
-__device__ __forceinline__ float rounded(float v, __nv_bfloat16) {
-  return __bfloat162float(__float2bfloat16_rn(v));
-}
-__device__ __forceinline__ float relu(float v) { return v > 0.0f || v != v ? v : 0.0f; }  // keeps NaN
 
 // torch's argmax over n staged floats: the first maximum, a NaN wins (motion_postprocess's rule).
 __device__ __forceinline__ int argmax(const float* v, int n) {
@@ -156,15 +152,15 @@ __global__ void __launch_bounds__(kThreads, 2)  // 2 CTAs an SM (shared memory):
         }
       }
     }
-    // 3. h = relu(acc + b1) in T as the 1x1's A fragments: k chunk j = n-tiles 2j and 2j + 1
+    // 3. h = relu_keep_nan(acc + b1) in T as the 1x1's A fragments: k chunk j = n-tiles 2j and 2j + 1
     uint32_t h[kM / 16][4];
 #pragma unroll
     for (int j = 0; j < kM / 16; ++j) {
       const int c0 = 16 * j + 2 * q, c1 = c0 + 8;
-      h[j][0] = pack2<T>(relu(acc[2 * j][0] + s_b1[c0]), relu(acc[2 * j][1] + s_b1[c0 + 1]));
-      h[j][1] = pack2<T>(relu(acc[2 * j][2] + s_b1[c0]), relu(acc[2 * j][3] + s_b1[c0 + 1]));
-      h[j][2] = pack2<T>(relu(acc[2 * j + 1][0] + s_b1[c1]), relu(acc[2 * j + 1][1] + s_b1[c1 + 1]));
-      h[j][3] = pack2<T>(relu(acc[2 * j + 1][2] + s_b1[c1]), relu(acc[2 * j + 1][3] + s_b1[c1 + 1]));
+      h[j][0] = pack2<T>(relu_keep_nan(acc[2 * j][0] + s_b1[c0]), relu_keep_nan(acc[2 * j][1] + s_b1[c0 + 1]));
+      h[j][1] = pack2<T>(relu_keep_nan(acc[2 * j][2] + s_b1[c0]), relu_keep_nan(acc[2 * j][3] + s_b1[c0 + 1]));
+      h[j][2] = pack2<T>(relu_keep_nan(acc[2 * j + 1][0] + s_b1[c1]), relu_keep_nan(acc[2 * j + 1][1] + s_b1[c1 + 1]));
+      h[j][3] = pack2<T>(relu_keep_nan(acc[2 * j + 1][2] + s_b1[c1]), relu_keep_nan(acc[2 * j + 1][3] + s_b1[c1 + 1]));
     }
     float y[kN2 / 8][4] = {};
 #pragma unroll
@@ -227,15 +223,6 @@ bool fused_applies(const at::Tensor& feats, const at::Tensor& w1, const at::Tens
          W < (1 << 24) && tiles < (int64_t{1} << 31);
 }
 
-// The kernel reads the weights with 16-byte loads: a view at an odd offset is copied first.
-at::Tensor aligned(const at::Tensor& t) {
-  return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0 ? t : t.clone();
-}
-
-const float* ptr_or_null(const std::optional<at::Tensor>& t) {
-  return t.has_value() ? t->const_data_ptr<float>() : nullptr;
-}
-
 motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const at::Tensor& w1_in,
                                                const std::optional<at::Tensor>& b1_in,
                                                const at::Tensor& w2_in,
@@ -252,12 +239,10 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
   // kernel here; others are converted once per call.
   const auto cl = at::MemoryFormat::ChannelsLast;
   const at::Tensor feats = feats_in.contiguous(cl);
-  const at::Tensor w1 = aligned(w1_in.to(feats.scalar_type()).contiguous(cl));
-  const at::Tensor w2 = aligned(w2_in.to(feats.scalar_type()).contiguous());
-  const auto contig = [](const std::optional<at::Tensor>& t) {
-    return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
-  };
-  const std::optional<at::Tensor> b1 = contig(b1_in), b2 = contig(b2_in);
+  const at::Tensor w1 = cuda_launch::aligned16(w1_in.to(feats.scalar_type()).contiguous(cl));
+  const at::Tensor w2 = cuda_launch::aligned16(w2_in.to(feats.scalar_type()).contiguous());
+  const std::optional<at::Tensor> b1 = cuda_launch::contiguous_or_none(b1_in),
+                                  b2 = cuda_launch::contiguous_or_none(b2_in);
   const int64_t B = feats.size(0), H = feats.size(2), W = feats.size(3);
   const at::TensorOptions f32 = feats.options().dtype(at::kFloat);
   at::Tensor inc = at::empty({B, steps, 2, H, W}, f32), disp = at::empty({B, steps, 2, H, W}, f32);
@@ -280,7 +265,7 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
                                                       int64_t(g.B) * g.tiles_x * g.tiles_y);
     motion_heads_kernel<T><<<blocks, kThreads, Layout::total, c10::cuda::getCurrentCUDAStream()>>>(
         reinterpret_cast<const T*>(data), reinterpret_cast<const T*>(w1.const_data_ptr()),
-        ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), ptr_or_null(b2), o, g);
+        cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), cuda_launch::ptr_or_null(b2), o, g);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   if (feats.scalar_type() == at::kHalf)

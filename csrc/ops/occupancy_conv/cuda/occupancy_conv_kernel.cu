@@ -29,6 +29,7 @@
 
 #include <algorithm>
 
+#include "common/cuda_mma.cuh"
 #include "ops/occupancy_conv/occupancy_conv.h"
 
 namespace priormotion {
@@ -41,7 +42,7 @@ struct Geometry {
 };
 
 __device__ __forceinline__ float act(float acc, bool relu) {
-  return (relu && !(acc > 0.0f || acc != acc)) ? 0.0f : acc;  // ReLU that keeps NaN
+  return relu ? cuda_mma::relu_keep_nan(acc) : acc;
 }
 
 template <typename T>

@@ -16,7 +16,6 @@
 // So the (B*T, 32, H, W) x1 map (21 MB a 5-frame 256 x 256 frame in fp16) never goes to DRAM.
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
-#include <ATen/ops/zeros.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
@@ -26,7 +25,6 @@
 #include <cuda_fp16.h>
 #include <torch/library.h>
 
-#include <algorithm>
 
 #include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
@@ -38,6 +36,8 @@ namespace {
 using cuda_mma::ldmatrix_x4;
 using cuda_mma::mma_16816;
 using cuda_mma::pack2;
+using cuda_mma::relu_keep_nan;
+using cuda_mma::rounded;
 
 constexpr int kC = 32;                     // channels of both layers
 constexpr int kTile = 16;                  // output tile kTile x kTile pixels
@@ -67,12 +67,7 @@ struct Layout {
   }
 };
 
-__device__ __forceinline__ float act(float v) { return v > 0.0f || v != v ? v : 0.0f; }  // keeps NaN
 
-__device__ __forceinline__ float rounded(float v, __half) { return __half2float(__float2half_rn(v)); }
-__device__ __forceinline__ float rounded(float v, __nv_bfloat16) {
-  return __bfloat162float(__float2bfloat16_rn(v));
-}
 
 // w1 (32, Z, 3, 3) float32 contiguous; w2 (32, 3, 3, 32) = GEMM rows [n][tap*32 + cin] in T (the
 // (32, 32, 3, 3) weight channels-last), 16-byte aligned; b1, b2: (32,) float32 or nullptr. Each
@@ -152,8 +147,8 @@ __global__ void __launch_bounds__(kThreads)
             acc[4] += b.x; acc[5] += b.y; acc[6] += b.z; acc[7] += b.w;
           }
         }
-        packed = make_uint4(pack2<T>(act(acc[0]), act(acc[1])), pack2<T>(act(acc[2]), act(acc[3])),
-                            pack2<T>(act(acc[4]), act(acc[5])), pack2<T>(act(acc[6]), act(acc[7])));
+        packed = make_uint4(pack2<T>(relu_keep_nan(acc[0]), relu_keep_nan(acc[1])), pack2<T>(relu_keep_nan(acc[2]), relu_keep_nan(acc[3])),
+                            pack2<T>(relu_keep_nan(acc[4]), relu_keep_nan(acc[5])), pack2<T>(relu_keep_nan(acc[6]), relu_keep_nan(acc[7])));
       }
       *reinterpret_cast<uint4*>(s_x1 + p * kXS + c0) = packed;
     }
@@ -193,9 +188,9 @@ __global__ void __launch_bounds__(kThreads)
         const float bl = s_b2[ch], bh = s_b2[ch + 1];
         T* row0 = stage + (m * kTile + gq) * kXS + ch;
         *reinterpret_cast<uint32_t*>(row0) =
-            pack2<T>(act(acc[m][n][0] + bl), act(acc[m][n][1] + bh));
+            pack2<T>(relu_keep_nan(acc[m][n][0] + bl), relu_keep_nan(acc[m][n][1] + bh));
         *reinterpret_cast<uint32_t*>(row0 + 8 * kXS) =
-            pack2<T>(act(acc[m][n][2] + bl), act(acc[m][n][3] + bh));
+            pack2<T>(relu_keep_nan(acc[m][n][2] + bl), relu_keep_nan(acc[m][n][3] + bh));
       }
     __syncwarp();
     // 2 rows x 16 pixels x 64 bytes = 128 chunks of 16 bytes, 4 per lane
@@ -219,9 +214,6 @@ bool fused_applies(const at::Tensor& bev, const at::Tensor& w1, const at::Tensor
          bev.size(4) <= kMaxBins && H < (1 << 24) && W < (1 << 24) && tiles < (int64_t{1} << 31);
 }
 
-const float* ptr_or_null(const std::optional<at::Tensor>& t) {
-  return t.has_value() ? t->const_data_ptr<float>() : nullptr;
-}
 
 template <typename T, typename Out>
 void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
@@ -237,7 +229,7 @@ void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at:
                                                     int64_t(g.frames) * g.tiles_x * g.tiles_y);
   occupancy_stem_kernel<T><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
       reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
-      ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), ptr_or_null(b2),
+      cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), cuda_launch::ptr_or_null(b2),
       reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
@@ -256,13 +248,11 @@ at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1_in
                              at::MemoryFormat::ChannelsLast);
   if (out.numel() == 0) return out;
   // A contiguous float32 w1 and w2 in dtype, channels-last (the engine's), cost no kernel here.
-  const auto contig = [](const std::optional<at::Tensor>& t) {
-    return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
-  };
   const at::Tensor w1 = w1_in.contiguous();
-  at::Tensor w2 = w2_in.to(dtype).contiguous(at::MemoryFormat::ChannelsLast);
-  if (reinterpret_cast<uintptr_t>(w2.const_data_ptr()) % 16 != 0) w2 = w2.clone();  // 16-byte loads
-  const std::optional<at::Tensor> b1 = contig(b1_in), b2 = contig(b2_in);
+  const at::Tensor w2 =
+      cuda_launch::aligned16(w2_in.to(dtype).contiguous(at::MemoryFormat::ChannelsLast));
+  const std::optional<at::Tensor> b1 = cuda_launch::contiguous_or_none(b1_in),
+                                  b2 = cuda_launch::contiguous_or_none(b2_in);
   if (dtype == at::kHalf)
     launch<__half, c10::Half>(bev, w1, b1, w2, b2, out);
   else
