@@ -143,3 +143,12 @@ def test_bad_inputs_name_the_argument(device, make, match):
     args = [x.to(device) for x in _case(1, 8, 8)]
     with pytest.raises(RuntimeError, match=match):
         motion_heads(*make(args), backend="native")
+
+
+@pytest.mark.cuda
+def test_weights_on_another_device_are_refused():
+    feats, w1, b1, w2, b2 = _case(1, 8, 8, dtype=torch.float16)
+    with pytest.raises(RuntimeError, match="w1 must be .* on the features' device"):
+        motion_heads(feats.cuda(), w1, b1.cuda(), w2.cuda(), b2.cuda(), 5, 0.2, backend="native")
+    with pytest.raises(RuntimeError, match="b2 must be .* on the features' device"):
+        motion_heads(feats.cuda(), w1.cuda(), b1.cuda(), w2.cuda(), b2, 5, 0.2, backend="native")
