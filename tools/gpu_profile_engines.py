@@ -46,6 +46,8 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--models", default="priormotion,motionnet")
     ap.add_argument("--ops", type=int, default=0, help="also list the top N operators by shape")
+    ap.add_argument("--sequence", action="store_true",
+                    help="also list every GPU activity of the frame in launch order (which layer is which)")
     a = ap.parse_args()
     bev = (torch.rand(1, 5, 256, 256, 13, generator=torch.Generator().manual_seed(0)) < 0.01).cuda()
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, {a.precision}, batch 1, 256 x 256")
@@ -61,8 +63,10 @@ def main() -> None:
                 torch.cuda.synchronize()
             by = collections.defaultdict(lambda: [0, 0.0])
             n, total = 0, 0.0
+            seq = []
             for e in prof.events():
                 if e.device_type == torch.autograd.DeviceType.CUDA:
+                    seq.append((e.time_range.start, e.time_range.elapsed_us(), e.name))
                     d = e.time_range.elapsed_us() / 1e3  # the kernel's (memset's, copy's) duration
                     by[e.name][0] += 1
                     by[e.name][1] += d
@@ -72,6 +76,11 @@ def main() -> None:
             print(f"{'ms':>8} {'%':>5} {'count':>5}  kernel")
             for k, (c, d) in sorted(by.items(), key=lambda kv: -kv[1][1])[:a.top]:
                 print(f"{d:8.3f} {100 * d / max(total, 1e-9):5.1f} {c:5d}  {k[:110]}")
+            if a.sequence:
+                print(f"{'start us':>9} {'us':>7}  kernel (launch order)")
+                t0 = min((s for s, _, _ in seq), default=0)
+                for s0, d, k in sorted(seq):
+                    print(f"{s0 - t0:9.1f} {d:7.1f}  {k[:120]}")
             if a.ops:
                 print_ops(eager, bev, a.ops)
 
