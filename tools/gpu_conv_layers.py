@@ -1,0 +1,122 @@
+# SPDX-License-Identifier: Apache-2.0
+"""MotionNet's convolutions one by one at the engine's shapes (fp16, batch 1, channels-last), each
+timed inside a CUDA graph of `--reps` back-to-back calls (per-call time = replay / reps, so launch
+gaps are gone as in the engine's captured frame), by route:
+
+  cudnn    at::cudnn_convolution_relu, cuDNN benchmark mode (what PackedConv runs)
+  im2col   for the small-pixel layers: F.unfold of the NCHW copy, then one cuBLASLt GEMM with the
+           bias + ReLU epilogue (torch._addmm_activation), output (pixels, Cout) = channels-last
+           (cuBLAS may split K where cuDNN's tiles leave most SMs idle)
+
+with the GFLOP, the achieved TFLOP/s and the sum over the frame. Which layers sit far from the
+card's tensor-core rate says where a faster route pays.
+
+    python tools/gpu_conv_layers.py [--reps 20] [--dtype fp16]
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+import torch.nn.functional as F
+
+# (name, frames, Cin, H_in, W_in, Cout, stride, kernel): the STPN at 256 x 256 (engine order).
+LAYERS = [
+    ("conv1_1", 5, 32, 256, 256, 64, 2, (3, 3)),
+    ("conv1_2", 5, 64, 128, 128, 64, 1, (3, 3)),
+    ("temporal1", 1, 64, 5, 16384, 64, 1, (3, 1)),
+    ("conv2_1", 3, 64, 128, 128, 128, 2, (3, 3)),
+    ("conv2_2", 3, 128, 64, 64, 128, 1, (3, 3)),
+    ("temporal2", 1, 128, 3, 4096, 128, 1, (3, 1)),
+    ("conv3_1", 1, 128, 64, 64, 256, 2, (3, 3)),
+    ("conv3_2", 1, 256, 32, 32, 256, 1, (3, 3)),
+    ("conv4_1", 1, 256, 32, 32, 512, 2, (3, 3)),
+    ("conv4_2", 1, 512, 16, 16, 512, 1, (3, 3)),
+    ("conv5_1", 1, 768, 32, 32, 256, 1, (3, 3)),
+    ("conv5_2", 1, 256, 32, 32, 256, 1, (3, 3)),
+    ("conv6_1", 1, 384, 64, 64, 128, 1, (3, 3)),
+    ("conv6_2", 1, 128, 64, 64, 128, 1, (3, 3)),
+    ("conv7_1", 1, 192, 128, 128, 64, 1, (3, 3)),
+    ("conv7_2", 1, 64, 128, 128, 64, 1, (3, 3)),
+    ("conv8_1", 1, 96, 256, 256, 32, 1, (3, 3)),
+    ("conv8_2", 1, 32, 256, 256, 32, 1, (3, 3)),
+]
+
+
+def replay_us(fn, reps: int, repeats: int = 50) -> float:
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        for _ in range(3):
+            fn()
+    torch.cuda.current_stream().wait_stream(s)
+    g = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(g):
+        for _ in range(reps):
+            fn()
+    for _ in range(3):
+        g.replay()
+    ts = []
+    for _ in range(repeats):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        g.replay()
+        b.record()
+        b.synchronize()
+        ts.append(a.elapsed_time(b) * 1e3 / reps)
+    ts.sort()
+    return ts[len(ts) // 2]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--dtype", default="fp16", choices=["fp16", "bf16"])
+    a = ap.parse_args()
+    dt = torch.float16 if a.dtype == "fp16" else torch.bfloat16
+    dev = torch.device("cuda")
+    torch.backends.cudnn.benchmark = True
+    print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, CUDA {torch.version.cuda}, "
+          f"cuDNN {torch.backends.cudnn.version()}, {a.dtype}, {a.reps} calls per graph")
+    print(f"{'layer':10} {'GEMM M x N x K':>22} {'GFLOP':>6} {'cudnn us':>9} {'TF/s':>6} "
+          f"{'im2col us':>10} {'TF/s':>6}")
+    total = {"cudnn": 0.0, "best": 0.0}
+    g = torch.Generator().manual_seed(0)
+    with torch.inference_mode():
+        for name, frames, cin, h, w, cout, stride, k in LAYERS:
+            x = torch.randn(frames, cin, h, w, generator=g).to(dev, dt).contiguous(
+                memory_format=torch.channels_last)
+            wt = (torch.randn(cout, cin, *k, generator=g) / (cin * k[0] * k[1]) ** 0.5).to(dev, dt)
+            wt = wt.contiguous(memory_format=torch.channels_last)
+            b = torch.randn(cout, generator=g).to(dev, dt)
+            pad = [1, 1] if k == (3, 3) else [0, 0]  # the temporal (3, 1) conv: T 5 -> 3, 3 -> 1
+            ho, wo = (h + 2 * pad[0] - k[0]) // stride + 1, (w + 2 * pad[1] - k[1]) // stride + 1
+            m, kk = frames * ho * wo, cin * k[0] * k[1]
+            gflop = 2 * m * cout * kk / 1e9
+
+            def cudnn():
+                return torch.cudnn_convolution_relu(x, wt, b, [stride] * 2, pad, [1, 1], 1)
+
+            t_cudnn = replay_us(cudnn, a.reps)
+            t_im2col = float("nan")
+            if m <= 4096 and k == (3, 3):
+                w2 = wt.reshape(cout, kk).t()  # (K, Cout) over (c, ky, kx) rows, as unfold's
+
+                def im2col():
+                    cols = F.unfold(x.contiguous(), 3, padding=1, stride=stride)  # (1, K, L)
+                    return torch._addmm_activation(b, cols[0].t(), w2)
+
+                ref = cudnn().permute(0, 2, 3, 1).reshape(m, cout).float()
+                err = (im2col().float() - ref).abs().max().item()
+                assert err < 0.05 * ref.abs().max().item() + 1e-2, (name, err)
+                t_im2col = replay_us(im2col, a.reps)
+            total["cudnn"] += t_cudnn
+            total["best"] += min(t_cudnn, t_im2col) if t_im2col == t_im2col else t_cudnn
+            tf = lambda t: gflop / t * 1e3  # noqa: E731  GFLOP per us -> TFLOP/s
+            print(f"{name:10} {f'{m} x {cout} x {kk}':>22} {gflop:6.2f} {t_cudnn:9.1f} {tf(t_cudnn):6.0f} "
+                  f"{t_im2col:10.1f} {tf(t_im2col) if t_im2col == t_im2col else float('nan'):6.0f}")
+    print(f"sum: cudnn {total['cudnn']:.1f} us, best route per layer {total['best']:.1f} us")
+
+
+if __name__ == "__main__":
+    main()
