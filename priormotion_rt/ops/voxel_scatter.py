@@ -201,7 +201,7 @@ def _to_tensor(a, name: str, device) -> torch.Tensor:
     if isinstance(a, np.ndarray):
         if a.dtype.kind not in "fiub":
             raise TypeError(f"{name} must be a numeric array, got dtype {a.dtype}")
-        if not a.dtype.isnative or any(s < 0 for s in a.strides):
+        if not a.dtype.isnative or min(a.strides, default=0) < 0:
             a = np.array(a, dtype=a.dtype.newbyteorder("="))  # torch reads neither
         if a.flags.writeable:
             t = torch.from_numpy(a)
@@ -222,7 +222,7 @@ def _points_f32(a, name: str, device) -> torch.Tensor:
         raise TypeError(f"{name} must be float32, float64, float16 or bfloat16, got {t.dtype}")
     if t.dim() != 2 or t.shape[1] < 3:
         raise ValueError(f"{name} must be (N, >=3) (x, y, z, ...), got shape {tuple(t.shape)}")
-    return t.to(torch.float32)  # a no-op (same strides) for float32
+    return t if t.dtype == torch.float32 else t.to(torch.float32)  # per frame and sweep: no call
 
 
 def check_transforms(transforms, device=None, check: bool = True) -> torch.Tensor | None:
