@@ -28,7 +28,10 @@ def main() -> None:
     if not rows:
         print(f"{path}: no CSV rows")
         return
-    head, body = rows[0], [r for r in rows[1:] if len(r) == len(rows[0])]
+    # The page may open with kernel-name rows: the header is the first row naming a source column.
+    at = next((i for i, r in enumerate(rows) if any("Source" in c for c in r) and
+               any("Sampling" in c for c in r)), 0)
+    head, body = rows[at], [r for r in rows[at + 1:] if len(r) == len(rows[at])]
     print("columns:", " | ".join(head))
     pick = lambda *keys: next((i for i, h in enumerate(head) if all(k in h for k in keys)), None)  # noqa: E731
     src = pick("Source")
