@@ -268,14 +268,18 @@ def _deadline(seconds: float | None):
 
 
 def build(spec: Impl, name: str, models: Models, samples, device: torch.device,
-          compile_timeout: float | None) -> tuple[Callable[[], object], dict]:
+          compile_timeout: float | None, reuse_outputs: bool = False) -> tuple[Callable[[], object], dict]:
     """(frame callable, extra row fields). The callable runs one whole frame from raw points and
-    returns a Prediction (ours) or the reference tuple (baselines)."""
+    returns a Prediction (ours) or the reference tuple (baselines). reuse_outputs: ours return
+    their captured graphs' output buffers (pm.Runtime(reuse_outputs=True)), as the torch_compile
+    rows' CUDA-graph mode does, instead of fresh copies."""
     extra: dict = {}
     if spec.kind == "ours":
-        rt = pm.Runtime(models.get(name), device=device, precision=spec.dtype)
+        rt = pm.Runtime(models.get(name), device=device, precision=spec.dtype,
+                        **({"reuse_outputs": True} if reuse_outputs else {}))
         if device.type == "cuda" and hasattr(rt, "cuda_graph"):
             extra["cuda_graph"] = bool(rt.cuda_graph)
+            extra["outputs"] = "graph buffers (reuse_outputs)" if reuse_outputs else "fresh copies"
         if len(samples) == 1:
             sweeps = samples[0]
             fn = lambda: rt.predict(sweeps)  # noqa: E731
@@ -453,7 +457,7 @@ def stage_pass(fn, rt, n: int, device: torch.device) -> list[dict]:
 
 def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, device: torch.device,
               frames: int, warmup: int, compile_timeout: float | None, verbose: bool = True,
-              eager_tf32: bool = False) -> list[dict]:
+              eager_tf32: bool = False, reuse_outputs: bool = False) -> list[dict]:
     """All implementations of one (model, batch): rows (frame + ours' stage rows). eager_tf32: the
     fp32 baselines (eager, compile) with PyTorch's default flags (cuDNN convolutions in TF32,
     matmuls not) instead of strict fp32."""
@@ -498,7 +502,7 @@ def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, 
                 _set_tf32(eager_tf32 and spec.kind != "ours" and spec.dtype == "fp32", matmul=False)
                 if spec.kind == "compile":
                     torch._dynamo.reset()  # nothing of the previous compilation stays resident
-                fn, extra = build(spec, name, models, samples, device, compile_timeout)
+                fn, extra = build(spec, name, models, samples, device, compile_timeout, reuse_outputs)
                 gc.collect()
                 torch.cuda.synchronize(device)
                 torch.cuda.reset_peak_memory_stats(device)
@@ -553,7 +557,7 @@ def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, 
     for spec in impls:
         key = f"{spec.impl}|{spec.dtype}"
         try:
-            fn, extras[key] = build(spec, name, models, samples, device, compile_timeout)
+            fn, extras[key] = build(spec, name, models, samples, device, compile_timeout, reuse_outputs)
         except (Exception, CompileTimeout) as e:  # noqa: BLE001
             finish(spec, None, None, {}, None, None, _err(e))
             continue
@@ -578,7 +582,7 @@ def run(threads: int | None = 2, repeats: int | None = None, quick: bool = False
         compile_dtypes=None, compile_timeout: float | None = 300.0, warmup: int | None = None,
         checkpoint: str | None = None, inputs: list[str] | None = None, verbose: bool = True,
         on_group: Callable[[list[dict]], None] | None = None, cudnn_benchmark: bool = True,
-        eager_tf32: bool = False) -> list[dict]:
+        eager_tf32: bool = False, reuse_outputs: bool = False) -> list[dict]:
     """Rows of every (model, batch, impl). repeats: timed frames (default 200 CUDA, 20 CPU; quick:
     50 / 5). Also the suite's entry point (run(threads, repeats, quick, device=...))."""
     dev = torch.device(device)
@@ -608,7 +612,7 @@ def run(threads: int | None = 2, repeats: int | None = None, quick: bool = False
                 print(f"frame.{name} batch {b} on {dev.type}: {len(specs)} implementations, "
                       f"{warmup} warm-up + {frames} timed frames", flush=True)
             rows += run_group(name, b, specs, mdl, data, dev, frames, warmup, compile_timeout, verbose,
-                              eager_tf32)
+                              eager_tf32, reuse_outputs)
             if on_group:
                 on_group(rows)
     return rows
@@ -833,6 +837,9 @@ def main(argv=None) -> int:
                     help="CPU: the host allocator mode (pm.Runtime's host_malloc), applied before any "
                          "row so that every impl runs under it (default: $PRIORMOTION_HOST_MALLOC, else "
                          "retain)")
+    ap.add_argument("--reuse-outputs", action="store_true",
+                    help="ours on CUDA return the captured graph's output buffers (pm.Runtime("
+                         "reuse_outputs=True)), as torch_compile's CUDA-graph mode, not fresh copies")
     ap.add_argument("--quick", action="store_true", help="fewer frames")
     ap.add_argument("--checkpoint", help="a MotionNet or PriorMotion checkpoint instead of random weights")
     ap.add_argument("--inputs", nargs="+", help=".npz files with points_0..4 (5 sweeps) cycled over the "
@@ -886,7 +893,8 @@ def main(argv=None) -> int:
                    not args.no_compile, args.compile_dtypes.split(",") if args.compile_dtypes else None,
                    args.compile_timeout, args.warmup, args.checkpoint, args.inputs,
                    on_group=write_json if args.json else None,
-                   cudnn_benchmark=not args.no_cudnn_benchmark, eager_tf32=args.eager_tf32)
+                   cudnn_benchmark=not args.no_cudnn_benchmark, eager_tf32=args.eager_tf32,
+                   reuse_outputs=args.reuse_outputs)
     except (ValueError, RuntimeError) as e:  # bad options, no CUDA device
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -23,7 +23,8 @@ class GraphedFrame:
     """fn(static_input) -> tuple of tensors, captured once for `example`'s shape and dtype.
 
     Calling it copies the new input into the static buffer, replays, and returns clones of the
-    outputs (the graph's buffers are rewritten by every replay).
+    outputs (the graph's buffers are rewritten by every replay), or with copy=False the graph's
+    buffers themselves (valid until the next call).
     """
 
     def __init__(self, fn: Callable[[torch.Tensor], Sequence[torch.Tensor]], example: torch.Tensor,
@@ -41,10 +42,10 @@ class GraphedFrame:
         with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
             self.outputs = tuple(fn(self.input))
 
-    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def __call__(self, x: torch.Tensor, copy: bool = True) -> tuple[torch.Tensor, ...]:
         self.input.copy_(x, non_blocking=True)
         self.graph.replay()
-        return tuple(o.clone() for o in self.outputs)
+        return tuple(o.clone() for o in self.outputs) if copy else self.outputs
 
 
 class PinnedStaging:

@@ -108,12 +108,19 @@ class Runtime:
     host_malloc: on the CPU, "retain" (glibc keeps freed blocks: no page faults a frame; process-
         wide, see priormotion_rt._native.host_malloc) or "system"; None: $PRIORMOTION_HOST_MALLOC,
         else "retain". The state is in .host_malloc.
+    reuse_outputs: on CUDA with cuda_graph, return the captured frame's own output buffers instead
+        of copies (as torch.compile's CUDA-graph mode does): this saves a device copy of every
+        output each frame (23 MB for a MotionNet frame at 256 x 256), but the tensors of a
+        Prediction are then overwritten by this Runtime's next frame of the same shape (on any
+        thread); consume them on the current stream, or clone them, before that. Frames without a
+        captured graph (the CPU, cuda_graph=False, samples > 0) return fresh tensors either way.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | ckpt.LoadedCheckpoint | torch.nn.Module,
                  device: str | torch.device = "cpu", precision: str = "fp32",
                  threads: int | None = None, native_kernels: bool = True,
-                 cuda_graph: bool = True, profile: bool = False, host_malloc: str | None = None):
+                 cuda_graph: bool = True, profile: bool = False, host_malloc: str | None = None,
+                 reuse_outputs: bool = False):
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
         self.device = torch.device(device)
@@ -146,6 +153,10 @@ class Runtime:
         branch_plans = [None, None]
         cuda = self.device.type == "cuda"
         self.cuda_graph, self.profile = cuda and cuda_graph, profile
+        if not isinstance(reuse_outputs, bool):
+            raise TypeError(f"reuse_outputs must be a bool, got {type(reuse_outputs).__name__}")
+        self.reuse_outputs = reuse_outputs
+        self._copy_outputs = not reuse_outputs  # what the engines' frame entries take
         self._graphs: dict[tuple, GraphedFrame | None] = {}
         self.graph_log: list[str] = []
         self._staging: list[PinnedStaging] | None = [] if cuda else None
@@ -226,7 +237,7 @@ class Runtime:
         """grid -> (displacement, keep, increments, class logits, state logits), no samples."""
         if self.kind == ckpt.KIND_MOTIONNET:
             if isinstance(self.plan, CppMotionNetPlan) and self.device.type == "cuda":
-                return self.plan.frame(bev)  # one graph replay inside the engine
+                return self.plan.frame(bev, self._copy_outputs)  # one replay in the engine
             inc, cls, state = self.plan(bev)[1:] if self.plan is not None else self.model(bev)
             inc = inc.reshape(bev.shape[0], NUM_FUTURE_STEPS, 2, *bev.shape[2:4])
         else:
@@ -250,7 +261,7 @@ class Runtime:
                 self.graph_log.append(f"CUDA graph capture failed for bev {list(bev.shape)} "
                                       f"{bev.dtype}, running eagerly: {type(e).__name__}: {e}")
         g = self._graphs[key]
-        return None if g is None else g(bev)
+        return None if g is None else g(bev, copy=self._copy_outputs)
 
     def _engine_only(self, samples: int, use_prior: bool) -> bool:
         """Whether a frame runs whole in a C++ engine, which sets its own cuDNN/cuBLAS flags (the
@@ -281,7 +292,7 @@ class Runtime:
                 with timer("hypotheses"):
                     hyp = self.model(bev, samples=samples, seed=seed).hypotheses.float()
             with timer("frame"):  # model + post-processing in one engine call (CUDA: one replay)
-                disp, keep, inc, cls, state = self.pm_engine.frame(bev)
+                disp, keep, inc, cls, state = self.pm_engine.frame(bev, self._copy_outputs)
             self.last_timings = timings
             return Prediction(disp, inc, cls, state, keep, hyp, dict(timings))
         if samples == 0 and self.device.type == "cuda":
@@ -333,10 +344,10 @@ class Runtime:
             with timer("voxelize"):
                 grid = eng.voxelize(pts, tf)
             with timer("frame"):  # as run_points: the 0/1 grid as bool takes occupancy_conv
-                out = eng.frame(grid.view(torch.bool))
+                out = eng.frame(grid.view(torch.bool), self._copy_outputs)
         else:
             with timer("voxelize+frame"):  # one engine call
-                out = eng.run_points(pts, tf)
+                out = eng.run_points(pts, tf, self._copy_outputs)
         disp, keep, inc, cls, state = out
         self.last_timings = timings
         return Prediction(disp, inc, cls, state, keep, None, dict(timings))

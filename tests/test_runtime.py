@@ -111,6 +111,16 @@ def test_bad_bev(net, bev, bad, err, match):
         pm.Runtime(net).predict_bev(bad(bev))
 
 
+def test_reuse_outputs_is_a_cuda_graph_option(net, bev):
+    """On the CPU (no captured graph) reuse_outputs changes nothing: fresh tensors each frame."""
+    with pytest.raises(TypeError, match="reuse_outputs must be a bool"):
+        pm.Runtime(net, reuse_outputs="yes")
+    rt, ref = pm.Runtime(net, reuse_outputs=True), pm.Runtime(net)
+    a, b = rt.predict_bev(bev), rt.predict_bev(bev)
+    assert torch.equal(a.increments, ref.predict_bev(bev).increments)
+    assert a.increments.data_ptr() != b.increments.data_ptr()
+
+
 def test_bad_arguments(net, bev):
     with pytest.raises(ValueError, match="precision must be one of"):
         pm.Runtime(net, precision="int8")

@@ -127,6 +127,32 @@ def test_points_through_the_engine_match_the_grid(kind):
         rt.predict(sweeps[:2] + [sweeps[2][:, :2]] + sweeps[3:])
 
 
+@pytest.mark.parametrize("kind", ["motionnet", "priormotion"])
+def test_reuse_outputs_returns_the_graph_buffers(kind):
+    """reuse_outputs=True: the same values as fresh outputs, from points and from grids, but the
+    tensors are the captured frame's buffers, so the next frame of the shape overwrites them."""
+    rng = np.random.default_rng(1)
+    clouds = [[np.c_[rng.uniform(-30, 30, (1500, 2)), rng.uniform(-2, 1, (1500, 1))].astype(np.float32)
+               for _ in range(5)] for _ in range(2)]
+    model = _model(kind)
+    fresh = pm.Runtime(model, device="cuda", precision="fp16")
+    reuse = pm.Runtime(model, device="cuda", precision="fp16", reuse_outputs=True)
+    assert reuse.reuse_outputs and not fresh.reuse_outputs
+    for call in (lambda rt, c: rt.predict(c),
+                 lambda rt, c: rt.predict_bev(pm.voxelize(c)[None].bool())):
+        want = [call(fresh, c) for c in clouds]
+        first = call(reuse, clouds[0])
+        kept = first.increments.clone(), first.displacement.clone(), first.keep_mask.clone()
+        second = call(reuse, clouds[1])
+        assert torch.equal(kept[0], want[0].increments) and torch.equal(kept[1], want[0].displacement)
+        assert torch.equal(kept[2], want[0].keep_mask)
+        assert torch.equal(second.increments, want[1].increments)
+        assert second.increments.data_ptr() == first.increments.data_ptr()  # one buffer
+        assert torch.equal(first.increments, want[1].increments)  # overwritten, as documented
+        a, b = call(fresh, clouds[0]), call(fresh, clouds[1])
+        assert a.increments.data_ptr() != b.increments.data_ptr()
+
+
 def test_frame_on_the_callers_stream_and_profile_timings():
     model, bev = _model("priormotion"), _bev("priormotion")
     rt = pm.Runtime(model, device="cuda", precision="fp16", profile=True)
