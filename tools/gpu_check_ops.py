@@ -45,17 +45,25 @@ def cuda_time(fn, repeats=200, warmup=20):
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
-def graph_time(fn, repeats=200):
-    """Median/p90 of a captured CUDA graph's replay: the launch gaps are gone."""
+def capture(fn, calls=1, warmup=3):
+    """(graph, last output) of `calls` back-to-back calls of fn, after warm-up calls on a side
+    stream (cuDNN's benchmark search and the allocator settle outside the capture)."""
     s = torch.cuda.Stream()
     s.wait_stream(torch.cuda.current_stream())
     with torch.cuda.stream(s):
-        for _ in range(3):
+        for _ in range(warmup):
             fn()
     torch.cuda.current_stream().wait_stream(s)
     g = torch.cuda.CUDAGraph()
     with torch.cuda.graph(g):
-        out = fn()
+        for _ in range(calls):
+            out = fn()
+    return g, out
+
+
+def graph_time(fn, repeats=200):
+    """Median/p90 of a captured CUDA graph's replay: the launch gaps are gone."""
+    g, out = capture(fn)
     return cuda_time(g.replay, repeats), g, out
 
 

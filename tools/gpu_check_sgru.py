@@ -25,6 +25,9 @@ import torch
 import priormotion_rt as pm
 from priormotion_rt.ops.sgru_step import sgru_rollout_reference, sgru_step_reference
 
+sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+from gpu_check_ops import capture  # noqa: E402
+
 OK: list[bool] = []
 TOL = {torch.float32: {"step_atol": 2e-5, "rollout_atol": 1e-4},
        torch.bfloat16: {"ratio": 2.0, "floor": 2.0 ** -10},
@@ -129,15 +132,7 @@ def graph_capture(dev, dtype):
     """Capture the 20-step rollout, refill the inputs, replay == eager on the new inputs."""
     r = to(rollout_inputs(1, 32, 64, 64, 64, dtype), device=dev)
     fn = lambda: torch.ops.priormotion.sgru_rollout(*r, 20, "tanh")  # noqa: E731
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        for _ in range(2):
-            fn()
-    torch.cuda.current_stream().wait_stream(s)
-    g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g):
-        out = fn()
+    g, out = capture(fn, warmup=2)
     r[0].copy_(torch.randn_like(r[0]))
     r[1].copy_(torch.randn_like(r[1]))
     g.replay()

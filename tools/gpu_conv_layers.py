@@ -17,8 +17,14 @@ from __future__ import annotations
 
 import argparse
 
+import sys
+from pathlib import Path
+
 import torch
 import torch.nn.functional as F
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from gpu_check_ops import capture, cuda_time  # noqa: E402
 
 # (name, frames, Cin, H_in, W_in, Cout, stride, kernel): the STPN at 256 x 256 (engine order).
 LAYERS = [
@@ -44,28 +50,11 @@ LAYERS = [
 
 
 def replay_us(fn, reps: int, repeats: int = 50) -> float:
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        for _ in range(3):
-            fn()
-    torch.cuda.current_stream().wait_stream(s)
-    g = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(g):
-        for _ in range(reps):
-            fn()
+    """Per-call time of fn inside a graph of `reps` back-to-back calls (median replay / reps)."""
+    g, _ = capture(fn, calls=reps)
     for _ in range(3):
         g.replay()
-    ts = []
-    for _ in range(repeats):
-        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        a.record()
-        g.replay()
-        b.record()
-        b.synchronize()
-        ts.append(a.elapsed_time(b) * 1e3 / reps)
-    ts.sort()
-    return ts[len(ts) // 2]
+    return cuda_time(g.replay, repeats, warmup=0)[0] / reps
 
 
 def main() -> None:
