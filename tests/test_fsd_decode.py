@@ -65,13 +65,18 @@ def test_nchw_inputs_and_input_dtype_weights():
                           atol=1e-5)
 
 
-def test_nan_survives_relu():
-    hid, w3, base, w2, b2 = _case(1, 4, 2, 2, 2, 1, 2)
+@pytest.mark.parametrize("w", [2, 20])  # rows of 4 and of 40 pixels
+def test_nan_survives_relu(w):
+    hid, w3, base, w2, b2 = _case(1, 4, 2, 2, w, 1, 2)
     corners = F.conv2d(hid, fsd_corner_weight(w3, 2), padding=1).float()
     base = base.float()
     base[0, 1, 2, 3] = float("nan")
+    base[0, 2, 1, 2 * w - 1] = float("nan")  # the last pixel of a row
     out = fsd_decode(corners, base, w2.float(), b2.float(), 2, backend="native")
-    assert out[0, 0, 2, 3].isnan() and out.isnan().sum() == 1
+    assert out[0, 0, 2, 3].isnan() and out[0, 0, 1, 2 * w - 1].isnan() and out.isnan().sum() == 2
+    ok = ~out.isnan()
+    ref = fsd_decode_reference(corners, base, w2.float(), b2.float(), 2)
+    assert torch.allclose(out[ok], ref[ok], atol=1e-5)
 
 
 def test_empty_and_opcheck():
