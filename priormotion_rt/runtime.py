@@ -112,8 +112,9 @@ class Runtime:
         of copies (as torch.compile's CUDA-graph mode does): this saves a device copy of every
         output each frame (23 MB for a MotionNet frame at 256 x 256), but the tensors of a
         Prediction are then overwritten by this Runtime's next frame of the same shape (on any
-        thread); consume them on the current stream, or clone them, before that. Frames without a
-        captured graph (the CPU, cuda_graph=False, samples > 0) return fresh tensors either way.
+        thread); consume them on the current stream, or clone them, before that. Frames that
+        replay no graph (the CPU, cuda_graph=False, the Python path's frames with samples > 0)
+        and PriorMotion's hypotheses are fresh tensors either way.
     """
 
     def __init__(self, checkpoint: str | os.PathLike | ckpt.LoadedCheckpoint | torch.nn.Module,
