@@ -206,6 +206,24 @@ def test_run_frame_matches_the_reference(net, device, precision, cuda_graph):
         assert (disp.double().cpu() - ref[0])[both.expand_as(ref[0])].abs().max() <= 20 * tol
 
 
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_cpu_frame_outputs_are_the_heads_widened(net, precision):
+    """The CPU frame's float32 outputs have the same bits as run()'s engine-dtype logits widened,
+    and as motion_postprocess of those (the displacement and mask), at batch 2."""
+    if precision == "bf16" and not supports_packing(torch.device("cpu"), torch.bfloat16):
+        pytest.skip("oneDNN lacks bf16 here")
+    from priormotion_rt.ops import motion_postprocess
+    eng = _engine(net.state_dict(), precision, "cpu")
+    bev = _bev(2, 48, 80, seed=12)
+    with torch.inference_mode():
+        disp, keep, inc, cls, st = eng.run_frame(bev)
+        r_inc, r_cls, r_st = eng.run(bev)
+        want = r_inc.float(), r_cls.float(), r_st.float()
+        w_disp, w_keep = motion_postprocess(*want)
+    for got, ref in zip((inc, cls, st, disp, keep), (*want, w_disp, w_keep)):
+        assert got.dtype == ref.dtype and got.shape == ref.shape and torch.equal(got, ref)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_run_frame_bad_input_names_the_argument(net, device):
     eng = _engine(net.state_dict(), "fp32", device)
