@@ -276,7 +276,7 @@ def build(spec: Impl, name: str, models: Models, samples, device: torch.device,
     extra: dict = {}
     if spec.kind == "ours":
         rt = pm.Runtime(models.get(name), device=device, precision=spec.dtype,
-                        **({"reuse_outputs": True} if reuse_outputs else {}))
+                        reuse_outputs=reuse_outputs)
         if device.type == "cuda" and hasattr(rt, "cuda_graph"):
             extra["cuda_graph"] = bool(rt.cuda_graph)
             extra["outputs"] = "graph buffers (reuse_outputs)" if reuse_outputs else "fresh copies"

@@ -157,7 +157,6 @@ class Runtime:
         if not isinstance(reuse_outputs, bool):
             raise TypeError(f"reuse_outputs must be a bool, got {type(reuse_outputs).__name__}")
         self.reuse_outputs = reuse_outputs
-        self._copy_outputs = not reuse_outputs  # what the engines' frame entries take
         self._graphs: dict[tuple, GraphedFrame | None] = {}
         self.graph_log: list[str] = []
         self._staging: list[PinnedStaging] | None = [] if cuda else None
@@ -238,7 +237,7 @@ class Runtime:
         """grid -> (displacement, keep, increments, class logits, state logits), no samples."""
         if self.kind == ckpt.KIND_MOTIONNET:
             if isinstance(self.plan, CppMotionNetPlan) and self.device.type == "cuda":
-                return self.plan.frame(bev, self._copy_outputs)  # one replay in the engine
+                return self.plan.frame(bev, not self.reuse_outputs)  # one replay in the engine
             inc, cls, state = self.plan(bev)[1:] if self.plan is not None else self.model(bev)
             inc = inc.reshape(bev.shape[0], NUM_FUTURE_STEPS, 2, *bev.shape[2:4])
         else:
@@ -262,7 +261,7 @@ class Runtime:
                 self.graph_log.append(f"CUDA graph capture failed for bev {list(bev.shape)} "
                                       f"{bev.dtype}, running eagerly: {type(e).__name__}: {e}")
         g = self._graphs[key]
-        return None if g is None else g(bev, copy=self._copy_outputs)
+        return None if g is None else g(bev, copy=not self.reuse_outputs)
 
     def _engine_only(self, samples: int, use_prior: bool) -> bool:
         """Whether a frame runs whole in a C++ engine, which sets its own cuDNN/cuBLAS flags (the
@@ -293,7 +292,7 @@ class Runtime:
                 with timer("hypotheses"):
                     hyp = self.model(bev, samples=samples, seed=seed).hypotheses.float()
             with timer("frame"):  # model + post-processing in one engine call (CUDA: one replay)
-                disp, keep, inc, cls, state = self.pm_engine.frame(bev, self._copy_outputs)
+                disp, keep, inc, cls, state = self.pm_engine.frame(bev, not self.reuse_outputs)
             self.last_timings = timings
             return Prediction(disp, inc, cls, state, keep, hyp, dict(timings))
         if samples == 0 and self.device.type == "cuda":
@@ -345,10 +344,10 @@ class Runtime:
             with timer("voxelize"):
                 grid = eng.voxelize(pts, tf)
             with timer("frame"):  # as run_points: the 0/1 grid as bool takes occupancy_conv
-                out = eng.frame(grid.view(torch.bool), self._copy_outputs)
+                out = eng.frame(grid.view(torch.bool), not self.reuse_outputs)
         else:
             with timer("voxelize+frame"):  # one engine call
-                out = eng.run_points(pts, tf, self._copy_outputs)
+                out = eng.run_points(pts, tf, not self.reuse_outputs)
         disp, keep, inc, cls, state = out
         self.last_timings = timings
         return Prediction(disp, inc, cls, state, keep, None, dict(timings))

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ import torch
 import priormotion_rt as pm
 from priormotion_rt.ops.sgru_step import sgru_rollout_reference, sgru_step_reference
 
-sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from gpu_check_ops import capture  # noqa: E402
 
 OK: list[bool] = []
