@@ -20,6 +20,8 @@ Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attent
                       casts, the reference post-processing; "unfused": with the native one)
   occupancy_stem      conv_pre_1 + conv_pre_2 fused (eager: both conv2d; "unfused": occupancy_conv
                       + the library conv)
+  fsd_decode          PriorMotion's 20 FSD steps over one base, (1, 20, 512, 65, 65) corners ->
+                      (1, 20, 2, 256, 256) ("per_step": 20 one-step calls + a stack)
 Implementations: ours (the native op; "unavailable" where this build has no kernel for the
 device), torch_eager (the plain PyTorch reference), torch_compile (of the reference: max-autotune
 on CUDA, Inductor freezing on CPU; compile time excluded, in the note), sdpa_<backend> (attention,

@@ -24,7 +24,7 @@ from priormotion_rt import kernel_report as KR  # noqa: E402
 from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
-from priormotion_rt.ops import (layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
+from priormotion_rt.ops import (fsd_decode, fsd_decode_reference, layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
                                 lstm_final_state, lstm_final_state_reference, occupancy_conv,
                                 occupancy_stem,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
@@ -40,7 +40,7 @@ NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
          "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
-         "motion_heads": "motion_heads"}
+         "motion_heads": "motion_heads", "fsd_decode": "fsd_decode"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",)}  # ops with fewer dtypes than the suite's
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
@@ -78,6 +78,8 @@ def impl_names(key: str) -> tuple[str, ...]:
         return base + ("torch_lstm",)
     if key in ("occupancy_stem", "motion_heads"):
         return base + ("unfused",)
+    if key == "fsd_decode":
+        return base + ("per_step",)
     return base + (SDPA if NAMES[key].startswith("window_attention.") else ())
 
 
@@ -242,6 +244,35 @@ def build_upsample_concat(dtype: str, dev: torch.device) -> Case:
     return Case("upsample_concat", f"STPN 8_1: {cl}@{hw}^2 x{s} | max of {frames}x{cs}@"
                 f"{hw * s}^2", nbytes, flops,
                 (upsample_concat_reference, (low, skip, s, frames)), {"ours": ours})
+
+
+def build_fsd_decode(dtype: str, dev: torch.device) -> Case:
+    """PriorMotion's FSD decode of one frame: 20 steps of (1, 16*32, 65, 65) corners over one
+    (1, 32, 256, 256) base -> (1, 20, 2, 256, 256), the corners a (T, B) buffer viewed (B, T) as
+    the engine's batched corner conv leaves them. "per_step": 20 one-step calls and a stack (the
+    engine's path before session 9)."""
+    dt, b, t, c, k, h, s = DTYPES[dtype], 1, 20, 32, 2, 64, 4
+    g, mf = torch.Generator().manual_seed(9), torch.channels_last
+    maps = torch.randn(t * b, s * s * c, h + 1, h + 1, generator=g).to(dev, dt).contiguous(
+        memory_format=mf)
+    corners = maps.view(t, b, *maps.shape[1:]).transpose(0, 1)
+    base = torch.randn(b, c, h * s, h * s, generator=g).to(dev, dt).contiguous(memory_format=mf)
+    w2, b2 = (torch.randn(k, c, generator=g) / 6).to(dev), torch.randn(k, generator=g).to(dev)
+
+    def ours():
+        _need_kernel("fsd_decode", dev)
+        return lambda: fsd_decode(corners, base, w2, b2, s, backend="native")
+
+    def per_step():
+        _need_kernel("fsd_decode", dev)
+        return lambda: torch.stack([fsd_decode(maps[i * b:(i + 1) * b], base, w2, b2, s,
+                                               backend="native") for i in range(t)], 1)
+
+    nbytes, flops = KR.fsd_decode_cost(b, t, c, k, h, h, s, _elem(dtype))
+    return Case("fsd_decode", f"{t} steps of {s * s * c}@{h + 1}^2 corners + {c}@{h * s}^2 base -> "
+                f"{k} channels", nbytes, flops, (fsd_decode_reference, (corners, base, w2, b2, s)),
+                {"ours": ours, "per_step": per_step},
+                tol={"fp32": 1e-4, "fp16": 2e-2, "bf16": 1e-1}[dtype])
 
 
 def build_layer_norm_rows(dtype: str, dev: torch.device) -> Case:

@@ -78,6 +78,15 @@ def upsample_concat_cost(b: int, c_low: int, c_skip: int, h: int, w: int, scale:
     return b * (c_low * h * w + frames * c_skip * big + (c_low + c_skip) * big) * elem, 0
 
 
+def fsd_decode_cost(b: int, steps: int, c: int, k: int, h: int, w: int, scale: int,
+                    elem: int) -> tuple[int, int]:
+    """Reads every step's corner map ((s*s*C, h+1, w+1), each value once) and the base once;
+    writes the steps' K output planes; the 1x1's multiply-adds and the base add (2 flops each)."""
+    big = h * scale * w * scale
+    corners = scale * scale * c * (h + 1) * (w + 1)
+    return b * (steps * corners + c * big + steps * k * big) * elem, b * steps * big * 2 * c * (k + 1)
+
+
 def occupancy_conv_cost(frames: int, h: int, w: int, z: int, c: int, nnz: int,
                         elem: int) -> tuple[int, int]:
     """Reads the bool grid once and writes the channels-last output; the adds that are done: each

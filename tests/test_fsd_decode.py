@@ -89,7 +89,69 @@ def test_empty_and_opcheck():
                           (corners, base.float(), w2.float(), b2.float(), 2))
 
 
+def _step_corners(b, t, c, h, w, s, layout, dtype, device, seed=1):
+    """Corners of t steps as (B, T, s*s*C, h+1, w+1) in one of the layouts the op reads:
+    "bt" (each map channels-last, maps in (b, t) order), "tb" (a (T, B) buffer transposed: the
+    engine's batched corner conv), "nchw" (plain contiguous: copied once by the op)."""
+    g = torch.Generator().manual_seed(seed)
+    shape = (s * s * c, h + 1, w + 1)
+    x = torch.randn(t * b, *shape, generator=g, dtype=torch.float64).to(device, dtype)
+    if layout == "tb":
+        return x.contiguous(memory_format=torch.channels_last).view(t, b, *shape).transpose(0, 1)
+    if layout == "bt":
+        return x.contiguous(memory_format=torch.channels_last).view(b, t, *shape)
+    return x.view(b, t, *shape)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", list(TOL))
+@pytest.mark.parametrize("layout", ["bt", "tb", "nchw"])
+@pytest.mark.parametrize("b, t, c, k", [(1, 5, 32, 2), (2, 3, 20, 3), (3, 1, 16, 1)])
+def test_steps_equal_one_step_calls(device, dtype, layout, b, t, c, k):
+    """(B, T, ...) corners: step t has the bits of the one-step op on corners[:, t], whatever the
+    order of the maps in memory, and the reference's value within the table."""
+    h, w, s = 3, 5, 4
+    corners = _step_corners(b, t, c, h, w, s, layout, dtype, device)
+    g = torch.Generator().manual_seed(2)
+    base = torch.randn(b, c, h * s, w * s, generator=g).to(device, dtype).contiguous(
+        memory_format=torch.channels_last)
+    w2, b2 = torch.randn(k, c, generator=g).to(device), torch.randn(k, generator=g).to(device)
+    out = fsd_decode(corners, base, w2, b2, s, backend="native")
+    assert out.shape == (b, t, k, h * s, w * s) and out.dtype == dtype and out.is_contiguous()
+    for i in range(t):
+        one = fsd_decode(corners[:, i].contiguous(memory_format=torch.channels_last), base, w2, b2,
+                         s, backend="native")
+        assert torch.equal(out[:, i], one), i
+    ref = fsd_decode_reference(corners.double().cpu(), base.double().cpu(), w2.double().cpu(),
+                               b2.double().cpu(), s)
+    err = (out.double().cpu() - ref).abs().max() / ref.abs().max()
+    assert err <= TOL[dtype], err
+
+
+def test_steps_nan_stays_in_its_step_and_zero_steps():
+    corners = _step_corners(1, 3, 4, 2, 3, 2, "tb", torch.float32, "cpu")
+    base = torch.randn(1, 4, 4, 6)
+    w2, b2 = torch.randn(2, 4), torch.randn(2)
+    # the (T, B)-transposed maps through the dispatcher's checks (NaN-free: opcheck compares values)
+    torch.library.opcheck(torch.ops.priormotion.fsd_decode.default, (corners, base, w2, b2, 2))
+    corners[0, 1, 5, 1, 1] = float("nan")  # phase (0, 1), channel 1 of anchor (1, 1): one pixel
+    out = fsd_decode(corners, base, w2, b2, 2, backend="native")
+    assert out[0, 1].isnan().any() and not out[0, 0].isnan().any() and not out[0, 2].isnan().any()
+    assert out[0, 1].isnan().sum() == 2  # the pixel's two outputs
+    ok = ~out.isnan()
+    assert torch.allclose(out[ok], fsd_decode_reference(corners, base, w2, b2, 2)[ok], atol=1e-5)
+    empty = fsd_decode(corners[:, :0], base, w2, b2, 2, backend="native")
+    assert empty.shape == (1, 0, 2, 4, 6)
+    assert fsd_decode_reference(corners[:, :0], base, w2, b2, 2).shape == (1, 0, 2, 4, 6)
+
+
 @pytest.mark.parametrize("call, match", [
+    (lambda: fsd_decode(torch.zeros(1, 2, 31, 3, 3), torch.zeros(1, 2, 4, 4), torch.zeros(1, 2),
+                        torch.zeros(1), 2), r"or \(B, T, 8, 3, 3\) for T steps"),
+    (lambda: fsd_decode(torch.zeros(2, 2, 8, 3, 3), torch.zeros(1, 2, 4, 4), torch.zeros(1, 2),
+                        torch.zeros(1), 2), "corners must be"),
+    (lambda: fsd_decode(torch.zeros(1, 2, 2, 8, 3, 3), torch.zeros(1, 2, 4, 4), torch.zeros(1, 2),
+                        torch.zeros(1), 2), "corners must be"),
     (lambda: fsd_decode(torch.zeros(1, 32, 3, 3), torch.zeros(1, 2, 4, 4), torch.zeros(1, 2),
                         torch.zeros(1), 1), "scale must be >= 2"),
     (lambda: fsd_decode(torch.zeros(1, 31, 3, 3), torch.zeros(1, 2, 4, 4), torch.zeros(1, 2),
@@ -128,3 +190,27 @@ def test_cuda_vector_path_equals_the_scalar_path(monkeypatch, dtype, c, k):
     monkeypatch.setenv("PRIORMOTION_FSD_DECODE_SCALAR", "1")
     slow = fsd_decode(*args, backend="native")
     assert torch.equal(fast, slow)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("dtype", list(TOL))
+@pytest.mark.parametrize("layout", ["bt", "tb"])
+@pytest.mark.parametrize("b, t, c, h, w, k", [(1, 20, 32, 16, 16, 2), (2, 7, 32, 3, 5, 2),
+                                              (1, 20, 32, 64, 64, 2), (2, 3, 24, 3, 5, 3)])
+def test_cuda_steps_vector_path_equals_the_scalar_path(monkeypatch, dtype, layout, b, t, c, h, w, k):
+    """Several steps per thread (the base run kept in registers for C = 32) and one step per
+    thread (small maps: many thread groups) give the scalar kernel's bits, step by step."""
+    s = 4
+    corners = _step_corners(b, t, c, h, w, s, layout, dtype, "cuda", seed=7)
+    g = torch.Generator().manual_seed(8)
+    base = torch.randn(b, c, h * s, w * s, generator=g).to("cuda", dtype).contiguous(
+        memory_format=torch.channels_last)
+    w2, b2 = torch.randn(k, c, generator=g).cuda(), torch.randn(k, generator=g).cuda()
+    fast = fsd_decode(corners, base, w2, b2, s, backend="native")
+    monkeypatch.setenv("PRIORMOTION_FSD_DECODE_SCALAR", "1")
+    slow = fsd_decode(corners, base, w2, b2, s, backend="native")
+    assert torch.equal(fast, slow)
+    one = fsd_decode(corners[:, t - 1].contiguous(memory_format=torch.channels_last), base, w2, b2,
+                     s, backend="native")
+    assert torch.equal(fast[:, t - 1], one)

@@ -2,16 +2,16 @@
 // DSpG of the PriorMotion engine, ported from priormotion_rt/models/dspg.py (deterministic: Z0 = mu
 // of p(Z | B_prior); log_sigma and the free latent head are not needed) with the runtime's plans
 // (frozen/dspg.py): BN-folded branches with fused residual add + ReLU, the SGRU rollout op, the FSD
-// as a 2x2 corner conv at 1/4 resolution (on CUDA batched over steps) + fsd_decode per step.
+// as a 2x2 corner conv at 1/4 resolution batched over steps + one fsd_decode over those steps.
 #include <ATen/TensorOperators.h>
 #include <ATen/ops/cat.h>
 #include <ATen/ops/rsub.h>
-#include <ATen/ops/stack.h>
 #include <ATen/ops/upsample_nearest2d.h>
 #include <ATen/ops/zeros.h>
 #include <c10/util/Exception.h>
 
 #include <algorithm>
+#include <cstdlib>
 
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
@@ -19,7 +19,19 @@
 namespace priormotion::engine::pm_detail {
 namespace {
 constexpr int64_t kUp = 4;  // the latent grid is 1/4 of the BEV grid
-constexpr int64_t kCornerMaps = 20;  // CUDA: hidden maps per batched FSD corner conv
+// Hidden maps per batched FSD corner conv (fp16 corners: 4.3 MB a map). CUDA: all 20 steps of a
+// batch-1 frame in one call (~86 MB). CPU: one step at a time (one map alive): there fsd_decode is
+// bound by its arithmetic, not by re-reading the base (2 threads, bf16: 1.10 ms a step one step a
+// pass, 1.08 twenty; fp32 1.26 and 1.37; cpu-2core.md, session 9). $PRIORMOTION_FSD_CORNER_MAPS
+// (read once, > 0) replaces both, for measurements.
+constexpr int64_t kCornerMapsCuda = 20, kCornerMapsCpu = 1;
+int64_t corner_maps(bool cuda) {
+  static const int64_t fixed = [] {
+    const char* v = std::getenv("PRIORMOTION_FSD_CORNER_MAPS");
+    return v ? std::max<int64_t>(0, std::atoll(v)) : int64_t{0};
+  }();
+  return fixed > 0 ? fixed : cuda ? kCornerMapsCuda : kCornerMapsCpu;
+}
 }
 
 DSpG::Branch DSpG::branch(Weights& w, const std::string& p, int64_t in, int64_t width,
@@ -110,26 +122,23 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   at::Tensor hs = ops::sgru_rollout(z0, h0, gate_w_, gate_b_, cand_w_, cand_b_, cfg_.out_seq_len,
                                     cfg_.sgru_candidate);
   at::Tensor base = fsd_base_(features, false);  // (B, fsd, H, W), once per frame
-  std::vector<at::Tensor> deltas;
-  deltas.reserve(cfg_.out_seq_len);
-  if (features.is_cuda()) {
-    // The corner conv of many steps in one cuDNN call (step by step it was 20 launches of a
-    // 64 x 64 map each, too small to fill the GPU): the rollout buffer viewed as (Tf * B, hid,
-    // h, w) channels-last (no copy), whole steps per call, at most kCornerMaps maps (~86 MB of
-    // fp16 corners) alive at once; then one fsd_decode per step over its contiguous B maps.
-    const int64_t bsz = hs.size(0), maps_total = cfg_.out_seq_len * bsz;
-    const at::Tensor maps = hs.transpose(0, 1).flatten(0, 1);
-    const int64_t per_call = std::max<int64_t>(1, kCornerMaps / bsz) * bsz;
-    for (int64_t m0 = 0; m0 < maps_total; m0 += per_call) {
-      const at::Tensor corners = fsd_corner_(maps.narrow(0, m0, std::min(per_call, maps_total - m0)), false);
-      for (int64_t j = 0; j < corners.size(0); j += bsz)
-        deltas.push_back(ops::fsd_decode(corners.narrow(0, j, bsz), base, fsd_w2_, fsd_b2_, kUp));
-    }
-  } else {
-    for (int64_t s = 0; s < cfg_.out_seq_len; ++s)  // one step at a time: one corner map alive
-      deltas.push_back(ops::fsd_decode(fsd_corner_(hs.select(1, s), false), base, fsd_w2_, fsd_b2_, kUp));
+  // The corner conv of many steps in one library call (step by step it was 20 convs of a 64 x 64
+  // map each, too small to fill a GPU): the rollout buffer viewed as (Tf * B, hid, h, w)
+  // channels-last (no copy), whole steps per call, at most corner_maps() maps alive at once; then
+  // one fsd_decode over those steps' corners, viewed (B, steps, ...) in place: the base is read
+  // once per pixel for all of them and the output is (B, steps, 2, H, W) already.
+  const int64_t bsz = hs.size(0), steps = cfg_.out_seq_len;
+  const at::Tensor maps = hs.transpose(0, 1).flatten(0, 1);
+  const int64_t per_call = std::max<int64_t>(1, corner_maps(features.is_cuda()) / bsz);
+  std::vector<at::Tensor> chunks;
+  for (int64_t t0 = 0; t0 < steps; t0 += per_call) {
+    const int64_t n = std::min(per_call, steps - t0);
+    const at::Tensor corners = fsd_corner_(maps.narrow(0, t0 * bsz, n * bsz), false);
+    chunks.push_back(ops::fsd_decode(
+        corners.view({n, bsz, corners.size(1), corners.size(2), corners.size(3)}).transpose(0, 1),
+        base, fsd_w2_, fsd_b2_, kUp));
   }
-  at::Tensor inc = at::stack(deltas, 1);  // (B, Tf, 2, H, W)
+  at::Tensor inc = chunks.size() == 1 ? chunks[0] : at::cat(chunks, 1);  // (B, Tf, 2, H, W)
   // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads.
   at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
   at::Tensor y = head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
@@ -142,7 +151,7 @@ std::vector<std::string> DSpG::describe() const {
           "block-diagonal 64->7 1x1): " + head1_.describe(),
           "DSpG rollout: priormotion::sgru_rollout (Z0 halves once), FSD: 2x2 corner conv of h_t at "
           "1/4 resolution (CUDA: up to 20 maps per call; CPU: per step) + priormotion::fsd_decode "
-          "per step (phase pick + base + ReLU + 1x1)"};
+          "over those steps in one pass (phase pick + base + ReLU + 1x1)"};
 }
 
 }  // namespace priormotion::engine::pm_detail

@@ -4,10 +4,11 @@
 Reference (models/dspg.FSD): delta_t = conv2(relu(conv1([up4(h_t), Bf]))), conv1 3x3 over
 (hidden + 32) channels at full resolution. Here, per frame:
     base    = conv3x3(Bf, conv1.weight[:, hidden:]) + conv1.bias       once (B, 32, H, W)
-and per step t:
+and per step t (several steps per call):
     corners = conv2x2(h_t, fsd_corner_weight(conv1.weight[:, :hidden], 4), padding 1)
               (B, 16*32, h+1, w+1): all 16 sub-pixel phases of the up4 + 3x3 conv at 1/4 res
     delta_t = fsd_decode(corners, base, conv2)  phase pick + base + ReLU + 1x1 conv, one pass
+              over the steps of the call (corners (B, n, 16*32, h+1, w+1))
 The corner convolution is 1.1 GFLOP per step at 64 x 64 instead of 2.4 for conv1's hidden half.
 """
 from __future__ import annotations
@@ -40,9 +41,15 @@ class FrozenFSD:
             base = self.base(features.to(self.dtype), relu=False)
             out = torch.empty((b, steps, self.w2.shape[0], *features.shape[2:]), dtype=self.dtype,
                               device=features.device)
-            for t in range(steps):
-                corners = self.corner(hidden_states[:, t].to(self.dtype), relu=False)
-                out[:, t] = fsd_decode(corners, base, self.w2, self.b2, self.scale)
+            # As the engine: on CUDA up to 20 maps per corner conv and per fsd_decode pass (the
+            # base read once per pass, one launch); on the CPU step by step (one map alive).
+            per = max(1, 20 // max(b, 1)) if features.is_cuda else 1
+            for t0 in range(0, steps, per):
+                n = min(per, steps - t0)
+                hid = hidden_states[:, t0:t0 + n].to(self.dtype)
+                corners = self.corner(hid.flatten(0, 1), relu=False)
+                out[:, t0:t0 + n] = fsd_decode(corners.unflatten(0, (b, n)), base, self.w2,
+                                               self.b2, self.scale)
             return out
 
 

@@ -11,9 +11,14 @@ than the full-resolution conv). The op then picks each pixel's phase, adds ``bas
 step-invariant half of the convolution), applies ReLU and the 1x1 convolution, in one pass.
 
 corners (B, s*s*C, h+1, w+1)   phase blocks ordered (qy, qx, c); anchor a = (Y+1) // s, q = (Y+1) % s
+        or (B, T, s*s*C, h+1, w+1): T steps over the same base in one pass (the base is read once
+        per pixel instead of once per step, one launch instead of T)
 base    (B, C, h*s, w*s)       same dtype (float32/bfloat16/float16)
 weight  (K, C), bias (K,)      float32 or the input dtype
--> (B, K, h*s, w*s) contiguous, input dtype; fp32 math. ReLU keeps NaN (torch.relu). scale >= 2.
+-> (B, K, h*s, w*s), or (B, T, K, h*s, w*s) for T steps, contiguous, input dtype; fp32 math. ReLU
+   keeps NaN (torch.relu). scale >= 2. Step t of a (B, T, ...) call has the bits of a one-step call
+   on corners[:, t]. The maps may come in any order of their two leading dims (e.g. a (T, B, ...)
+   buffer transposed): each (b, t) map that is channels-last dense is read in place.
 """
 from __future__ import annotations
 
@@ -52,6 +57,12 @@ def fsd_corner_weight(weight: torch.Tensor, scale: int) -> torch.Tensor:
 def fsd_decode_reference(corners: torch.Tensor, base: torch.Tensor, weight: torch.Tensor,
                          bias: torch.Tensor, scale: int) -> torch.Tensor:
     """The plain PyTorch definition of the op (the test oracle)."""
+    if corners.dim() == 5:  # T steps: each step is the one-step op over the same base
+        steps = [fsd_decode_reference(corners[:, t], base, weight, bias, scale)
+                 for t in range(corners.shape[1])]
+        if not steps:
+            return base.new_empty((base.shape[0], 0, weight.shape[0], *base.shape[2:]))
+        return torch.stack(steps, 1)
     b, c, hh, ww = base.shape
     h1, w1 = corners.shape[2:]
     blocks = corners.reshape(b, scale, scale, c, h1, w1).permute(0, 3, 1, 2, 4, 5)
@@ -75,4 +86,5 @@ if _native.available():
     @torch.library.register_fake("priormotion::fsd_decode")
     def _(corners, base, weight, bias, scale):
         torch._check(base.dim() == 4, lambda: "base must be (B, C, H, W)")
-        return base.new_empty((base.shape[0], weight.shape[0], base.shape[2], base.shape[3]))
+        steps = (corners.shape[1],) if corners.dim() == 5 else ()
+        return base.new_empty((base.shape[0], *steps, weight.shape[0], base.shape[2], base.shape[3]))

@@ -1,13 +1,17 @@
 // SPDX-License-Identifier: Apache-2.0
-// fsd_decode: argument checks shared by every backend. Messages name the argument.
+// fsd_decode: argument checks and the corner-map layout shared by every backend. Messages name the
+// argument.
 #pragma once
+
+#include <ATen/core/Tensor.h>
 
 #include "common/check.h"
 
 namespace priormotion::fsd_decode_detail {
 
-// corners (B, s*s*C, h+1, w+1); base (B, C, h*s, w*s); weight (K, C); bias (K,).
-// One float dtype for corners and base; weight/bias float32 or that dtype; one device.
+// corners (B, s*s*C, h+1, w+1) for one step, or (B, T, s*s*C, h+1, w+1) for T steps over the same
+// base; base (B, C, h*s, w*s); weight (K, C); bias (K,). One float dtype for corners and base;
+// weight/bias float32 or that dtype; one device.
 inline void check_inputs(const at::Tensor& corners, const at::Tensor& base,
                          const at::Tensor& weight, const at::Tensor& bias, int64_t scale) {
   // scale 1 would need 3 taps per axis: a 2x2 corner covers the 2 low rows only for s >= 2.
@@ -19,10 +23,14 @@ inline void check_inputs(const at::Tensor& corners, const at::Tensor& base,
               "base must be float32, bfloat16 or float16, got ", describe(base));
   const int64_t B = base.size(0), C = base.size(1);
   const int64_t h = base.size(2) / scale, w = base.size(3) / scale;
-  TORCH_CHECK(corners.dim() == 4 && corners.size(0) == B && corners.size(1) == scale * scale * C &&
-                  corners.size(2) == h + 1 && corners.size(3) == w + 1,
+  const bool steps = corners.dim() == 5;
+  const int64_t o = steps ? 1 : 0;  // the map dims start after (B) or (B, T)
+  TORCH_CHECK((corners.dim() == 4 || steps) && corners.size(0) == B &&
+                  corners.size(1 + o) == scale * scale * C && corners.size(2 + o) == h + 1 &&
+                  corners.size(3 + o) == w + 1,
               "corners must be (B, scale*scale*C, h+1, w+1) = (", B, ", ", scale * scale * C, ", ",
-              h + 1, ", ", w + 1, "), got ", describe(corners));
+              h + 1, ", ", w + 1, ") or (B, T, ", scale * scale * C, ", ", h + 1, ", ", w + 1,
+              ") for T steps, got ", describe(corners));
   TORCH_CHECK(corners.scalar_type() == base.scalar_type() && corners.device() == base.device(),
               "corners must have base's dtype and device (", base.scalar_type(), " on ",
               base.device(), "), got ", describe(corners));
@@ -37,6 +45,30 @@ inline void check_inputs(const at::Tensor& corners, const at::Tensor& base,
                 name, " must be float32 or base's dtype, on base's device (", base.device(),
                 "), got ", describe(*t));
   }
+}
+
+// The corners as (B, T, s*s*C, h+1, w+1) whose every (b, t) map is channels-last dense (a pixel's
+// s*s*C values one contiguous run, pixels row-major), in any order of the maps: the kernels index a
+// map by (b * stride_b + t * stride_t). So (T, B, ...) buffers viewed as (B, T, ...) (the engine's
+// batched corner conv over the rollout steps) and channels-last 4-D maps need no copy; anything
+// else is copied once into that layout.
+struct CornerMaps {
+  at::Tensor maps;            // (B, T, SC, h1, w1), each map channels-last dense
+  int64_t stride_b, stride_t;  // element strides of the two leading dims
+};
+
+inline CornerMaps corner_maps(const at::Tensor& corners) {
+  at::Tensor c = corners.dim() == 4 ? corners.unsqueeze(1) : corners;
+  const int64_t SC = c.size(2), h1 = c.size(3), w1 = c.size(4);
+  const auto dense = [&](const at::Tensor& t) {
+    // size-1 dims may carry any stride; compare only where it matters
+    return (SC == 1 || t.stride(2) == 1) && (w1 == 1 || t.stride(4) == SC) &&
+           (h1 == 1 || t.stride(3) == SC * w1);
+  };
+  if (!dense(c))  // (B, T, h1, w1, SC) contiguous, viewed back: each map channels-last dense
+    c = c.permute({0, 1, 3, 4, 2}).contiguous().permute({0, 1, 4, 2, 3});
+  const int64_t map = SC * h1 * w1;
+  return {c, c.size(0) == 1 ? c.size(1) * map : c.stride(0), c.size(1) == 1 ? map : c.stride(1)};
 }
 
 }  // namespace priormotion::fsd_decode_detail

@@ -1,11 +1,14 @@
 // SPDX-License-Identifier: Apache-2.0
-// CPU kernel of fsd_decode. For output pixel (b, Y, X) with a = (Y+1) / s, q = (Y+1) % s (and the
-// same along X):
-//   v[c]   = relu(corners[b, (qy*s + qx)*C + c, ay, ax] + base[b, c, Y, X])
+// CPU kernel of fsd_decode. For output pixel (b, Y, X) of step t with a = (Y+1) / s, q = (Y+1) % s
+// (and the same along X):
+//   v[c]   = relu(corners[b, t, (qy*s + qx)*C + c, ay, ax] + base[b, c, Y, X])
 //   out[k] = bias[k] + sum_c weight[k, c] * v[c]
 // Both inputs are read channels-last, so a pixel's C values are one contiguous run (the phase
 // blocks are ordered (qy, qx, c) for exactly this). fp32 math for every dtype; the output is
-// (B, K, H, W) contiguous in the input dtype. at::parallel_for over output rows.
+// (B, T, K, H, W) (one step: (B, K, H, W)) contiguous in the input dtype. at::parallel_for over
+// output rows; a row's T steps are decoded one after the other, so the row's base (W*C values,
+// 16 KB in bf16 at FSD's shapes) is read from memory once and from L1/L2 for the other steps: a
+// step-by-step decode read the whole 4 MB base again for each of the 20 steps.
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
@@ -32,19 +35,22 @@ constexpr auto kCL = at::MemoryFormat::ChannelsLast;
 constexpr int64_t kMaxVecK = 8;  // output channels kept in registers by the AVX-512 path
 
 struct Params {
-  int64_t B, C, K, H, W, h1, w1, s;  // h1 = h + 1, w1 = w + 1 (corner grid)
-  const float* wt;                   // (K, C) fp32
-  const float* bias;                 // (K,) fp32
+  int64_t B, T, C, K, H, W, h1, w1, s;  // T steps; h1 = h + 1, w1 = w + 1 (corner grid)
+  int64_t stride_b, stride_t;           // corner map of (b, t): corners + b*stride_b + t*stride_t
+  const float* wt;                      // (K, C) fp32
+  const float* bias;                    // (K,) fp32
 };
 
+// One output row Y of one step: cmap is the step's (h1, w1, s*s*C) corner map, brow the row's
+// (W, C) base, orow the step's (K, H, W) output.
 template <typename T>
-void row_scalar(const Params& p, const T* corners, const T* base, T* out, int64_t b, int64_t Y) {
+void row_scalar(const Params& p, const T* cmap, const T* brow, T* orow, int64_t Y) {
   const int64_t ay = (Y + 1) / p.s, qy = (Y + 1) % p.s, HW = p.H * p.W, CS = p.s * p.s * p.C;
   std::vector<float> v(p.C);
   for (int64_t X = 0; X < p.W; ++X) {
     const int64_t ax = (X + 1) / p.s, qx = (X + 1) % p.s;
-    const T* cp = corners + ((b * p.h1 + ay) * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
-    const T* bp = base + ((b * p.H + Y) * p.W + X) * p.C;
+    const T* cp = cmap + (ay * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
+    const T* bp = brow + X * p.C;
     for (int64_t c = 0; c < p.C; ++c) {
       const float x = static_cast<float>(cp[c]) + static_cast<float>(bp[c]);
       v[c] = (x > 0.0f || x != x) ? x : 0.0f;  // torch.relu keeps NaN
@@ -52,7 +58,7 @@ void row_scalar(const Params& p, const T* corners, const T* base, T* out, int64_
     for (int64_t k = 0; k < p.K; ++k) {
       float acc = p.bias[k];
       for (int64_t c = 0; c < p.C; ++c) acc += p.wt[k * p.C + c] * v[c];
-      out[(b * p.K + k) * HW + Y * p.W + X] = static_cast<T>(acc);
+      orow[k * HW + Y * p.W + X] = static_cast<T>(acc);
     }
   }
 }
@@ -70,13 +76,12 @@ PM_FSD_INLINE __m512 relu16(__m512 x) {
 }
 
 template <typename T>
-PM_FSD_TARGET void row_avx512(const Params& p, const T* corners, const T* base, T* out,
-                              int64_t b, int64_t Y) {
+PM_FSD_TARGET void row_avx512(const Params& p, const T* cmap, const T* brow, T* orow, int64_t Y) {
   const int64_t ay = (Y + 1) / p.s, qy = (Y + 1) % p.s, HW = p.H * p.W, CS = p.s * p.s * p.C;
   for (int64_t X = 0; X < p.W; ++X) {
     const int64_t ax = (X + 1) / p.s, qx = (X + 1) % p.s;
-    const T* cp = corners + ((b * p.h1 + ay) * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
-    const T* bp = base + ((b * p.H + Y) * p.W + X) * p.C;
+    const T* cp = cmap + (ay * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
+    const T* bp = brow + X * p.C;
     __m512 acc[kMaxVecK];
     for (int64_t k = 0; k < p.K; ++k) acc[k] = _mm512_setzero_ps();
     for (int64_t c = 0; c < p.C; c += 16) {
@@ -86,8 +91,7 @@ PM_FSD_TARGET void row_avx512(const Params& p, const T* corners, const T* base, 
         acc[k] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, p.wt + k * p.C + c), v, acc[k]);
     }
     for (int64_t k = 0; k < p.K; ++k)
-      out[(b * p.K + k) * HW + Y * p.W + X] =
-          static_cast<T>(p.bias[k] + _mm512_reduce_add_ps(acc[k]));
+      orow[k * HW + Y * p.W + X] = static_cast<T>(p.bias[k] + _mm512_reduce_add_ps(acc[k]));
   }
 }
 
@@ -102,13 +106,18 @@ void run(const Params& p, const T* corners, const T* base, T* out) {
   at::parallel_for(0, p.B * p.H, 4, [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
       const int64_t b = row / p.H, Y = row % p.H;
+      const T* brow = base + row * p.W * p.C;
+      for (int64_t t = 0; t < p.T; ++t) {
+        const T* cmap = corners + b * p.stride_b + t * p.stride_t;
+        T* orow = out + (b * p.T + t) * p.K * p.H * p.W;
 #ifdef PM_FSD_X86
-      if (vec) {
-        row_avx512(p, corners, base, out, b, Y);
-        continue;
-      }
+        if (vec) {
+          row_avx512(p, cmap, brow, orow, Y);
+          continue;
+        }
 #endif
-      row_scalar(p, corners, base, out, b, Y);
+        row_scalar(p, cmap, brow, orow, Y);
+      }
     }
   });
 }
@@ -117,12 +126,15 @@ at::Tensor fsd_decode_cpu(const at::Tensor& corners_in, const at::Tensor& base_i
                           const at::Tensor& weight, const at::Tensor& bias, int64_t scale) {
   fsd_decode_detail::check_inputs(corners_in, base_in, weight, bias, scale);
   TORCH_CHECK(base_in.device().is_cpu(), "base must be a CPU tensor here, got ", describe(base_in));
-  const at::Tensor corners = corners_in.contiguous(kCL), base = base_in.contiguous(kCL);
+  const fsd_decode_detail::CornerMaps cm = fsd_decode_detail::corner_maps(corners_in);
+  const at::Tensor& corners = cm.maps;
+  const at::Tensor base = base_in.contiguous(kCL);
   const at::Tensor wt = weight.to(at::kFloat).contiguous(), bs = bias.to(at::kFloat).contiguous();
-  Params p{base.size(0), base.size(1), weight.size(0), base.size(2), base.size(3),
-           corners.size(2), corners.size(3), scale, wt.const_data_ptr<float>(),
-           bs.const_data_ptr<float>()};
-  at::Tensor out = at::empty({p.B, p.K, p.H, p.W}, base.options());
+  Params p{base.size(0), corners.size(1), base.size(1), weight.size(0), base.size(2), base.size(3),
+           corners.size(3), corners.size(4), scale, cm.stride_b, cm.stride_t,
+           wt.const_data_ptr<float>(), bs.const_data_ptr<float>()};
+  at::Tensor out = corners_in.dim() == 5 ? at::empty({p.B, p.T, p.K, p.H, p.W}, base.options())
+                                         : at::empty({p.B, p.K, p.H, p.W}, base.options());
   if (out.numel() == 0) return out;
   const auto launch = [&](auto tag) {
     using T = decltype(tag);
