@@ -101,10 +101,12 @@ __global__ void __launch_bounds__(kThreads)
   const int table_len = 9 * Z * C;
   float* s_bias = s_table + table_len;
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(s_bias + C);
+  // In the table's order: conflict-free shared stores (in weight's order a warp's stores hit one
+  // bank), a strided gather from L2 (as occupancy_stem_kernel's staging).
   #pragma unroll 4  // several loads in flight: each iteration waits on its global load
-  for (int i = threadIdx.x; i < table_len; i += kThreads) {  // coalesced reads of weight[c][z][tap]
-    const int c = i / (9 * Z), z = (i / 9) % Z, tap = i % 9;
-    s_table[(tap * Z + z) * C + c] = weight[i];
+  for (int j = threadIdx.x; j < table_len; j += kThreads) {  // [(tap*Z + z)*C + c] <- weight[c][z][tap]
+    const int c = j % C, z = (j / C) % Z, tap = j / (C * Z);
+    s_table[j] = weight[(c * Z + z) * 9 + tap];
   }
   for (int c = threadIdx.x; c < C; c += kThreads) s_bias[c] = bias_in ? bias_in[c] : 0.0f;
   const float* bias = s_bias;

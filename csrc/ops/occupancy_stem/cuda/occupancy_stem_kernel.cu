@@ -88,10 +88,14 @@ __global__ void __launch_bounds__(kThreads)
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(smem + L.mask);
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
 
+  // w1[c][z][tap] -> [(tap*Z + z)*C + c], in the table's order: consecutive threads store
+  // consecutive words (conflict-free; in w1's order every thread of a warp hit one bank, and the
+  // store wavefronts of this staging were most of the kernel's shared-memory traffic: ncu,
+  // bench/results/nvidia-h100-80gb-hbm3.md, session 8) and read a strided gather from L2.
   #pragma unroll 4  // several loads in flight: each iteration waits on its global load
-  for (int i = tid; i < 9 * g.Z * kC; i += kThreads) {  // w1[c][z][tap] -> [(tap*Z + z)*C + c]
-    const int c = i / (9 * g.Z), z = (i / 9) % g.Z, tap = i % 9;
-    s_table[(tap * g.Z + z) * kC + c] = w1[i];
+  for (int j = tid; j < 9 * g.Z * kC; j += kThreads) {
+    const int c = j % kC, z = (j / kC) % g.Z, tap = j / (kC * g.Z);
+    s_table[j] = w1[(c * g.Z + z) * 9 + tap];
   }
   if (tid < kC) {
     s_b1[tid] = b1 ? b1[tid] : 0.0f;
