@@ -47,8 +47,10 @@ template <typename T>
 void row_scalar(const Params& p, const T* cmap, const T* brow, T* orow, int64_t Y) {
   const int64_t ay = (Y + 1) / p.s, qy = (Y + 1) % p.s, HW = p.H * p.W, CS = p.s * p.s * p.C;
   std::vector<float> v(p.C);
-  for (int64_t X = 0; X < p.W; ++X) {
-    const int64_t ax = (X + 1) / p.s, qx = (X + 1) % p.s;
+  // (ax, qx) = divmod(X + 1, s), stepped: a 64-bit division per pixel was a quarter of the
+  // pixel's time (1 thread, cache-resident maps: 19 -> 14-15 ns a pixel; cpu-2core.md, session 9).
+  for (int64_t X = 0, ax = 1 / p.s, qx = 1 % p.s; X < p.W; ++X, qx = qx + 1 == p.s ? 0 : qx + 1,
+               ax += qx == 0) {
     const T* cp = cmap + (ay * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
     const T* bp = brow + X * p.C;
     for (int64_t c = 0; c < p.C; ++c) {
@@ -78,8 +80,8 @@ PM_FSD_INLINE __m512 relu16(__m512 x) {
 template <typename T>
 PM_FSD_TARGET void row_avx512(const Params& p, const T* cmap, const T* brow, T* orow, int64_t Y) {
   const int64_t ay = (Y + 1) / p.s, qy = (Y + 1) % p.s, HW = p.H * p.W, CS = p.s * p.s * p.C;
-  for (int64_t X = 0; X < p.W; ++X) {
-    const int64_t ax = (X + 1) / p.s, qx = (X + 1) % p.s;
+  for (int64_t X = 0, ax = 1 / p.s, qx = 1 % p.s; X < p.W; ++X, qx = qx + 1 == p.s ? 0 : qx + 1,
+               ax += qx == 0) {
     const T* cp = cmap + (ay * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
     const T* bp = brow + X * p.C;
     __m512 acc[kMaxVecK];
