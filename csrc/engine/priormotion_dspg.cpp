@@ -20,10 +20,11 @@ namespace priormotion::engine::pm_detail {
 namespace {
 constexpr int64_t kUp = 4;  // the latent grid is 1/4 of the BEV grid
 // Hidden maps per batched FSD corner conv (fp16 corners: 4.3 MB a map). CUDA: all 20 steps of a
-// batch-1 frame in one call (~86 MB). CPU: one step at a time (one map alive): there fsd_decode is
-// bound by its arithmetic, not by re-reading the base (2 threads, bf16: 1.10 ms a step one step a
-// pass, 1.08 twenty; fp32 1.26 and 1.37; cpu-2core.md, session 9). $PRIORMOTION_FSD_CORNER_MAPS
-// (read once, > 0) replaces both, for measurements.
+// batch-1 frame in one call (~86 MB). CPU: one step at a time (one map alive): there one pass
+// over 20 steps was slower than 20 one-step passes (2 threads, the kernel bench's fsd_decode case:
+// 22.9-24.7 against 21.7-22.9 ms bf16, 29.6-31.7 against 25.3-28.6 fp32, two runs; cpu-2core.md,
+// session 9).
+// $PRIORMOTION_FSD_CORNER_MAPS (read once, > 0) replaces both, for measurements.
 constexpr int64_t kCornerMapsCuda = 20, kCornerMapsCpu = 1;
 int64_t corner_maps(bool cuda) {
   static const int64_t fixed = [] {

@@ -48,7 +48,8 @@ void row_scalar(const Params& p, const T* cmap, const T* brow, T* orow, int64_t 
   const int64_t ay = (Y + 1) / p.s, qy = (Y + 1) % p.s, HW = p.H * p.W, CS = p.s * p.s * p.C;
   std::vector<float> v(p.C);
   // (ax, qx) = divmod(X + 1, s), stepped: a 64-bit division per pixel was a quarter of the
-  // pixel's time (1 thread, cache-resident maps: 19 -> 14-15 ns a pixel; cpu-2core.md, session 9).
+  // pixel's time where the maps are cached (1 thread: 19 -> 14-15 ns a pixel); at the frame's
+  // shapes the memory traffic hides it (cpu-2core.md, session 9).
   for (int64_t X = 0, ax = 1 / p.s, qx = 1 % p.s; X < p.W; ++X, qx = qx + 1 == p.s ? 0 : qx + 1,
                ax += qx == 0) {
     const T* cp = cmap + (ay * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
