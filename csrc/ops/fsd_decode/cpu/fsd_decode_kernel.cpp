@@ -5,7 +5,8 @@
 //   out[k] = bias[k] + sum_c weight[k, c] * v[c]
 // Both inputs are read channels-last, so a pixel's C values are one contiguous run (the phase
 // blocks are ordered (qy, qx, c) for exactly this). fp32 math for every dtype; the output is
-// (B, K, H, W) contiguous in the input dtype. at::parallel_for over output rows.
+// (B, K, H, W) contiguous in the input dtype. AVX-512: at::parallel_for over anchor rows
+// (anchor_row_avx512); otherwise over output rows.
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
@@ -41,8 +42,11 @@ template <typename T>
 void row_scalar(const Params& p, const T* corners, const T* base, T* out, int64_t b, int64_t Y) {
   const int64_t ay = (Y + 1) / p.s, qy = (Y + 1) % p.s, HW = p.H * p.W, CS = p.s * p.s * p.C;
   std::vector<float> v(p.C);
-  for (int64_t X = 0; X < p.W; ++X) {
-    const int64_t ax = (X + 1) / p.s, qx = (X + 1) % p.s;
+  // (ax, qx) = divmod(X + 1, s), stepped: a 64-bit division per pixel was a quarter of the
+  // pixel's time where the maps are cached (1 thread: 19 -> 14-15 ns a pixel); at the frame's
+  // shapes the memory traffic hides it (cpu-2core.md, session 9).
+  for (int64_t X = 0, ax = 1 / p.s, qx = 1 % p.s; X < p.W; ++X, qx = qx + 1 == p.s ? 0 : qx + 1,
+               ax += qx == 0) {
     const T* cp = corners + ((b * p.h1 + ay) * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
     const T* bp = base + ((b * p.H + Y) * p.W + X) * p.C;
     for (int64_t c = 0; c < p.C; ++c) {
@@ -69,25 +73,41 @@ PM_FSD_INLINE __m512 relu16(__m512 x) {
                               _mm512_max_ps(x, _mm512_setzero_ps()), x);
 }
 
+// All output pixels of one anchor row ay of sample b (rows Y with (Y + 1) / s == ay, at most s of
+// them), anchor by anchor: each anchor's s*s*C corner block (1 KB at FSD's shapes) is read once,
+// whole and in order, so the corner map streams through the cache front to back instead of being
+// read in 256-byte pieces at a 1 KB stride by s separate row passes (2 threads, 20 different maps
+// as in a frame: 1.15-1.54 -> 1.10-1.31 ms a step in bf16, 1.18-1.44 -> 1.03-1.21 in fp32;
+// cpu-2core.md, session 9). Per pixel the arithmetic of the row pass it replaced: 16-lane fp32
+// partial sums over c, then _mm512_reduce_add_ps and the bias (row_scalar sums in c order
+// instead: equal within rounding).
 template <typename T>
-PM_FSD_TARGET void row_avx512(const Params& p, const T* corners, const T* base, T* out,
-                              int64_t b, int64_t Y) {
-  const int64_t ay = (Y + 1) / p.s, qy = (Y + 1) % p.s, HW = p.H * p.W, CS = p.s * p.s * p.C;
-  for (int64_t X = 0; X < p.W; ++X) {
-    const int64_t ax = (X + 1) / p.s, qx = (X + 1) % p.s;
-    const T* cp = corners + ((b * p.h1 + ay) * p.w1 + ax) * CS + (qy * p.s + qx) * p.C;
-    const T* bp = base + ((b * p.H + Y) * p.W + X) * p.C;
-    __m512 acc[kMaxVecK];
-    for (int64_t k = 0; k < p.K; ++k) acc[k] = _mm512_setzero_ps();
-    for (int64_t c = 0; c < p.C; c += 16) {
-      const __mmask16 m = p.C - c >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << (p.C - c)) - 1);
-      const __m512 v = relu16(_mm512_add_ps(load16(cp + c, m), load16(bp + c, m)));
-      for (int64_t k = 0; k < p.K; ++k)
-        acc[k] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, p.wt + k * p.C + c), v, acc[k]);
+PM_FSD_TARGET void anchor_row_avx512(const Params& p, const T* corners, const T* base, T* out,
+                                     int64_t b, int64_t ay) {
+  const int64_t HW = p.H * p.W, CS = p.s * p.s * p.C;
+  const int64_t ylo = std::max<int64_t>(0, p.s * ay - 1), yhi = std::min(p.H, p.s * ay + p.s - 1);
+  for (int64_t ax = 0; ax < p.w1; ++ax) {
+    const int64_t xlo = std::max<int64_t>(0, p.s * ax - 1), xhi = std::min(p.W, p.s * ax + p.s - 1);
+    const T* block = corners + ((b * p.h1 + ay) * p.w1 + ax) * CS;
+    for (int64_t Y = ylo; Y < yhi; ++Y) {
+      const int64_t qy = Y + 1 - p.s * ay;
+      for (int64_t X = xlo; X < xhi; ++X) {
+        const int64_t qx = X + 1 - p.s * ax;
+        const T* cp = block + (qy * p.s + qx) * p.C;
+        const T* bp = base + ((b * p.H + Y) * p.W + X) * p.C;
+        __m512 acc[kMaxVecK];
+        for (int64_t k = 0; k < p.K; ++k) acc[k] = _mm512_setzero_ps();
+        for (int64_t c = 0; c < p.C; c += 16) {
+          const __mmask16 m = p.C - c >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << (p.C - c)) - 1);
+          const __m512 v = relu16(_mm512_add_ps(load16(cp + c, m), load16(bp + c, m)));
+          for (int64_t k = 0; k < p.K; ++k)
+            acc[k] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, p.wt + k * p.C + c), v, acc[k]);
+        }
+        for (int64_t k = 0; k < p.K; ++k)
+          out[(b * p.K + k) * HW + Y * p.W + X] =
+              static_cast<T>(p.bias[k] + _mm512_reduce_add_ps(acc[k]));
+      }
     }
-    for (int64_t k = 0; k < p.K; ++k)
-      out[(b * p.K + k) * HW + Y * p.W + X] =
-          static_cast<T>(p.bias[k] + _mm512_reduce_add_ps(acc[k]));
   }
 }
 
@@ -99,17 +119,16 @@ void run(const Params& p, const T* corners, const T* base, T* out) {
 #ifdef PM_FSD_X86
   vec = avx512::supported() && p.K <= kMaxVecK;
 #endif
-  at::parallel_for(0, p.B * p.H, 4, [&](int64_t begin, int64_t end) {
-    for (int64_t row = begin; row < end; ++row) {
-      const int64_t b = row / p.H, Y = row % p.H;
 #ifdef PM_FSD_X86
-      if (vec) {
-        row_avx512(p, corners, base, out, b, Y);
-        continue;
-      }
+  if (vec) {
+    at::parallel_for(0, p.B * p.h1, 1, [&](int64_t begin, int64_t end) {
+      for (int64_t g = begin; g < end; ++g) anchor_row_avx512(p, corners, base, out, g / p.h1, g % p.h1);
+    });
+    return;
+  }
 #endif
-      row_scalar(p, corners, base, out, b, Y);
-    }
+  at::parallel_for(0, p.B * p.H, 4, [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) row_scalar(p, corners, base, out, row / p.H, row % p.H);
   });
 }
 
