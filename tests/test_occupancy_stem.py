@@ -56,27 +56,6 @@ def test_fused_equals_the_two_layers(dtype):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
-@pytest.mark.parametrize("b, t, h, w, z", [
-    (1, 5, 64, 96, 13),   # MotionNet's bins: rows start off 4-byte words
-    (2, 3, 21, 44, 13),   # partial tiles; 21*44*13 % 4 == 0: prefetched
-    (1, 2, 21, 45, 13),   # 21*45*13 % 4 != 0: the global-load path either way
-    (1, 3, 40, 40, 16),   # 16 bins: the widest mask
-    (1, 1, 3, 4, 5),      # smaller than one tile
-])
-def test_fused_prefetch_equals_global_masks(monkeypatch, dtype, b, t, h, w, z):
-    """The masks built from the prefetched (cp.async) cell rows are the global loads' masks: the
-    same bits ($PRIORMOTION_STEM_PREFETCH=0 forces the global-load kernel)."""
-    bev, w1, b1, w2, b2 = (x.cuda() for x in _case(b, t, h, w, z, 32, 32, 0.2, seed=6))
-    fast = occupancy_stem(bev, w1, b1, w2, b2, dtype, backend="native")
-    monkeypatch.setenv("PRIORMOTION_STEM_PREFETCH", "0")
-    slow = occupancy_stem(bev, w1, b1, w2, b2, dtype, backend="native")
-    assert torch.equal(fast.view(torch.int16), slow.view(torch.int16))
-    assert _err(fast, occupancy_stem_reference(bev.cpu(), w1.cpu(), b1.cpu(), w2.cpu(), b2.cpu(),
-                                               dtype)) <= TOL[dtype]
-
-
-@pytest.mark.cuda
 def test_fused_no_bias_nan_and_uint8():
     """No biases; a NaN weight gives NaN exactly where it is read (the ReLU keeps NaN); uint8
     values > 1 count as occupied."""

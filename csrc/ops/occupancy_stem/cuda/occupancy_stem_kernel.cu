@@ -4,12 +4,7 @@
 //
 // A CTA loops over 16 x 16 output tiles of one frame (persistent: the weights are staged once):
 //   1. the 16-bit height mask of each of the tile's (16+4)^2 cells (the bytes of a grid row are
-//      contiguous, so the loads coalesce). Prefetched: the raw bytes of the next tile's 20 cell
-//      rows are copied to shared memory with cp.async while this tile runs its tensor-core phase,
-//      so the masks are built from shared memory instead of waiting on DRAM latency at the start
-//      of every tile (ncu, session 8: long-scoreboard stalls, 3-4 tiles a CTA in sequence). Where
-//      the grid's frames are not whole 4-byte words (H*W*Z % 4 != 0) or
-//      $PRIORMOTION_STEM_PREFETCH=0, the masks are loaded from global memory as before;
+//      contiguous, so the loads coalesce);
 //   2. x1 = conv_pre_1 on the (16+2)^2 halo pixels, exactly as occupancy_conv (bias, then the set
 //      voxels' weights tap-major and bin-ascending, fp32, ReLU, one rounding to T), zero outside
 //      the image (conv_pre_2's padding), into shared memory [pixel][32 + 8] (the +8: the 8 rows an
@@ -30,10 +25,6 @@
 #include <cuda_fp16.h>
 #include <torch/library.h>
 
-#include <cstdint>
-#include <cstdlib>
-#include <string>
-#include <type_traits>
 
 #include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
@@ -63,79 +54,38 @@ struct Geometry {
 };
 
 // Shared memory, in bytes from the start (all offsets 16-byte aligned).
-// 4-byte words of one prefetched cell row: the row's kCells * Z bytes from a word boundary (up to
-// 3 bytes before) to the next one.
-__host__ __device__ constexpr int raw_row_words(int Z) { return (kCells * Z + 3 + 3) / 4; }
-
 struct Layout {
-  int table, b1, b2, w2, x1, mask, raw, total;
-  __host__ __device__ explicit Layout(int Z, bool prefetch) {
+  int table, b1, b2, w2, x1, mask, total;
+  __host__ __device__ explicit Layout(int Z) {
     table = 0;                                   // float [9][Z][kC]
     b1 = table + 9 * Z * kC * 4;                 // float [kC]
     b2 = b1 + kC * 4;                            // float [kC]
     w2 = b2 + kC * 4;                            // T [kC][kKS]
     x1 = w2 + kC * kKS * 2;                      // T [kHalo * kHalo][kXS]; reused for the output
     mask = x1 + kHalo * kHalo * kXS * 2;         // uint16 [kCells * kCells]
-    raw = (mask + kCells * kCells * 2 + 15) / 16 * 16;  // uint32 [kCells][raw_row_words(Z)]
-    total = raw + (prefetch ? kCells * raw_row_words(Z) * 4 : 0);
+    total = (mask + kCells * kCells * 2 + 15) / 16 * 16;
   }
 };
 
 
-
-__device__ __forceinline__ void cp_async4(uint32_t* smem_dst, const uint32_t* gmem_src) {
-  const auto dst = static_cast<uint32_t>(__cvta_generic_to_shared(smem_dst));
-  asm volatile("cp.async.ca.shared.global [%0], [%1], 4;\n" ::"r"(dst), "l"(gmem_src));
-}
-__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
-__device__ __forceinline__ void cp_async_wait_all() { asm volatile("cp.async.wait_all;\n" ::: "memory"); }
-
-// The in-image column range of a tile's cell rows: x in [x0 - 2, x0 + kTile + 2) clipped.
-struct CellSpan {
-  int lo, hi;
-  __device__ CellSpan(int x0, int W) : lo(max(0, x0 - 2)), hi(min(W, x0 + kTile + 2)) {}
-};
-
-// Issues the copies of the raw bytes of tile (y0, x0)'s cell rows (in-image rows and columns only)
-// into s_raw[r][word]: row r's bytes from the word boundary at or below its first byte. The frame
-// must start on a word boundary, hold whole words (H*W*Z % 4 == 0, so the last word of a row never
-// passes the grid's end) and fewer than 2^31 bytes (32-bit offsets).
-__device__ __forceinline__ void prefetch_cells(const uint8_t* frame, int y0, int x0,
-                                               const Geometry& g, uint32_t* s_raw, int tid) {
-  const int words = raw_row_words(g.Z);
-  const CellSpan span(x0, g.W);
-  if (span.lo >= span.hi) return;
-  const uint32_t* src = reinterpret_cast<const uint32_t*>(frame);
-  #pragma unroll 1
-  for (int i = tid; i < kCells * words; i += kThreads) {
-    const int r = i / words, w = i - r * words, y = y0 - 2 + r;
-    if (y < 0 || y >= g.H) continue;
-    const uint32_t first = (static_cast<uint32_t>(y) * g.W + span.lo) * g.Z;  // bytes in the frame
-    const uint32_t end = first + static_cast<uint32_t>(span.hi - span.lo) * g.Z;
-    if (first / 4 + w < (end + 3) / 4) cp_async4(s_raw + i, src + first / 4 + w);
-  }
-}
 
 // w1 (32, Z, 3, 3) float32 contiguous; w2 (32, 3, 3, 32) = GEMM rows [n][tap*32 + cin] in T (the
 // (32, 32, 3, 3) weight channels-last), 16-byte aligned; b1, b2: (32,) float32 or nullptr. Each
 // CTA lays them out in shared memory (b2 rounded to T) once, so a call launches nothing but this
 // kernel (the engines replay it in a CUDA graph).
-// At most 85 registers a thread, so 3 CTAs fit an SM as their shared memory allows (uncapped, the
-// prefetching variant took 95-116 and would fit 2; capped it takes 79 and spills nothing).
-template <typename T, bool kPrefetch>  // __half or __nv_bfloat16
-__global__ void __launch_bounds__(kThreads, 3)
+template <typename T>  // __half or __nv_bfloat16
+__global__ void __launch_bounds__(kThreads)
     occupancy_stem_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ w1,
                           const float* __restrict__ b1, const T* __restrict__ w2,
                           const float* __restrict__ b2, T* __restrict__ out, Geometry g) {
   extern __shared__ __align__(16) unsigned char smem[];
-  const Layout L(g.Z, kPrefetch);
+  const Layout L(g.Z);
   float* s_table = reinterpret_cast<float*>(smem + L.table);
   float* s_b1 = reinterpret_cast<float*>(smem + L.b1);
   float* s_b2 = reinterpret_cast<float*>(smem + L.b2);
   T* s_w2 = reinterpret_cast<T*>(smem + L.w2);
   T* s_x1 = reinterpret_cast<T*>(smem + L.x1);
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(smem + L.mask);
-  uint32_t* s_raw = reinterpret_cast<uint32_t*>(smem + L.raw);
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
 
   // w1[c][z][tap] -> [(tap*Z + z)*C + c], in the table's order: consecutive threads store
@@ -159,54 +109,23 @@ __global__ void __launch_bounds__(kThreads, 3)
   }
 
   const int tiles = g.frames * g.tiles_y * g.tiles_x;
-  const auto origin = [&](int tile, int& y0, int& x0) {  // -> the tile's frame
-    const int f = tile / (g.tiles_y * g.tiles_x), rem = tile % (g.tiles_y * g.tiles_x);
-    y0 = (rem / g.tiles_x) * kTile;
-    x0 = (rem % g.tiles_x) * kTile;
-    return bev + static_cast<int64_t>(f) * g.H * g.W * g.Z;
-  };
-  if constexpr (kPrefetch) {
-    if (blockIdx.x < tiles) {
-      int y0, x0;
-      const uint8_t* frame = origin(blockIdx.x, y0, x0);
-      prefetch_cells(frame, y0, x0, g, s_raw, tid);
-    }
-    cp_async_commit();
-  }
   for (int tile = blockIdx.x; tile < tiles; tile += gridDim.x) {
-    int y0, x0;
-    const uint8_t* frame = origin(tile, y0, x0);
-    const int f = tile / (g.tiles_y * g.tiles_x);
-    if constexpr (kPrefetch) cp_async_wait_all();  // this thread's copies of this tile's cells
+    const int f = tile / (g.tiles_y * g.tiles_x), rem = tile % (g.tiles_y * g.tiles_x);
+    const int y0 = (rem / g.tiles_x) * kTile, x0 = (rem % g.tiles_x) * kTile;
+    const uint8_t* frame = bev + static_cast<int64_t>(f) * g.H * g.W * g.Z;
     __syncthreads();  // the weights are staged; the previous tile's x1 and output are consumed
     // 1. masks of cells (y0 - 2 + r, x0 - 2 + c)
-    if constexpr (kPrefetch) {
-      const CellSpan span(x0, g.W);
-      #pragma unroll 1
-      for (int i = tid; i < kCells * kCells; i += kThreads) {
-        const int r = i / kCells, y = y0 - 2 + r, x = x0 - 2 + i % kCells;
-        uint32_t m = 0;
-        if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
-          const uint32_t first = (static_cast<uint32_t>(y) * g.W + span.lo) * g.Z;
-          const uint8_t* cell = reinterpret_cast<const uint8_t*>(s_raw + r * raw_row_words(g.Z)) +
-                                first % 4 + (x - span.lo) * g.Z;
-          for (int z = 0; z < g.Z; ++z) m |= uint32_t(cell[z] != 0) << z;
-        }
-        s_mask[i] = static_cast<uint16_t>(m);
+    #pragma unroll 4  // several loads in flight: each iteration waits on its global load
+    for (int i = tid; i < kCells * kCells; i += kThreads) {
+      const int y = y0 - 2 + i / kCells, x = x0 - 2 + i % kCells;
+      uint32_t m = 0;
+      if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
+        const uint8_t* cell = frame + (static_cast<int64_t>(y) * g.W + x) * g.Z;
+        #pragma unroll  // the (up to 16) byte loads issued together, not one latency each
+        for (int z = 0; z < kMaxBins; ++z)
+          if (z < g.Z) m |= uint32_t(cell[z] != 0) << z;
       }
-    } else {
-      #pragma unroll 4  // several loads in flight: each iteration waits on its global load
-      for (int i = tid; i < kCells * kCells; i += kThreads) {
-        const int y = y0 - 2 + i / kCells, x = x0 - 2 + i % kCells;
-        uint32_t m = 0;
-        if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
-          const uint8_t* cell = frame + (static_cast<int64_t>(y) * g.W + x) * g.Z;
-          #pragma unroll  // the (up to 16) byte loads issued together, not one latency each
-          for (int z = 0; z < kMaxBins; ++z)
-            if (z < g.Z) m |= uint32_t(cell[z] != 0) << z;
-        }
-        s_mask[i] = static_cast<uint16_t>(m);
-      }
+      s_mask[i] = static_cast<uint16_t>(m);
     }
     __syncthreads();
     // 2. x1 at halo pixels (y0 - 1 + r, x0 - 1 + c), 8 channels per item
@@ -237,15 +156,7 @@ __global__ void __launch_bounds__(kThreads, 3)
       }
       *reinterpret_cast<uint4*>(s_x1 + p * kXS + c0) = packed;
     }
-    __syncthreads();  // the masks are consumed (and the raw rows, read before the last barrier)
-    if constexpr (kPrefetch) {  // the next tile's cells arrive while this one multiplies
-      if (tile + static_cast<int>(gridDim.x) < tiles) {
-        int ny0, nx0;
-        const uint8_t* next = origin(tile + gridDim.x, ny0, nx0);
-        prefetch_cells(next, ny0, nx0, g, s_raw, tid);
-      }
-      cp_async_commit();
-    }
+    __syncthreads();
     // 3. this warp's tile rows 2w and 2w + 1: acc[m][n] = rows of 16 pixels x 8 channels
     float acc[2][4][4] = {};
     const int a_row = lane % 8 + 8 * ((lane / 8) % 2), a_k = 8 * (lane / 16);  // ldmatrix roles
@@ -314,30 +225,17 @@ void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at:
   const int H = static_cast<int>(bev.size(2)), W = static_cast<int>(bev.size(3));
   Geometry g{static_cast<int>(bev.size(0) * bev.size(1)), H, W, static_cast<int>(bev.size(4)),
              (W + kTile - 1) / kTile, (H + kTile - 1) / kTile};
-  // The prefetch reads whole 4-byte words of each frame at 32-bit offsets: the grid must start on a
-  // word and each frame hold whole words, fewer than 2^31 bytes.
-  const char* env = std::getenv("PRIORMOTION_STEM_PREFETCH");
-  const bool prefetch = reinterpret_cast<uintptr_t>(bev.const_data_ptr()) % 4 == 0 &&
-                        (int64_t{H} * W * g.Z) % 4 == 0 && int64_t{H} * W * g.Z < (int64_t{1} << 31) &&
-                        !(env && std::string(env) == "0");
-  const auto run = [&](auto prefetch_tag) {
-    constexpr bool kPrefetch = decltype(prefetch_tag)::value;
-    const Layout L(g.Z, kPrefetch);
-    const void* kernel = reinterpret_cast<const void*>(occupancy_stem_kernel<T, kPrefetch>);
-    const int dev = bev.device().index();
-    cuda_launch::allow_dynamic_shared_memory(kernel, Layout(kMaxBins, kPrefetch).total, dev);
-    const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, L.total, dev,
-                                                      int64_t(g.frames) * g.tiles_x * g.tiles_y);
-    occupancy_stem_kernel<T, kPrefetch><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
-        reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
-        cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()),
-        cuda_launch::ptr_or_null(b2), reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  };
-  if (prefetch)
-    run(std::true_type{});
-  else
-    run(std::false_type{});
+  const Layout L(g.Z);
+  const void* kernel = reinterpret_cast<const void*>(occupancy_stem_kernel<T>);
+  const int dev = bev.device().index();
+  cuda_launch::allow_dynamic_shared_memory(kernel, Layout(kMaxBins).total, dev);
+  const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, L.total, dev,
+                                                    int64_t(g.frames) * g.tiles_x * g.tiles_y);
+  occupancy_stem_kernel<T><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
+      reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
+      cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), cuda_launch::ptr_or_null(b2),
+      reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
 at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1_in,
