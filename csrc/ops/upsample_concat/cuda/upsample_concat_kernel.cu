@@ -79,24 +79,13 @@ __global__ void upsample_concat_vec_kernel(const T* __restrict__ low, const T* _
     float m[N];
 #pragma unroll
     for (int j = 0; j < N; ++j) m[j] = static_cast<float>(fe[j]);
-    // The frames' loads issued together, kBatch at a time, then reduced in frame order (the
-    // same bits as one at a time): in the profile of session 8 the last decoder level's call,
-    // 5 frames of 32 channels at 256 x 256, ran at 60% of DRAM bandwidth.
-    constexpr int kBatch = 4;
-    for (int t0 = 1; t0 < frames; t0 += kBatch) {
-      uint4 nv[kBatch];
+    for (int t = 1; t < frames; ++t) {
+      const uint4 nv = __ldg(src + t * (frame_stride / N));
+      const T* ne = reinterpret_cast<const T*>(&nv);
 #pragma unroll
-      for (int k = 0; k < kBatch; ++k)
-        if (t0 + k < frames) nv[k] = __ldg(src + (t0 + k) * (frame_stride / N));
-#pragma unroll
-      for (int k = 0; k < kBatch; ++k) {
-        if (t0 + k >= frames) break;
-        const T* ne = reinterpret_cast<const T*>(&nv[k]);
-#pragma unroll
-        for (int j = 0; j < N; ++j) {
-          const float val = static_cast<float>(ne[j]);
-          m[j] = (m[j] != m[j] || m[j] > val) ? m[j] : val;  // torch.amax: NaN wins
-        }
+      for (int j = 0; j < N; ++j) {
+        const float val = static_cast<float>(ne[j]);
+        m[j] = (m[j] != m[j] || m[j] > val) ? m[j] : val;  // torch.amax: NaN wins
       }
     }
     uint4 o;
