@@ -126,8 +126,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   // The corner conv of many steps in one library call (step by step it was 20 convs of a 64 x 64
   // map each, too small to fill a GPU): the rollout buffer viewed as (Tf * B, hid, h, w)
   // channels-last (no copy), whole steps per call, at most corner_maps() maps alive at once; then
-  // one fsd_decode over those steps' corners, viewed (B, steps, ...) in place: the base is read
-  // once per pixel for all of them and the output is (B, steps, 2, H, W) already.
+  // one fsd_decode over those steps' corners, viewed (B, steps, ...) in place: on CUDA one launch
+  // (it was one per step, then a stack), and the output is (B, steps, 2, H, W) already.
   const int64_t bsz = hs.size(0), steps = cfg_.out_seq_len;
   const at::Tensor maps = hs.transpose(0, 1).flatten(0, 1);
   const int64_t per_call = std::max<int64_t>(1, corner_maps(features.is_cuda()) / bsz);

@@ -41,8 +41,8 @@ class FrozenFSD:
             base = self.base(features.to(self.dtype), relu=False)
             out = torch.empty((b, steps, self.w2.shape[0], *features.shape[2:]), dtype=self.dtype,
                               device=features.device)
-            # As the engine: on CUDA up to 20 maps per corner conv and per fsd_decode pass (the
-            # base read once per pass, one launch); on the CPU step by step (one map alive).
+            # As the engine: on CUDA up to 20 maps per corner conv and per fsd_decode call (one
+            # launch); on the CPU step by step (one map alive).
             per = max(1, 20 // max(b, 1)) if features.is_cuda else 1
             for t0 in range(0, steps, per):
                 n = min(per, steps - t0)

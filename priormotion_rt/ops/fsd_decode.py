@@ -11,8 +11,8 @@ than the full-resolution conv). The op then picks each pixel's phase, adds ``bas
 step-invariant half of the convolution), applies ReLU and the 1x1 convolution, in one pass.
 
 corners (B, s*s*C, h+1, w+1)   phase blocks ordered (qy, qx, c); anchor a = (Y+1) // s, q = (Y+1) % s
-        or (B, T, s*s*C, h+1, w+1): T steps over the same base in one pass (the base is read once
-        per pixel instead of once per step, one launch instead of T)
+        or (B, T, s*s*C, h+1, w+1): T steps over the same base in one call (on CUDA one launch
+        instead of T, each thread's pixel of base read once for its group of steps)
 base    (B, C, h*s, w*s)       same dtype (float32/bfloat16/float16)
 weight  (K, C), bias (K,)      float32 or the input dtype
 -> (B, K, h*s, w*s), or (B, T, K, h*s, w*s) for T steps, contiguous, input dtype; fp32 math. ReLU
