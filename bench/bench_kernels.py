@@ -8,6 +8,8 @@
 Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attention / _sgru_step):
   voxel_scatter       5 nuScenes sweeps (~140k points) -> (5, 13, 256, 256) "frames" grid of the
                       dtype (fp16 = the model input), zero-fill included
+  voxel_cells         the same sweeps -> one int32 / int64 offset a point into that grid (its
+                      dtype is the index dtype: --dtypes int32,int64; both where none is asked)
   tsa, ssa_shift0/4,  window attention, 4 heads of 16; SDPA rows include the split/partition/roll/
   pca                 merge (the SSA float mask, bias + shift, is built once outside the timing)
   sgru_step           one SGRU step, B=1, hid 64, 64 x 64 (eager: the faster memory format)
@@ -50,8 +52,8 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(REPO), str(REPO / "bench")]
-from kernel_cases import (CASES, DEFAULT_DTYPES, DTYPES, NAMES, Case, case_dtypes,  # noqa: E402,F401
-                          Unavailable, _raise, build, impl_names)
+from kernel_cases import (CASES, DEFAULT_DTYPES, DTYPES, INDEX_DTYPES, NAMES,  # noqa: E402,F401
+                          Case, Unavailable, _raise, build, case_dtypes, impl_names)
 
 from priormotion_rt import kernel_report as KR  # noqa: E402
 from priormotion_rt.benchmark import environment, summarize  # noqa: E402
@@ -266,8 +268,8 @@ def run(threads: int = 2, repeats: int | None = None, quick: bool = False, devic
     dtypes = [d.strip() for d in dtypes.split(",")] if isinstance(dtypes, str) else \
         list(dtypes or DEFAULT_DTYPES[dev.type])
     for d in dtypes:
-        if d not in DTYPES:
-            raise ValueError(f"dtype must be one of {tuple(DTYPES)}, got {d!r}")
+        if d not in DTYPES and d not in INDEX_DTYPES:
+            raise ValueError(f"dtype must be one of {(*DTYPES, *INDEX_DTYPES)}, got {d!r}")
     keys = select(ops)
     st = settings(device, repeats, quick, l2, compile_mode)
     if graphs and dev.type != "cuda":
@@ -345,7 +347,7 @@ def _run_isolated(keys, dtypes, threads, quick, device, st, graphs, case_timeout
                         rows += [KR.record(NAMES[key], "all", torch.device(device).type, dt,
                                            None, 0, 0, None, reason=f"isolated run {why}",
                                            config=key)
-                                 for dt in dtypes if dt not in done]
+                                 for dt in case_dtypes(key, dtypes) if dt not in done]
                     if on_rows:
                         on_rows(rows)
     finally:
@@ -371,7 +373,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--dtypes", help="comma list of fp16,bf16,fp32 (default: all three on CUDA, "
-                                     "fp32,bf16 on CPU)")
+                                     "fp32,bf16 on CPU) and int32,int64 (voxel_cells' index "
+                                     "dtype; default: both)")
     ap.add_argument("--ops", help=f"comma list (prefixes work) of {', '.join(CASES)}")
     ap.add_argument("--repeats", type=int, help="timed runs per row (default 100; >= 100 on CUDA)")
     ap.add_argument("--quick", action="store_true", help="50 runs (CPU) and no torch.compile")

@@ -29,12 +29,15 @@ from priormotion_rt.ops import (fsd_decode, fsd_decode_reference, layer_norm_row
                                 occupancy_stem,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
-                                upsample_concat_reference, voxel_scatter, voxel_scatter_reference)
+                                upsample_concat_reference, voxel_cells, voxel_cells_reference,
+                                voxel_scatter, voxel_scatter_reference)
 from priormotion_rt.ops.voxel_scatter import output_shape  # noqa: E402
 
 DTYPES = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
+INDEX_DTYPES = {"int32": torch.int32, "int64": torch.int64}  # voxel_cells' dtype: its offsets'
 DEFAULT_DTYPES = {"cuda": ("fp16", "bf16", "fp32"), "cpu": ("fp32", "bf16")}
-NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
+NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
+         "tsa": "window_attention.tsa",
          "ssa_shift0": "window_attention.ssa", "ssa_shift4": "window_attention.ssa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
@@ -42,7 +45,8 @@ NAMES = {"voxel_scatter": "voxel_scatter", "tsa": "window_attention.tsa",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
          "motion_heads": "motion_heads", "fsd_decode": "fsd_decode"}
 CASES = tuple(NAMES)
-CASE_DTYPES = {"lstm_final_state": ("fp32",)}  # ops with fewer dtypes than the suite's
+CASE_DTYPES = {"lstm_final_state": ("fp32",),  # ops with fewer dtypes than the suite's
+               "voxel_cells": tuple(INDEX_DTYPES)}  # ops whose dtype is an index dtype
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
 
 
@@ -67,8 +71,14 @@ class Case:
 
 
 def case_dtypes(key: str, dtypes) -> tuple[str, ...]:
-    """The requested dtypes the case exists in."""
-    return tuple(d for d in dtypes if d in CASE_DTYPES.get(key, dtypes))
+    """The requested dtypes the case exists in. A case whose dtype is an index dtype (voxel_cells)
+    runs at the requested int32 / int64, or at all of its own where none was requested (the float
+    dtypes of the other cases say nothing about it)."""
+    own = CASE_DTYPES.get(key, tuple(DTYPES))
+    got = tuple(d for d in dtypes if d in own)
+    if not got and all(d in INDEX_DTYPES for d in own):
+        return own
+    return got
 
 
 def impl_names(key: str) -> tuple[str, ...]:
@@ -113,6 +123,26 @@ def build_voxel_scatter(dtype: str, dev: torch.device) -> Case:
 
     return Case("voxel_scatter", f"{n} pts -> {'x'.join(map(str, shape))}", nbytes, flops,
                 (ref, (pts,)), {"ours": ours})
+
+
+def build_voxel_cells(dtype: str, dev: torch.device) -> Case:
+    """voxel_scatter's input (the same 5 sweeps, list form, "frames" grid) -> one cell offset per
+    point, of the index dtype (int32: what the CUDA engine stages to the GPU)."""
+    sweeps, src = load_sweeps()
+    pts = [torch.from_numpy(s).to(dev) for s in sweeps]
+    dt, n = INDEX_DTYPES[dtype], sum(len(s) for s in sweeps)
+    shape = output_shape(len(pts), layout="frames")
+    nbytes, flops = KR.voxel_cells_cost(n, _elem(dtype))
+
+    def ref(points):
+        return voxel_cells_reference(points, dtype=dt, layout="frames")
+
+    def ours():
+        _need_kernel("voxel_cells", dev)
+        return lambda: voxel_cells(pts, dtype=dt, layout="frames", backend="native")
+
+    return Case("voxel_cells", f"{n} pts -> {n} offsets into {'x'.join(map(str, shape))}", nbytes,
+                flops, (ref, (pts,)), {"ours": ours})
 
 
 def build_attention(key: str, dtype: str, dev: torch.device) -> Case:

@@ -8,7 +8,8 @@ Counting conventions (the same for every implementation of an op, so ratios are 
          implementation could reach.
   FLOPs  attention: 4 * (query, key) pairs * C (q k^T and P v, dense, masked pairs included);
          SGRU: 2 * MACs of the 3x3 convolutions (the gate math is < 0.1 %); voxel scatter,
-         upsample_concat and motion post-processing: 0 (memory-bound, nothing worth counting).
+         voxel cells, upsample_concat and motion post-processing: 0 (memory-bound, nothing
+         worth counting).
   floor  max(bytes / peak bandwidth, FLOPs / peak throughput of the dtype), from PEAKS.
 """
 from __future__ import annotations
@@ -24,7 +25,7 @@ PEAKS = (
     ("H100 NVL", {"gbps": 3900.0, "tflops": {"fp16": 835.0, "bf16": 835.0, "fp32": 60.0}}),
     ("H100", {"gbps": 3350.0, "tflops": {"fp16": 989.0, "bf16": 989.0, "fp32": 67.0}}),  # SXM
 )
-ELEM = {"fp16": 2, "bf16": 2, "fp32": 4, "uint8": 1}
+ELEM = {"fp16": 2, "bf16": 2, "fp32": 4, "uint8": 1, "int32": 4, "int64": 8}
 REQUIRED = ("name", "impl", "device", "dtype", "batch", "median_ms", "p90_ms")
 
 
@@ -41,6 +42,11 @@ def peaks_for(device_name: str | None) -> dict | None:
 def voxel_scatter_cost(n_points: int, out_numel: int, out_elem: int) -> tuple[int, int]:
     """x, y, z of every point (float32) read, the whole grid written (zero-fill included)."""
     return n_points * 3 * 4 + out_numel * out_elem, 0
+
+
+def voxel_cells_cost(n_points: int, index_elem: int) -> tuple[int, int]:
+    """x, y, z of every point (float32) read, one cell offset (4 or 8 bytes) per point written."""
+    return n_points * (3 * 4 + index_elem), 0
 
 
 def attention_cost(pairs: int, channels: int, read_elems: int, write_elems: int, elem: int,

@@ -137,6 +137,28 @@ def test_run_points_equals_run_frame_of_the_grid(mn_engine, device):
 
 
 @pytest.mark.parametrize("device", DEVICES)
+def test_run_points_frame_loop_bins_each_frame_into_the_graph_input(mn_engine, device):
+    """On CUDA, from the second frame on, run_points bins straight into the captured graph's input
+    buffer (no grid copy). A loop over clouds of different sizes, one with poses, gives each frame
+    run_frame's result for its own grid; grids that voxelize() returned before are never that
+    buffer, so the loop does not overwrite them."""
+    precision = "fp16" if device == "cuda" else "fp32"
+    eng = mn_engine(device, precision)
+    clouds = [_sweeps(60 + i, n=(800 * (i + 1), 300, 0, 4000 - 900 * i, 2500)) for i in range(4)]
+    tfs = [None, None, torch.from_numpy(_poses(9)), None]
+    kept = [eng.voxelize([_t(c)]) for c in clouds[:2]]
+    for c, tf in zip(clouds, tfs):
+        got = eng.run_points([_t(c)], tf)
+        grid = pm.voxelize(c, None if tf is None else tf.numpy())
+        assert torch.equal(eng.voxelize([_t(c)], tf)[0].cpu(), grid)
+        want = eng.run_frame(grid[None].bool())
+        for g, w in zip(got, want):
+            assert torch.equal(g, w)
+    for c, k in zip(clouds, kept):
+        assert torch.equal(k[0].cpu(), pm.voxelize(c))
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_priormotion_run_points_equals_run_frame_of_the_grid(device):
     if device == "cuda" and not _native._C.build_info()["with_cuda"]:
         pytest.skip("extension built without CUDA")

@@ -45,6 +45,9 @@ def test_peaks_table():
 def test_costs_at_design_shapes():
     # voxel scatter: 5 sweeps -> (5, 13, 256, 256) fp16, zero-fill included
     assert KR.voxel_scatter_cost(139912, 5 * 13 * 256 * 256, 2) == (139912 * 12 + 4259840 * 2, 0)
+    # voxel cells: the same points read, one int32 / int64 offset each written
+    assert KR.voxel_cells_cost(139912, KR.ELEM["int32"]) == (139912 * 16, 0)
+    assert KR.voxel_cells_cost(139912, KR.ELEM["int64"]) == (139912 * 20, 0)
     # TSA: 4096 sequences of 20 tokens, C = 64, bf16
     nbytes, flops = KR.attention_cost(4096 * 20 * 20, 64, 4096 * 20 * 192, 4096 * 20 * 64, 2)
     assert flops == 4 * 4096 * 400 * 64 and nbytes == 4096 * 20 * 256 * 2
@@ -53,6 +56,19 @@ def test_costs_at_design_shapes():
     rb, rf = KR.sgru_rollout_cost(1, 64, 32, 64, 64, 20, 2)
     assert rf == 20 * 905_969_664 + 2 * 4096 * 9 * 32 * 192 and rb > 20 * 4096 * 64 * 2
     assert KR.motion_postprocess_cost(1, 20, 5, 256, 256, 4)[0] == 65536 * (47 * 4 + 160 + 1)
+
+
+def test_case_dtypes():
+    """voxel_cells' dtype is its index dtype: the requested int32 / int64, else both; the float
+    cases never get an index dtype."""
+    from priormotion_rt.benchmark import load_bench
+    K = load_bench("kernel_cases")
+    assert K.case_dtypes("voxel_cells", ("fp16", "bf16", "fp32")) == ("int32", "int64")
+    assert K.case_dtypes("voxel_cells", ("fp32", "int32")) == ("int32",)
+    assert K.case_dtypes("voxel_scatter", ("fp32", "int32")) == ("fp32",)
+    assert K.case_dtypes("lstm_final_state", ("fp16", "bf16")) == ()
+    assert K.impl_names("voxel_cells") == ("ours", "torch_eager", "torch_compile")
+    assert "voxel_cells" in K.CASES and K.NAMES["voxel_cells"] == "voxel_cells"
 
 
 def test_floor():

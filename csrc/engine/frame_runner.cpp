@@ -23,6 +23,13 @@ void enter_callers_stream(std::optional<c10::StreamGuard>& guard, const EngineOp
   guard.emplace(*stream);
 }
 
+// The graphs_ key of an input.
+std::string key_of(at::IntArrayRef sizes, at::ScalarType dtype) {
+  std::ostringstream k;
+  k << sizes << " " << dtype;
+  return k.str();
+}
+
 }  // namespace
 
 void FrameRunner::to_device(at::Tensor& dst, const at::Tensor& src) {
@@ -36,14 +43,21 @@ void FrameRunner::to_device(at::Tensor& dst, const at::Tensor& src) {
 
 at::Tensor FrameRunner::voxelize(const EngineOptions& opt, const std::vector<Sweeps>& samples,
                                  const std::optional<at::Tensor>& transforms,
-                                 std::optional<c10::Stream> stream) {
+                                 std::optional<c10::Stream> stream, bool for_run) {
   for (size_t b = 0; b < samples.size(); ++b)
     TORCH_CHECK(samples[b].size() == 5, "each sample must hold 5 sweeps (oldest first), samples[",
                 b, "] holds ", samples[b].size());
   std::optional<c10::StreamGuard> on_stream;
   enter_callers_stream(on_stream, opt, stream);
   if (!points_) points_ = std::make_unique<PointStaging>();
-  return points_->voxelize(samples, transforms, opt.device);
+  at::Tensor into;  // run_points hands the grid over as bool (motionnet_engine.cpp)
+  if (for_run && opt.device.is_cuda() && opt.cuda_graph) {
+    const VoxelGrid grid;
+    const auto it = graphs_.find(
+        key_of(grid_shape(static_cast<int64_t>(samples.size()), 5, grid), at::kBool));
+    if (it != graphs_.end()) into = it->second.input;
+  }
+  return points_->voxelize(samples, transforms, opt.device, VoxelGrid{}, into);
 }
 
 Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
@@ -62,9 +76,7 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
     }
     return body(x);
   }
-  std::ostringstream k;
-  k << bev.sizes() << " " << bev.scalar_type();
-  const std::string key = k.str();
+  const std::string key = key_of(bev.sizes(), bev.scalar_type());
   auto it = graphs_.find(key);
   if (it == graphs_.end()) {
     Graphed g;
@@ -82,8 +94,8 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
                    ", one replay per frame" +
                    (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up)" : ")"));
     it = graphs_.emplace(key, std::move(g)).first;
-  } else {
-    to_device(it->second.input, bev);
+  } else if (!(bev.data_ptr() == it->second.input.data_ptr() && bev.sizes() == it->second.input.sizes())) {
+    to_device(it->second.input, bev);  // else voxelize(for_run) wrote the graph's input in place
   }
   const std::vector<at::Tensor>& o = it->second.graph->replay();
   auto out = [&](size_t i) { return copy_outputs ? o[i].clone() : o[i]; };

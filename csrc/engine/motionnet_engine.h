@@ -76,10 +76,14 @@ class FrameRunner {
   // `pipeline` names what the frame runs, for the log.
   Frame run(const EngineOptions& opt, const at::Tensor& bev, std::optional<c10::Stream> stream,
             bool copy_outputs, const Body& body, const std::string& pipeline);
-  // Raw points -> the (B, 5, 256, 256, 13) uint8 grid on the engine's device (PointStaging: one
-  // pinned pack and copy, voxel_scatter per sample), queued on the caller's stream.
+  // Raw points -> the (B, 5, 256, 256, 13) uint8 grid on the engine's device (PointStaging: host
+  // points binned on the host, one pinned copy of their cells, one mark kernel), queued on the
+  // caller's stream. for_run: the grid is only handed to run() next (run_points), so where a CUDA
+  // graph already takes this shape it is written straight into the graph's input buffer, and
+  // run() then has nothing to copy. A grid returned to a caller (voxelize) never aliases it.
   at::Tensor voxelize(const EngineOptions& opt, const std::vector<Sweeps>& samples,
-                      const std::optional<at::Tensor>& transforms, std::optional<c10::Stream> stream);
+                      const std::optional<at::Tensor>& transforms, std::optional<c10::Stream> stream,
+                      bool for_run = false);
   const std::vector<std::string>& log() const { return log_; }
 
  private:

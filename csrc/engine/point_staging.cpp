@@ -7,12 +7,15 @@
 #include <c10/util/Exception.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdlib>
 #include <cstring>
+#include <limits>
 #include <string>
 
 #include "common/check.h"
 #include "ops/ops.h"
+#include "ops/voxel_cells/voxel_cells.h"
 
 #if PRIORMOTION_WITH_CUDA
 #include <ATen/cuda/CUDAEvent.h>
@@ -105,7 +108,25 @@ constexpr int64_t kOneChunkRows = 262144;
   return rows <= kOneChunkRows ? rows : std::max<int64_t>(kOneChunkRows / 2, (rows + 7) / 8);
 }
 
+// $PRIORMOTION_STAGING (read once): "points" keeps the pack-the-points path for every frame, for
+// measurements; unset or anything else: cells where they apply.
+[[maybe_unused]] bool stage_points() {
+  static const bool yes = [] {
+    const char* v = std::getenv("PRIORMOTION_STAGING");
+    return v != nullptr && std::string(v) == "points";
+  }();
+  return yes;
+}
+
 }  // namespace
+
+std::vector<int64_t> grid_shape(int64_t B, int64_t T, const VoxelGrid& grid) {
+  std::vector<int64_t> shape{B, T};
+  for (int i = 0; i < 3; ++i)  // voxel_scatter_detail::check_inputs' D, in float64
+    shape.push_back(static_cast<int64_t>(std::ceil(grid.extents[2 * i + 1] / grid.voxel_size[i]) -
+                                         std::floor(grid.extents[2 * i] / grid.voxel_size[i])));
+  return shape;
+}
 
 #if PRIORMOTION_WITH_CUDA
 struct PointStaging::Impl {
@@ -124,7 +145,7 @@ PointStaging::PointStaging() : impl_(std::make_unique<Impl>()) {}
 
 at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
                                   const std::optional<at::Tensor>& transforms, c10::Device device,
-                                  const VoxelGrid& grid) {
+                                  const VoxelGrid& grid, const at::Tensor& into) {
   TORCH_CHECK(!samples.empty(), "samples must hold at least one sample of sweeps, got none");
   const size_t T = samples[0].size();
   TORCH_CHECK(T >= 1, "samples[0] must hold at least one sweep, got none");
@@ -161,6 +182,45 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
     return batch_grid(all);
   }
 #if PRIORMOTION_WITH_CUDA
+  c10::cuda::CUDAGuard guard(device);
+  at::cuda::CUDAStream stream = at::cuda::getCurrentCUDAStream(device.index());
+  // Every sweep on the host, the poses too: bin on the host, copy 4-byte cells (point_staging.h).
+  bool host_cells = !stage_points() && host_rows > 0 && (!tf || tf->device().is_cpu());
+  for (const Sweeps& s : samples)
+    for (const at::Tensor& p : s) host_cells = host_cells && p.device().is_cpu();
+  if (host_cells) {
+    Sweeps all;
+    for (const Sweeps& s : samples) all.insert(all.end(), s.begin(), s.end());
+    const std::optional<at::Tensor> poses =
+        tf ? std::optional<at::Tensor>(tf->flatten(0, 1)) : std::nullopt;
+    const int64_t sweeps = static_cast<int64_t>(all.size());
+    const auto g = voxel_scatter_detail::check_inputs(all, std::nullopt, sweeps, poses,
+                                                      grid.voxel_size, grid.extents, at::kByte, "bev");
+    host_cells = sweeps * g.cells - 1 <= std::numeric_limits<int32_t>::max();
+    if (host_cells) {
+      const int64_t bytes = host_rows * static_cast<int64_t>(sizeof(int32_t));
+      if (impl_->copied) impl_->copied->synchronize();  // the previous copy is done with the buffer
+      if (!impl_->pinned.defined() || impl_->pinned.numel() < bytes)
+        impl_->pinned = at::empty({bytes + bytes / 4},  // headroom: clouds vary from frame to frame
+                                  at::TensorOptions().dtype(at::kByte).pinned_memory(true));
+      void* host = impl_->pinned.data_ptr();
+      voxel_cells_detail::cells_cpu(g, all, std::nullopt, poses, at::kInt, host);
+      at::Tensor cells = at::empty({host_rows}, at::TensorOptions().dtype(at::kInt).device(device));
+      C10_CUDA_CHECK(cudaMemcpyAsync(cells.data_ptr(), host, static_cast<size_t>(bytes),
+                                     cudaMemcpyHostToDevice, stream));
+      if (!impl_->copied) impl_->copied.emplace();
+      impl_->copied->record(stream);
+      const std::vector<int64_t> shape = grid_shape(B, static_cast<int64_t>(T), grid);
+      at::Tensor out;
+      if (into.defined() && into.device() == device && into.element_size() == 1 &&
+          into.is_contiguous() && into.sizes() == at::IntArrayRef(shape))
+        out = into.view(at::kByte);
+      else
+        out = at::empty(shape, at::TensorOptions().dtype(at::kByte).device(device));
+      voxel_cells_detail::mark_cells_cuda(cells, out);
+      return out;
+    }
+  }
   // One pinned buffer: x, y, z of every host sweep (float32, packed), then the host poses (float64,
   // 16-byte aligned); copied in chunks (chunk_rows) to one device buffer; views of it are the op's
   // inputs.
@@ -168,7 +228,6 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
   const int64_t point_bytes = host_rows * 3 * static_cast<int64_t>(sizeof(float));
   const int64_t tf_offset = (point_bytes + 15) / 16 * 16;
   const int64_t bytes = tf_offset + (host_tf ? tf->numel() * static_cast<int64_t>(sizeof(double)) : 0);
-  c10::cuda::CUDAGuard guard(device);
   at::Tensor dev;
   if (bytes > 0) {
     if (impl_->copied) impl_->copied->synchronize();  // the previous copy is done with the buffer
@@ -178,7 +237,6 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
     auto* base = impl_->pinned.data_ptr<uint8_t>();
     dev = at::empty({bytes}, at::TensorOptions().dtype(at::kByte).device(device));
     auto* dst = static_cast<uint8_t*>(dev.data_ptr());
-    at::cuda::CUDAStream stream = at::cuda::getCurrentCUDAStream(device.index());
     const std::vector<Segment> segs = host_segments(samples);
     const int64_t step = chunk_rows(host_rows);
     for (int64_t lo = 0; lo < host_rows; lo += step) {  // pack a chunk, then copy it while the

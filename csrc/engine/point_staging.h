@@ -3,17 +3,24 @@
 //
 // A frame from raw points is 5 host arrays of ~30k points each (~2.8 MB as (N, 5) float32). Done
 // one array at a time from Python (convert, pin, copy, launch, per sweep) that costs ~0.7 ms on an
-// H100 host, as much as the whole MotionNet graph replay. PointStaging does it in one pass: the
-// x, y, z columns of every host sweep of every sample are packed into one reusable page-locked
-// buffer (12 bytes per point instead of the input's 16-20), the host poses after them, one
-// asynchronous host-to-device copy on the current stream, then one priormotion::voxel_scatter over
-// views of that device buffer: the B * T sweeps as frames of one grid, viewed as (B, T, ...). Nothing waits for the GPU, except that the pinned
-// buffer is reused only once the previous frame's copy out of it is done (an event; that copy is
-// the first thing the previous frame ran, so in a frame loop the wait is normally zero).
+// H100 host, as much as the whole MotionNet graph replay. PointStaging does it in one pass over the
+// host sweeps of every sample: priormotion::voxel_cells' CPU kernel bins each point on the host
+// (the same arithmetic as every voxel_scatter kernel, bit for bit) and writes its int32 cell offset
+// in the (B * T, X, Y, Z) grid, or -1, into one reusable page-locked buffer: 4 bytes a point
+// where the points themselves would be 12. Then one asynchronous host-to-device copy on the
+// current stream, and one mark kernel (voxel_cells_detail::mark_cells_cuda) that clears the grid
+// and sets its cells, straight into the engine's CUDA-graph input when the caller passes it.
+// Nothing waits for the GPU, except that the pinned buffer is reused only once the previous
+// frame's copy out of it is done (an event; that copy is the first thing the previous frame ran,
+// so in a frame loop the wait is normally zero).
 //
-// Sweeps already on the device are used in place. On the CPU: the same one voxel_scatter call.
-// Semantics are exactly pm.voxelize's with the default grid (the same op): points outside the
-// grid, and points with NaN or infinite coordinates, are dropped.
+// Otherwise (a sweep or the poses already on the device, offsets beyond int32, or
+// $PRIORMOTION_STAGING=points, kept for measurements): the x, y, z columns of the host sweeps are
+// packed into the pinned buffer (12 bytes a point, the host poses after them), copied, and binned
+// on the device by one priormotion::voxel_scatter over all B * T sweeps, device sweeps in place.
+// On the CPU: the same one voxel_scatter call. Semantics are exactly pm.voxelize's with the
+// default grid either way: points outside the grid, and points with NaN or infinite coordinates,
+// are dropped.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -34,6 +41,9 @@ struct VoxelGrid {
   std::vector<double> extents{-32.0, 32.0, -32.0, 32.0, -3.0, 2.0};
 };
 
+// (B, T, X, Y, Z) of the grid: (B, T, 256, 256, 13) for the default one.
+std::vector<int64_t> grid_shape(int64_t B, int64_t T, const VoxelGrid& grid = {});
+
 class PointStaging {
  public:
   PointStaging();
@@ -47,8 +57,11 @@ class PointStaging {
   // `device` (not checked: that would wait for the GPU; a non-finite pose drops its sweep's
   // points). Returns the (B, T, X, Y, Z) uint8 occupancy grid on `device`, written by work queued
   // on the current stream. Not thread-safe: the owning engine's mutex serialises it.
+  // into: none, or a contiguous 1-byte (B, T, X, Y, Z) tensor on `device` to write the grid into
+  // (returned, viewed as uint8) when the host-binning path runs; otherwise a fresh grid.
   at::Tensor voxelize(const std::vector<Sweeps>& samples, const std::optional<at::Tensor>& transforms,
-                      c10::Device device, const VoxelGrid& grid = {});
+                      c10::Device device, const VoxelGrid& grid = {},
+                      const at::Tensor& into = at::Tensor());
 
  private:
   struct Impl;

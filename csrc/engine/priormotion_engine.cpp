@@ -333,8 +333,9 @@ Frame PriorMotionEngine::run_points(const std::vector<Sweeps>& samples,
                                     std::optional<c10::Stream> stream, bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
   // voxel_scatter's uint8 grid holds 0/1 only: as bool it takes occupancy_conv on every device.
-  return run_frame_locked(frames_.voxelize(opt_, samples, transforms, stream).view(at::kBool),
-                          stream, copy_outputs);
+  return run_frame_locked(
+      frames_.voxelize(opt_, samples, transforms, stream, /*for_run=*/true).view(at::kBool), stream,
+      copy_outputs);
 }
 
 std::vector<std::string> PriorMotionEngine::report() {

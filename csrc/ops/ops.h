@@ -26,6 +26,15 @@ at::Tensor voxel_scatter(at::TensorList points, const std::optional<at::Tensor>&
                          at::ArrayRef<double> voxel_size, at::ArrayRef<double> extents,
                          at::ScalarType dtype, c10::string_view layout);
 
+// The sparse twin of voxel_scatter, with the same arguments except dtype (int32 or int64): for each
+// point, in order (the list's tensors concatenated, or the indexed form's rows), the flat offset of
+// the cell it marks in voxel_scatter's C-contiguous grid of the same arguments, or -1 where
+// voxel_scatter drops it. Returns (N,) of dtype; int32 is refused when offsets could exceed it.
+at::Tensor voxel_cells(at::TensorList points, const std::optional<at::Tensor>& sweep_index,
+                       int64_t num_sweeps, const std::optional<at::Tensor>& transforms,
+                       at::ArrayRef<double> voxel_size, at::ArrayRef<double> extents,
+                       at::ScalarType dtype, c10::string_view layout);
+
 // increments (B, T, 2, H, W) float32/float16/bfloat16: per-step motion; class_logits (B, C, H, W);
 // state_logits (B, 2, H, W). Returns (displacement (B, T, 2, H, W) float32: the cumulative sum
 // (accumulated in float64) zeroed where the cell is not kept, keep_mask (B, H, W) bool: state argmax

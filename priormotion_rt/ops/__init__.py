@@ -14,6 +14,7 @@ from .sgru_step import (sgru_forward, sgru_rollout, sgru_rollout_reference, sgru
                         sgru_step_reference, sgru_z_terms)
 from .upsample_concat import upsample_concat, upsample_concat_reference
 from .window_attention import window_attention_pca, window_attention_ssa, window_attention_tsa
+from .voxel_cells import voxel_cells, voxel_cells_reference
 from .voxel_scatter import (DEFAULT_EXTENTS, DEFAULT_VOXEL_SIZE, voxel_indices, voxel_scatter,
                             voxel_scatter_reference, voxelize)
 
@@ -27,4 +28,5 @@ __all__ = ["motion_heads", "motion_heads_reference", "motion_postprocess",
            "occupancy_conv_reference", "occupancy_stem", "occupancy_stem_reference", "phase_shuffle",
            "phase_shuffle_reference",
            "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",
-           "lstm_final_state", "lstm_final_state_reference"]
+           "lstm_final_state", "lstm_final_state_reference", "voxel_cells",
+           "voxel_cells_reference"]
