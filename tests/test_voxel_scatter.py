@@ -193,6 +193,22 @@ def test_awkward_points_match_numpy_official(grid):
     assert torch.equal(out[0].bool(), torch.from_numpy(numpy_official(p, vs, ex)))
 
 
+@pytest.mark.parametrize("vs,ex", [
+    ((1.0, 0.3, 2.0 ** -6), (-8.0, 8.0, -3.0, 3.0, -0.5, 0.5)),
+    ((0.7, 4.0, 0.5), (-7.0, 7.1, -40.0, 40.0, -3.0, 2.0)),
+    ((2.0 ** -12, 2.0 ** 9, 0.4), (-0.01, 0.01, -5000.0, 5000.0, -3.0, 2.0)),
+])
+def test_power_of_two_voxels_match_numpy_official(vs, ex):
+    """A power-of-two voxel size bins with an exact reciprocal multiply on the CPU (voxel_binning.h:
+    Params::inv); other axes divide. Boundaries and their float32 neighbours on every axis, on the
+    AVX2 path (and its scalar tail)."""
+    p = np.concatenate([awkward_rows(5, vs, ex), cloud(300, 5)])
+    out = voxel_scatter([torch.from_numpy(p)], voxel_size=vs, extents=ex, backend="native")
+    assert torch.equal(out[0].bool(), torch.from_numpy(numpy_official(p, vs, ex)))
+    ref = voxel_scatter_reference([torch.from_numpy(p)], voxel_size=vs, extents=ex)
+    assert torch.equal(out, ref)
+
+
 def test_boundary_cells():
     nx = lambda a, b: float(np.nextafter(F32(a), F32(b)))  # noqa: E731
     pts = torch.tensor([[nx(-32, 0), 0.0, 0.0], [nx(32, 0), 0.0, 0.0], [0.25, 0.0, nx(2, 0)],

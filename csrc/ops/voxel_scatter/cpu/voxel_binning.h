@@ -44,6 +44,11 @@ struct Segment {
 struct Params {
   float lo32[3], hi32[3];  // crop (exclusive), extents rounded to float32
   double v[3], off[3];     // voxel size; floor(min / v)
+  // 1 / v where that is exact (v a power of two): p / v and p * (1 / v) are then the correctly
+  // rounded values of the same real number, so equal bit for bit, and the multiply is ~10x cheaper
+  // than the division that dominates the pass (x and y of the default grid: v = 0.25).
+  double inv[3];
+  bool exact_inv[3];
   double dim[3];           // D_i as float64, for the range check on the float64 index
   int64_t out_st, out_s[3];
   int64_t num_sweeps;
@@ -59,6 +64,10 @@ inline Params params_of(const voxel_scatter_detail::Grid& g) {
     P.lo32[i] = g.lo32[i];
     P.hi32[i] = g.hi32[i];
     P.v[i] = g.v[i];
+    int e = 0;
+    const double inv = 1.0 / g.v[i];
+    P.exact_inv[i] = std::frexp(g.v[i], &e) == 0.5 && std::isfinite(inv) && std::frexp(inv, &e) == 0.5;
+    P.inv[i] = P.exact_inv[i] ? inv : 0.0;
     P.off[i] = g.off[i];
     P.dim[i] = static_cast<double>(g.dim[i]);
     P.out_s[i] = g.out_stride[i];
@@ -90,6 +99,11 @@ inline double floor_exact(double q) {
   return t > q ? t - 1.0 : t;
 }
 
+// float64(p) / v along axis a, IEEE-exact (Params::inv).
+inline double quotient(const Params& P, int a, float p) {
+  return P.exact_inv[a] ? static_cast<double>(p) * P.inv[a] : static_cast<double>(p) / P.v[a];
+}
+
 // Offset of one point of sweep t within its sweep's grid, or -1 when it is dropped (outside the
 // crop, NaN/Inf, or an index outside [0, D) from rounding, which the default grid never produces).
 template <bool kTransform>
@@ -106,10 +120,11 @@ inline int64_t cell_of(const Params& P, float x, float y, float z, int64_t t) {
   if (!(x > P.lo32[0] && x < P.hi32[0] && y > P.lo32[1] && y < P.hi32[1] && z > P.lo32[2] &&
         z < P.hi32[2]))
     return -1;
-  // True float64 division (not a reciprocal multiply): bit-exact with floor(p / v) in numpy/torch.
-  const double ix = floor_exact(static_cast<double>(x) / P.v[0]) - P.off[0];
-  const double iy = floor_exact(static_cast<double>(y) / P.v[1]) - P.off[1];
-  const double iz = floor_exact(static_cast<double>(z) / P.v[2]) - P.off[2];
+  // True float64 division (a reciprocal multiply only where it is exact, Params::inv): bit-exact
+  // with floor(p / v) in numpy/torch.
+  const double ix = floor_exact(quotient(P, 0, x)) - P.off[0];
+  const double iy = floor_exact(quotient(P, 1, y)) - P.off[1];
+  const double iz = floor_exact(quotient(P, 2, z)) - P.off[2];
   if (!(ix >= 0 && ix < P.dim[0] && iy >= 0 && iy < P.dim[1] && iz >= 0 && iz < P.dim[2]))
     return -1;
   return static_cast<int64_t>(ix) * P.out_s[0] + static_cast<int64_t>(iy) * P.out_s[1] +
@@ -159,8 +174,15 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
   const __m128 lox = _mm_set1_ps(P.lo32[0]), hix = _mm_set1_ps(P.hi32[0]);
   const __m128 loy = _mm_set1_ps(P.lo32[1]), hiy = _mm_set1_ps(P.hi32[1]);
   const __m128 loz = _mm_set1_ps(P.lo32[2]), hiz = _mm_set1_ps(P.hi32[2]);
-  const __m256d vx = _mm256_set1_pd(P.v[0]), vy = _mm256_set1_pd(P.v[1]),
-                vz = _mm256_set1_pd(P.v[2]);
+  // Per axis the divisor, or the exact reciprocal (Params::inv); the branch on it is uniform.
+  const __m256d vx = _mm256_set1_pd(P.exact_inv[0] ? P.inv[0] : P.v[0]);
+  const __m256d vy = _mm256_set1_pd(P.exact_inv[1] ? P.inv[1] : P.v[1]);
+  const __m256d vz = _mm256_set1_pd(P.exact_inv[2] ? P.inv[2] : P.v[2]);
+  const bool mx = P.exact_inv[0], my = P.exact_inv[1], mz = P.exact_inv[2];
+  const auto quot = [](__m256d p, __m256d d, bool mul)
+                        __attribute__((target("avx2"), always_inline)) {
+                          return mul ? _mm256_mul_pd(p, d) : _mm256_div_pd(p, d);
+                        };
   const __m256d ox = _mm256_set1_pd(P.off[0]), oy = _mm256_set1_pd(P.off[1]),
                 oz = _mm256_set1_pd(P.off[2]);
   const __m256d dx = _mm256_set1_pd(P.dim[0]), dy = _mm256_set1_pd(P.dim[1]),
@@ -225,11 +247,11 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
                    _mm_and_ps(_mm_cmpgt_ps(y, loy), _mm_cmplt_ps(y, hiy))),
         _mm_and_ps(_mm_cmpgt_ps(z, loz), _mm_cmplt_ps(z, hiz)));
     const __m256d ix =
-        _mm256_sub_pd(_mm256_floor_pd(_mm256_div_pd(_mm256_cvtps_pd(x), vx)), ox);
+        _mm256_sub_pd(_mm256_floor_pd(quot(_mm256_cvtps_pd(x), vx, mx)), ox);
     const __m256d iy =
-        _mm256_sub_pd(_mm256_floor_pd(_mm256_div_pd(_mm256_cvtps_pd(y), vy)), oy);
+        _mm256_sub_pd(_mm256_floor_pd(quot(_mm256_cvtps_pd(y), vy, my)), oy);
     const __m256d iz =
-        _mm256_sub_pd(_mm256_floor_pd(_mm256_div_pd(_mm256_cvtps_pd(z), vz)), oz);
+        _mm256_sub_pd(_mm256_floor_pd(quot(_mm256_cvtps_pd(z), vz, mz)), oz);
     const __m256d ok = _mm256_and_pd(
         _mm256_and_pd(
             _mm256_and_pd(_mm256_cmp_pd(ix, zero, _CMP_GE_OQ), _mm256_cmp_pd(ix, dx, _CMP_LT_OQ)),
@@ -259,8 +281,10 @@ inline bool use_avx2() {
 }
 #endif
 
-// 16k points per task (~50 us with AVX2): a single sweep of ~30k points still uses both cores.
-constexpr int64_t kPointGrain = 16384;
+// 4k points per task at least (~10 us with AVX2): at::parallel_for runs min(threads, total /
+// grain) tasks, so a 140k-point frame still uses 16 host threads (a CUDA engine's host binning)
+// and a single sweep of ~30k points both cores of a small CPU.
+constexpr int64_t kPointGrain = 4096;
 
 // segs: the segments holding `total` rows, in row order. Each task bins its rows into its own copy
 // of `sink`.
