@@ -13,7 +13,7 @@ import torch
 
 from priormotion_rt import _native
 from priormotion_rt.ops.voxel_scatter import (DEFAULT_EXTENTS, DEFAULT_VOXEL_SIZE, _as_list,
-                                              _check_affine, grid_dims, output_shape)
+                                              _call_args, grid_dims, output_shape)
 
 OP = "voxel_cells"
 INDEX_DTYPES = (torch.int32, torch.int64)
@@ -116,16 +116,7 @@ def voxel_cells(points, sweep_index: torch.Tensor | None = None, num_sweeps: int
     and for int32 where the largest offset, num_sweeps * cells - 1, exceeds 2^31 - 1 (use int64);
     every other message is voxel_scatter's (same check function), naming the argument.
     """
-    points = _as_list(points)
-    if not points:  # the dispatcher cannot route a call without tensors
-        raise ValueError("points must hold at least one (N, >=3) tensor, got an empty list")
-    if num_sweeps is None:
-        if sweep_index is not None:
-            raise ValueError("num_sweeps is required with sweep_index")
-        num_sweeps = len(points)
-    if transforms is not None:
-        _check_affine(transforms)
-    device = points[0].device if isinstance(points[0], torch.Tensor) else torch.device("cpu")
+    points, num_sweeps, device = _call_args(points, sweep_index, num_sweeps, transforms)
     if _native.use_native(backend, OP, device):
         return torch.ops.priormotion.voxel_cells(
             points, sweep_index, int(num_sweeps), transforms, [float(v) for v in voxel_size],

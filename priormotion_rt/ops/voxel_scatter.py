@@ -88,6 +88,22 @@ def _as_list(points) -> list[torch.Tensor]:
     return [points] if isinstance(points, torch.Tensor) else list(points)
 
 
+def _call_args(points, sweep_index, num_sweeps, transforms):
+    """What voxel_scatter and voxel_cells check before the op: (points as a list, num_sweeps,
+    the device that picks the kernel)."""
+    points = _as_list(points)
+    if not points:  # the dispatcher cannot route a call without tensors
+        raise ValueError("points must hold at least one (N, >=3) tensor, got an empty list")
+    if num_sweeps is None:
+        if sweep_index is not None:
+            raise ValueError("num_sweeps is required with sweep_index")
+        num_sweeps = len(points)
+    if transforms is not None:
+        _check_affine(transforms)
+    device = points[0].device if isinstance(points[0], torch.Tensor) else torch.device("cpu")
+    return points, num_sweeps, device
+
+
 def voxel_scatter_reference(points, sweep_index: torch.Tensor | None = None,
                             num_sweeps: int | None = None, transforms: torch.Tensor | None = None,
                             voxel_size=DEFAULT_VOXEL_SIZE, extents=DEFAULT_EXTENTS,
@@ -179,16 +195,7 @@ def voxel_scatter(points, sweep_index: torch.Tensor | None = None, num_sweeps: i
     Errors: the op raises RuntimeError naming the argument and what it got (shapes, dtypes,
     devices, num_sweeps, voxel_size, extents, dtype, layout, grid size).
     """
-    points = _as_list(points)
-    if not points:  # the dispatcher cannot route a call without tensors
-        raise ValueError("points must hold at least one (N, >=3) tensor, got an empty list")
-    if num_sweeps is None:
-        if sweep_index is not None:
-            raise ValueError("num_sweeps is required with sweep_index")
-        num_sweeps = len(points)
-    if transforms is not None:
-        _check_affine(transforms)
-    device = points[0].device if isinstance(points[0], torch.Tensor) else torch.device("cpu")
+    points, num_sweeps, device = _call_args(points, sweep_index, num_sweeps, transforms)
     if _native.use_native(backend, OP, device):
         return torch.ops.priormotion.voxel_scatter(
             points, sweep_index, int(num_sweeps), transforms, [float(v) for v in voxel_size],
