@@ -9,9 +9,11 @@ does in order, each phase run on its own over the same frames:
   python      rt.predict's own Python: argument checks and conversion of the sweeps
               (check_sweeps), the flag context, the Prediction (the engine call replaced by a
               stub returning the last outputs)
-  pack        the engine's voxelize without a synchronize: the pack of the host points into the
-              pinned buffer (intra-op threads), the copy and the voxel_scatter launches are
-              enqueued (host time to return)
+  pack        the engine's voxelize without a synchronize: the host points binned into the
+              pinned buffer of cell offsets (voxel_cells on the intra-op threads; or, with
+              PRIORMOTION_STAGING=points, their x, y, z packed), the copy and the mark (or
+              voxel_scatter) launches enqueued (host time to return)
+  pack+sync   the same, then synchronize: the whole staging until the grid is on the device
   run_points  the engine's run_points without a synchronize (pack + enqueue of the copy, the
               scatter and the graph replay: host time to return)
   sync        run_points then synchronize: the whole frame as bench_e2e times it minus Python
@@ -90,7 +92,7 @@ def main(argv=None) -> int:
         last = eng.run_points(pts, None)
 
     class Stub:  # the engine call replaced: the runtime's Python alone
-        def run_points(self, p, t):
+        def run_points(self, p, t, *copy_outputs):
             return last
 
     def python_only():
@@ -100,6 +102,10 @@ def main(argv=None) -> int:
     def pack():
         with torch.inference_mode():
             return eng.voxelize(pts, None)
+
+    def pack_sync():
+        pack()
+        sync()
 
     def run_points():
         with torch.inference_mode():
@@ -113,7 +119,7 @@ def main(argv=None) -> int:
           f"({torch.cuda.get_device_name(dev) if dev.type == 'cuda' else 'cpu'}), "
           f"{sum(len(p) for s in pts for p in s)} points, {torch.get_num_threads()} intra-op threads, "
           f"{a.frames} frames")
-    rows = [("python", python_only), ("pack", pack), ("run_points", run_points),
+    rows = [("python", python_only), ("pack", pack), ("pack+sync", pack_sync), ("run_points", run_points),
             ("sync", run_sync), ("predict", lambda: (predict(), sync()))]
     for name, fn in rows:
         print(f"  {name:<12} {_stats(_time(fn, a.frames, sync))}")
