@@ -52,7 +52,8 @@ struct GridSink {
     _mm256_store_si256(reinterpret_cast<__m256i*>(a),
                        _mm256_castpd_si256(_mm256_blendv_pd(_mm256_castsi256_pd(scratch_at),
                                                             _mm256_castsi256_pd(at), ok)));
-    for (int k = 0; k < 4; ++k) mark(reinterpret_cast<U*>(a[k]), 0, one);
+    const U v = one;  // a register: the byte stores below may alias *this, not a local
+    for (int k = 0; k < 4; ++k) mark(reinterpret_cast<U*>(a[k]), 0, v);
   }
 #endif
 };
