@@ -19,6 +19,7 @@ from priormotion_rt.ops.voxel_scatter import (DEFAULT_EXTENTS, DEFAULT_VOXEL_SIZ
 from priormotion_rt.ops.voxel_scatter import has_kernel as scatter_has_kernel
 from test_voxel_scatter import (BAD, SMALL, SWEEPS, apply_pose, as_form, awkward_rows, cloud,
                                 random_poses)
+from test_voxel_scatter import op_args as scatter_op_args
 
 REGISTERED = hasattr(torch.ops.priormotion, "voxel_cells")
 IDX_DTYPES = [torch.int32, torch.int64]
@@ -395,12 +396,8 @@ def test_opcheck(native):
 
 
 def op_args(**kw):
-    p = [torch.zeros(5, 3)] * 3
-    base = dict(points=p, sweep_index=None, num_sweeps=3, transforms=None,
-                voxel_size=list(DEFAULT_VOXEL_SIZE), extents=list(DEFAULT_EXTENTS),
-                dtype=torch.int64, layout="bev")
-    base.update(kw)
-    return list(base.values())
+    """voxel_scatter's test arguments with an index dtype."""
+    return scatter_op_args(**{"dtype": torch.int64, **kw})
 
 
 # voxel_scatter's argument errors (same check function), less its output-dtype one; and ours.
