@@ -7,6 +7,7 @@
 #include <ATen/cuda/CUDAEvent.h>
 #include <ATen/cuda/CUDAGraph.h>
 #include <ATen/ops/empty.h>
+#include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <cuda_runtime_api.h>
@@ -22,7 +23,7 @@ namespace priormotion::engine {
 bool cuda_built() { return true; }
 
 struct CudaGraphRunner::Impl {
-  at::cuda::CUDAGraph graph;
+  at::cuda::CUDAGraph graph{/*keep_graph=*/true};  // its nodes stay readable (final_kernel_nodes)
   std::vector<at::Tensor> outputs;
   c10::Device device{at::kCUDA};
 };
@@ -54,6 +55,7 @@ CudaGraphRunner::CudaGraphRunner(const Fn& fn, c10::Device device, int warmup)
       throw;
     }
     impl_->graph.capture_end();
+    impl_->graph.instantiate();  // keep_graph: capture_end leaves that to us
   }
   at::cuda::CUDAEvent done;
   done.record(side);
@@ -69,6 +71,29 @@ const std::vector<at::Tensor>& CudaGraphRunner::replay() {
 }
 
 const std::vector<at::Tensor>& CudaGraphRunner::outputs() const { return impl_->outputs; }
+
+std::vector<void*> CudaGraphRunner::final_kernel_nodes() const {
+  cudaGraph_t g = impl_->graph.raw_cuda_graph();
+  size_t n = 0;
+  C10_CUDA_CHECK(cudaGraphGetNodes(g, nullptr, &n));
+  std::vector<cudaGraphNode_t> nodes(n);
+  C10_CUDA_CHECK(cudaGraphGetNodes(g, nodes.data(), &n));
+  std::vector<void*> finals;
+  for (cudaGraphNode_t node : nodes) {
+    cudaGraphNodeType type;
+    C10_CUDA_CHECK(cudaGraphNodeGetType(node, &type));
+    size_t dependents = 0;
+#if CUDART_VERSION >= 13000  // CUDA 13 added the edge-data argument
+    C10_CUDA_CHECK(cudaGraphNodeGetDependentNodes(node, nullptr, nullptr, &dependents));
+#else
+    C10_CUDA_CHECK(cudaGraphNodeGetDependentNodes(node, nullptr, &dependents));
+#endif
+    if (type == cudaGraphNodeTypeKernel && dependents == 0) finals.push_back(node);
+  }
+  return finals;
+}
+
+void* CudaGraphRunner::exec() const { return impl_->graph.raw_cuda_graph_exec(); }
 
 struct PinnedStaging::Impl {
   at::Tensor pinned;                      // uint8 page-locked bytes, grown as needed
@@ -113,6 +138,8 @@ const std::vector<at::Tensor>& CudaGraphRunner::replay() {
 const std::vector<at::Tensor>& CudaGraphRunner::outputs() const {
   C10_THROW_ERROR(Error, "CUDA graphs: this priormotion build has no CUDA");
 }
+std::vector<void*> CudaGraphRunner::final_kernel_nodes() const { return {}; }
+void* CudaGraphRunner::exec() const { return nullptr; }
 struct PinnedStaging::Impl {};
 PinnedStaging::PinnedStaging() = default;
 PinnedStaging::~PinnedStaging() = default;

@@ -9,7 +9,8 @@
 // and allocates workspaces, lazy inits happen), then captured once (thread-local capture mode, so
 // other threads of the process may keep using CUDA). Its input tensors must be fixed buffers the
 // callable reads (the caller copies new inputs into them before replay); its outputs are the
-// graph's buffers, rewritten by every replay.
+// graph's buffers, rewritten by every replay, unless the caller points the launch that writes them
+// at other tensors (final_kernel_nodes, exec: FrameRunner does so for motion_heads).
 //
 // PinnedStaging: host inputs go through one reusable page-locked buffer, so the host-to-device copy
 // is a true asynchronous DMA on the caller's stream; an event recorded after the copy is waited on
@@ -39,6 +40,11 @@ class CudaGraphRunner {
   // Replays on the device's current stream; returns the graph's output buffers.
   const std::vector<at::Tensor>& replay();
   const std::vector<at::Tensor>& outputs() const;
+  // The captured graph's kernel launches that no other node depends on (cudaGraphNode_t handles),
+  // and the instantiated graph they run in (cudaGraphExec_t): a final kernel's arguments may be
+  // changed there between replays (cudaGraphExecKernelNodeSetParams) without a new capture.
+  std::vector<void*> final_kernel_nodes() const;
+  void* exec() const;
 
  private:
   struct Impl;

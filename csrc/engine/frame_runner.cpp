@@ -6,9 +6,13 @@
 #include <c10/core/StreamGuard.h>
 #include <c10/util/Exception.h>
 
+#include <array>
+#include <cstdlib>
+#include <cstring>
 #include <sstream>
 
 #include "engine/motionnet_engine.h"
+#include "ops/motion_heads/motion_heads_graph.h"
 
 namespace priormotion::engine {
 namespace {
@@ -28,6 +32,34 @@ std::string key_of(at::IntArrayRef sizes, at::ScalarType dtype) {
   std::ostringstream k;
   k << sizes << " " << dtype;
   return k.str();
+}
+
+// Frame order (displacement, keep, increments, class, state) -> motion_heads' output order
+// (increments, class, state, displacement, keep).
+constexpr std::array<int, 5> kHeadsSlot{3, 4, 0, 1, 2};
+
+// The launch that writes all five outputs of a captured frame, when it is motion_heads' fused
+// kernel and nothing in the graph runs after it; else none (the frame's outputs are cloned).
+// PRIORMOTION_GRAPH_OUTPUTS=clone always clones (for A/B runs).
+std::shared_ptr<motion_heads_detail::GraphNode> find_heads(const CudaGraphRunner& graph) {
+#if PRIORMOTION_WITH_CUDA
+  const char* env = std::getenv("PRIORMOTION_GRAPH_OUTPUTS");
+  if (env && std::strcmp(env, "clone") == 0) return nullptr;
+  const std::vector<at::Tensor>& o = graph.outputs();
+  if (o.size() != kHeadsSlot.size()) return nullptr;
+  for (void* node : graph.final_kernel_nodes()) {
+    std::unique_ptr<motion_heads_detail::GraphNode> heads = motion_heads_detail::GraphNode::find(node);
+    if (!heads) continue;
+    bool writes_all = true;
+    for (size_t i = 0; i < o.size(); ++i)
+      writes_all = writes_all && o[i].is_contiguous() && o[i].storage_offset() == 0 &&
+                   heads->captured()[kHeadsSlot[i]] == o[i].data_ptr();
+    if (writes_all) return std::shared_ptr<motion_heads_detail::GraphNode>(std::move(heads));
+  }
+#else
+  (void)graph;
+#endif
+  return nullptr;
 }
 
 }  // namespace
@@ -90,14 +122,39 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
                                          f.class_logits, f.state_logits};
         },
         opt.device, /*warmup=*/2);
+    g.heads = find_heads(*g.graph);
     log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> " + pipeline +
                    ", one replay per frame" +
-                   (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up)" : ")"));
+                   (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up" : "") +
+                   (g.heads ? "; fresh outputs written by motion_heads itself, its launch pointed "
+                              "at new tensors before each replay)"
+                            : "; fresh outputs are clones of the graph's buffers)"));
     it = graphs_.emplace(key, std::move(g)).first;
   } else if (!(bev.data_ptr() == it->second.input.data_ptr() && bev.sizes() == it->second.input.sizes())) {
     to_device(it->second.input, bev);  // else voxelize(for_run) wrote the graph's input in place
   }
-  const std::vector<at::Tensor>& o = it->second.graph->replay();
+  return replay(it->second, copy_outputs);
+}
+
+Frame FrameRunner::replay(Graphed& g, bool copy_outputs) {
+  const std::vector<at::Tensor>& o = g.graph->outputs();
+  if (g.heads && copy_outputs) {
+    std::vector<at::Tensor> fresh(o.size());
+    motion_heads_detail::OutputPointers to{};
+    for (size_t i = 0; i < o.size(); ++i) {
+      fresh[i] = at::empty(o[i].sizes(), o[i].options());  // on the current stream, as the replay
+      to[kHeadsSlot[i]] = fresh[i].data_ptr();
+    }
+    g.heads->retarget(g.graph->exec(), to);
+    g.retargeted = true;
+    g.graph->replay();
+    return Frame{fresh[0], fresh[1], fresh[2], fresh[3], fresh[4]};
+  }
+  if (g.retargeted) {  // the graph's own buffers again
+    g.heads->retarget(g.graph->exec(), g.heads->captured());
+    g.retargeted = false;
+  }
+  g.graph->replay();
   auto out = [&](size_t i) { return copy_outputs ? o[i].clone() : o[i]; };
   return Frame{out(0), out(1), out(2), out(3), out(4)};
 }

@@ -37,6 +37,10 @@
 #include "engine/point_staging.h"
 #include "engine/state_dict.h"
 
+namespace priormotion::motion_heads_detail {
+class GraphNode;  // ops/motion_heads/motion_heads_graph.h
+}
+
 namespace priormotion::engine {
 
 struct EngineOptions {
@@ -91,7 +95,14 @@ class FrameRunner {
   struct Graphed {
     at::Tensor input;
     std::unique_ptr<CudaGraphRunner> graph;
+    // When the graph's five outputs are all written by its last launch, motion_heads' fused
+    // kernel (MotionNet fp16/bf16): a frame with fresh outputs points that launch at new tensors
+    // before the replay instead of cloning the graph's buffers. retargeted: it points at the last
+    // such frame's tensors (copy_outputs=false points it back first).
+    std::shared_ptr<motion_heads_detail::GraphNode> heads;
+    bool retargeted = false;
   };
+  Frame replay(Graphed& g, bool copy_outputs);
   std::map<std::string, Graphed> graphs_;  // by input shape and dtype
   std::unique_ptr<PinnedStaging> staging_;
   std::unique_ptr<PointStaging> points_;

@@ -28,3 +28,24 @@ TORCH_LIBRARY_FRAGMENT(priormotion, m) {
 }
 
 }  // namespace priormotion::ops
+
+#if !PRIORMOTION_WITH_CUDA
+// A build without CUDA has no captured graphs: no node is ever the fused kernel's
+// (motion_heads_graph.h; the CUDA definitions are in cuda/motion_heads_kernel.cu).
+#include <c10/util/Exception.h>
+
+#include "ops/motion_heads/motion_heads_graph.h"
+
+namespace priormotion::motion_heads_detail {
+struct GraphNode::Impl {};
+GraphNode::GraphNode(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+GraphNode::~GraphNode() = default;
+std::unique_ptr<GraphNode> GraphNode::find(void*) { return nullptr; }
+const OutputPointers& GraphNode::captured() const {
+  C10_THROW_ERROR(Error, "motion_heads graph nodes: this priormotion build has no CUDA");
+}
+void GraphNode::retarget(void*, const OutputPointers&) {
+  TORCH_CHECK(false, "motion_heads graph nodes: this priormotion build has no CUDA");
+}
+}  // namespace priormotion::motion_heads_detail
+#endif

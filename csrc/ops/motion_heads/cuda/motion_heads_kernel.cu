@@ -27,10 +27,14 @@
 #include <cuda_fp16.h>
 #include <torch/library.h>
 
+#include <cstring>
+#include <memory>
+
 
 #include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
 #include "ops/motion_heads/motion_heads.h"
+#include "ops/motion_heads/motion_heads_graph.h"
 
 namespace priormotion {
 namespace {
@@ -275,7 +279,78 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
   return {inc, cls, state, disp, keep};
 }
 
+// Whether a graph node's function is the fused kernel: the runtime reports a <<<>>> launch by its
+// host stub; the driver's handle of the same kernel is accepted too.
+bool is_fused_kernel(const void* func) {
+  for (const void* stub : {reinterpret_cast<const void*>(motion_heads_kernel<__half>),
+                           reinterpret_cast<const void*>(motion_heads_kernel<__nv_bfloat16>)}) {
+    cudaFunction_t handle = nullptr;
+    if (func == stub) return true;
+    if (cudaGetFuncBySymbol(&handle, stub) == cudaSuccess && func == static_cast<const void*>(handle))
+      return true;
+    (void)cudaGetLastError();
+  }
+  return false;
+}
+
 }  // namespace
+
+namespace motion_heads_detail {
+
+// The captured launch: its configuration and its arguments by value, in the kernel's order.
+struct GraphNode::Impl {
+  cudaGraphNode_t node = nullptr;
+  cudaKernelNodeParams params{};  // func, grid, block, shared memory
+  const void* feats = nullptr;
+  const void* w1 = nullptr;
+  const float* b1 = nullptr;
+  const void* w2 = nullptr;
+  const float* b2 = nullptr;
+  priormotion::Outputs o{};  // the kernel's struct (motion_heads_detail::Outputs is the op's tuple)
+  priormotion::Geometry g{};
+  OutputPointers captured{};
+};
+
+GraphNode::GraphNode(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
+GraphNode::~GraphNode() = default;
+
+std::unique_ptr<GraphNode> GraphNode::find(void* node_handle) {
+  const auto node = static_cast<cudaGraphNode_t>(node_handle);
+  cudaKernelNodeParams p{};
+  if (cudaGraphKernelNodeGetParams(node, &p) != cudaSuccess) {
+    (void)cudaGetLastError();  // not a kernel node we can read: not ours
+    return nullptr;
+  }
+  if (!is_fused_kernel(p.func) || p.kernelParams == nullptr) return nullptr;
+  auto impl = std::make_unique<Impl>();
+  impl->node = node;
+  impl->params = p;
+  impl->params.kernelParams = nullptr;
+  impl->params.extra = nullptr;
+  std::memcpy(&impl->feats, p.kernelParams[0], sizeof(impl->feats));
+  std::memcpy(&impl->w1, p.kernelParams[1], sizeof(impl->w1));
+  std::memcpy(&impl->b1, p.kernelParams[2], sizeof(impl->b1));
+  std::memcpy(&impl->w2, p.kernelParams[3], sizeof(impl->w2));
+  std::memcpy(&impl->b2, p.kernelParams[4], sizeof(impl->b2));
+  std::memcpy(&impl->o, p.kernelParams[5], sizeof(impl->o));
+  std::memcpy(&impl->g, p.kernelParams[6], sizeof(impl->g));
+  impl->captured = {impl->o.inc, impl->o.cls, impl->o.state, impl->o.disp, impl->o.keep};
+  return std::unique_ptr<GraphNode>(new GraphNode(std::move(impl)));
+}
+
+const OutputPointers& GraphNode::captured() const { return impl_->captured; }
+
+void GraphNode::retarget(void* exec, const OutputPointers& out) {
+  Impl& m = *impl_;
+  m.o = priormotion::Outputs{static_cast<float*>(out[0]), static_cast<float*>(out[1]),
+                static_cast<float*>(out[2]), static_cast<float*>(out[3]), static_cast<bool*>(out[4])};
+  void* args[] = {&m.feats, &m.w1, &m.b1, &m.w2, &m.b2, &m.o, &m.g};
+  cudaKernelNodeParams p = m.params;
+  p.kernelParams = args;  // copied by the call
+  C10_CUDA_CHECK(cudaGraphExecKernelNodeSetParams(static_cast<cudaGraphExec_t>(exec), m.node, &p));
+}
+
+}  // namespace motion_heads_detail
 
 TORCH_LIBRARY_IMPL(priormotion, CUDA, m) { m.impl("motion_heads", &motion_heads_cuda); }
 

@@ -1,0 +1,39 @@
+// SPDX-License-Identifier: Apache-2.0
+// motion_heads' fused kernel inside a captured CUDA graph (no CUDA types here, so the engine's
+// CPU-only build compiles against it; the definitions live in cuda/motion_heads_kernel.cu and
+// exist only in CUDA builds).
+//
+// Why: a graph replay rewrites the graph's own output buffers, so a frame that must hand the
+// caller fresh tensors would copy them (23 MB for a MotionNet frame at batch 1). When the fused
+// heads kernel is the launch that writes those buffers, the engine instead points that launch at
+// freshly allocated tensors before each replay (cudaGraphExecKernelNodeSetParams): the kernel
+// writes the caller's outputs itself and nothing is copied.
+#pragma once
+
+#include <array>
+#include <memory>
+
+namespace priormotion::motion_heads_detail {
+
+// In the kernel's output order: increments, class logits, state logits, displacement, keep mask.
+using OutputPointers = std::array<void*, 5>;
+
+class GraphNode {
+ public:
+  // node: a cudaGraphNode_t of a captured graph. The launch it holds when that is motion_heads'
+  // fused kernel, else nullptr. Its arguments are copied, so the graph may change afterwards.
+  static std::unique_ptr<GraphNode> find(void* node);
+  ~GraphNode();
+  // Where the captured launch writes (the graph's own buffers).
+  const OutputPointers& captured() const;
+  // Points the launch, in the instantiated graph exec (cudaGraphExec_t) of the node's graph, at
+  // `outputs` (same shapes and dtypes as the captured ones, contiguous) for the following replays.
+  void retarget(void* exec, const OutputPointers& outputs);
+
+ private:
+  struct Impl;
+  explicit GraphNode(std::unique_ptr<Impl> impl);
+  std::unique_ptr<Impl> impl_;
+};
+
+}  // namespace priormotion::motion_heads_detail
