@@ -132,6 +132,20 @@ std::vector<int64_t> grid_shape(int64_t B, int64_t T, const VoxelGrid& grid) {
 struct PointStaging::Impl {
   at::Tensor pinned;                          // uint8 page-locked bytes, grown as needed
   std::optional<at::cuda::CUDAEvent> copied;  // the last copy out of `pinned`
+
+  // The pinned buffer, at least `bytes` long, once the previous frame's copy out of it is done.
+  uint8_t* acquire(int64_t bytes) {
+    if (copied) copied->synchronize();
+    if (!pinned.defined() || pinned.numel() < bytes)
+      pinned = at::empty({bytes + bytes / 4},  // headroom: clouds vary from frame to frame
+                         at::TensorOptions().dtype(at::kByte).pinned_memory(true));
+    return pinned.data_ptr<uint8_t>();
+  }
+  // After this frame's copies out of the buffer are queued on `stream`.
+  void release(const at::cuda::CUDAStream& stream) {
+    if (!copied) copied.emplace();
+    copied->record(stream);
+  }
 };
 PointStaging::~PointStaging() {
   if (impl_ && impl_->copied) impl_->copied->synchronize();  // the DMA may still read the buffer
@@ -199,18 +213,13 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
     host_cells = sweeps * g.cells - 1 <= std::numeric_limits<int32_t>::max();
     if (host_cells) {
       const int64_t bytes = host_rows * static_cast<int64_t>(sizeof(int32_t));
-      if (impl_->copied) impl_->copied->synchronize();  // the previous copy is done with the buffer
-      if (!impl_->pinned.defined() || impl_->pinned.numel() < bytes)
-        impl_->pinned = at::empty({bytes + bytes / 4},  // headroom: clouds vary from frame to frame
-                                  at::TensorOptions().dtype(at::kByte).pinned_memory(true));
-      void* host = impl_->pinned.data_ptr();
+      void* host = impl_->acquire(bytes);
       voxel_cells_detail::cells_cpu(g, all, std::nullopt, poses, at::kInt, host);
       at::Tensor cells = at::empty({host_rows}, at::TensorOptions().dtype(at::kInt).device(device));
       C10_CUDA_CHECK(cudaMemcpyAsync(cells.data_ptr(), host, static_cast<size_t>(bytes),
                                      cudaMemcpyHostToDevice, stream));
-      if (!impl_->copied) impl_->copied.emplace();
-      impl_->copied->record(stream);
-      const std::vector<int64_t> shape = grid_shape(B, static_cast<int64_t>(T), grid);
+      impl_->release(stream);
+      const std::vector<int64_t> shape{B, static_cast<int64_t>(T), g.dim[0], g.dim[1], g.dim[2]};
       at::Tensor out;
       if (into.defined() && into.device() == device && into.element_size() == 1 &&
           into.is_contiguous() && into.sizes() == at::IntArrayRef(shape))
@@ -230,11 +239,7 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
   const int64_t bytes = tf_offset + (host_tf ? tf->numel() * static_cast<int64_t>(sizeof(double)) : 0);
   at::Tensor dev;
   if (bytes > 0) {
-    if (impl_->copied) impl_->copied->synchronize();  // the previous copy is done with the buffer
-    if (!impl_->pinned.defined() || impl_->pinned.numel() < bytes)
-      impl_->pinned = at::empty({bytes + bytes / 4},  // headroom: clouds vary from frame to frame
-                                at::TensorOptions().dtype(at::kByte).pinned_memory(true));
-    auto* base = impl_->pinned.data_ptr<uint8_t>();
+    uint8_t* base = impl_->acquire(bytes);
     dev = at::empty({bytes}, at::TensorOptions().dtype(at::kByte).device(device));
     auto* dst = static_cast<uint8_t*>(dev.data_ptr());
     const std::vector<Segment> segs = host_segments(samples);
@@ -254,8 +259,7 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
                                      static_cast<size_t>(bytes - tf_offset),
                                      cudaMemcpyHostToDevice, stream));
     }
-    if (!impl_->copied) impl_->copied.emplace();
-    impl_->copied->record(stream);
+    impl_->release(stream);
     if (host_tf)
       tf = dev.narrow(0, tf_offset, bytes - tf_offset).view(at::kDouble).view(tf->sizes());
   }
