@@ -9,6 +9,10 @@
 #   e2e       bench/bench_e2e.py with $E2E_ARGS (its own --json under bench/out), JSON copied to $OUT
 #   profile   tools/gpu_profile_engines.py (an engine frame's kernels by GPU time), $PROFILE_ARGS
 #   breakdown tools/gpu_e2e_breakdown.py (an end-to-end frame's host time), both models, batch 1, 8
+#             ($BREAKDOWN_MODELS, $BREAKDOWN_BATCHES)
+#   ab        bench_e2e.py with $AB_ARGS in alternating processes, $AB_ROUNDS (default 2) rounds of
+#             the default environment then $AB_ENV (e.g. "PRIORMOTION_GRAPH_OUTPUTS=clone"); the
+#             first process also runs $AB_FIRST_IMPLS (e.g. the eager baseline); JSON to $OUT
 # Several modes: MODE="test sanitize". Logs land in $OUT (at most 8 files come back, so logs are
 # grouped). Needs .fixtures/ (a copy of ../shared's conformance/ and data/) and .whl/ (wheels, used
 # only where a package is missing).
@@ -69,12 +73,23 @@ if [[ " $MODE " == *" e2e "* ]]; then
   done 2>&1 | tee -a "$OUT/e2e.log"
   cp bench/out/e2e_*.json "$OUT/" 2>/dev/null
 fi
+if [[ " $MODE " == *" ab "* ]]; then
+  for ((r = 1; r <= ${AB_ROUNDS:-2}; r++)); do
+    for side in A B; do
+      impls=${AB_IMPLS:-ours_fp16}; [ $r$side = 1A ] && [ -n "${AB_FIRST_IMPLS:-}" ] && impls=$impls,$AB_FIRST_IMPLS
+      envs=(); [ $side = B ] && read -ra envs <<< "${AB_ENV:?MODE=ab needs AB_ENV}"
+      echo "== round $r side $side (${envs[*]:-default}): $impls"
+      env "${envs[@]}" timeout ${AB_TIMEOUT:-120} python bench/bench_e2e.py --device cuda ${AB_ARGS:-} \
+        --impls $impls --no-compile --json "$OUT/ab-$side-$r.json" 2>&1 | grep -vi warn | tail -${AB_TAIL:-12}
+    done
+  done 2>&1 | tee "$OUT/ab.log"
+fi
 if [[ " $MODE " == *" profile "* ]]; then
   timeout ${PROFILE_TIMEOUT:-120} python tools/gpu_profile_engines.py ${PROFILE_ARGS:-} 2>&1 | tee "$OUT/profile.txt" | grep -E "^==|^ +[0-9.]+ +[0-9.]+ +[0-9]+ " | head -${PROFILE_TAIL:-40}
 fi
 if [[ " $MODE " == *" breakdown "* ]]; then
-  for m in motionnet priormotion; do
-    for b in 1 8; do
+  for m in ${BREAKDOWN_MODELS:-motionnet priormotion}; do
+    for b in ${BREAKDOWN_BATCHES:-1 8}; do
       timeout ${BREAKDOWN_TIMEOUT:-120} python tools/gpu_e2e_breakdown.py --model $m --batch $b --threads 16,4,1
     done
   done 2>&1 | tee "$OUT/breakdown.log" | grep -v Warning
