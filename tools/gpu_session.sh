@@ -41,23 +41,6 @@ if [[ " $MODE " == *" test "* ]]; then
     echo "== $c"; timeout ${CHECK_TIMEOUT:-120} python $c 2>&1 | grep -v "^\[PASS\]"
   done 2>&1 | tee "$OUT/gpu_checks.log"
 fi
-if [[ " $MODE " == *" sanitize "* ]]; then
-  for tool in memcheck racecheck; do
-    for c in $CHECKS; do
-      timeout ${SAN_TIMEOUT:-150} compute-sanitizer --tool $tool --error-exitcode 3 python $c --sanitize > /tmp/san.log 2>&1
-      echo "compute-sanitizer $tool $c: exit $? ($(grep -c FAIL /tmp/san.log) FAIL lines; $(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' /tmp/san.log | tail -1))"
-      grep -E "Invalid|Race|hazard|FAIL" /tmp/san.log | head -20
-    done
-  done 2>&1 | tee "$OUT/sanitizer.log"
-fi
-if [[ " $MODE " == *" santests "* ]]; then
-  for tool in memcheck racecheck; do
-    timeout ${SAN_TIMEOUT:-150} compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -m cuda \
-      -p no:cacheprovider ${TESTS:-tests} -k "${SAN_K:-not bad_inputs and not opcheck}" > /tmp/san.log 2>&1
-    echo "compute-sanitizer $tool over ${TESTS:-tests}: exit $? ($(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' /tmp/san.log | tail -1); $(tail -1 /tmp/san.log))"
-    grep -E "Invalid|Race|hazard" /tmp/san.log | head -20
-  done 2>&1 | tee "$OUT/sanitizer_tests.log"
-fi
 if [[ " $MODE " == *" bench "* ]]; then
   [ -f tools/gpu_bench.sh ] && timeout ${BENCH_TIMEOUT:-300} bash tools/gpu_bench.sh 2>&1 | tail -80
   [ -n "${FRAMES:-}" ] && for prec in fp32 fp16; do
@@ -93,5 +76,23 @@ if [[ " $MODE " == *" breakdown "* ]]; then
       timeout ${BREAKDOWN_TIMEOUT:-120} python tools/gpu_e2e_breakdown.py --model $m --batch $b --threads 16,4,1
     done
   done 2>&1 | tee "$OUT/breakdown.log" | grep -v Warning
+fi
+# The sanitizer runs last: it is the slowest, and a call that runs out of time keeps the rest.
+if [[ " $MODE " == *" sanitize "* ]]; then
+  for tool in memcheck racecheck; do
+    for c in $CHECKS; do
+      timeout ${SAN_TIMEOUT:-150} compute-sanitizer --tool $tool --error-exitcode 3 python $c --sanitize > /tmp/san.log 2>&1
+      echo "compute-sanitizer $tool $c: exit $? ($(grep -c FAIL /tmp/san.log) FAIL lines; $(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' /tmp/san.log | tail -1))"
+      grep -E "Invalid|Race|hazard|FAIL" /tmp/san.log | head -20
+    done
+  done 2>&1 | tee "$OUT/sanitizer.log"
+fi
+if [[ " $MODE " == *" santests "* ]]; then
+  for tool in memcheck racecheck; do
+    timeout ${SAN_TIMEOUT:-150} compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -m cuda \
+      -p no:cacheprovider ${TESTS:-tests} -k "${SAN_K:-not bad_inputs and not opcheck}" > /tmp/san.log 2>&1
+    echo "compute-sanitizer $tool over ${TESTS:-tests}: exit $? ($(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' /tmp/san.log | tail -1); $(tail -1 /tmp/san.log))"
+    grep -E "Invalid|Race|hazard" /tmp/san.log | head -20
+  done 2>&1 | tee "$OUT/sanitizer_tests.log"
 fi
 exit 0
