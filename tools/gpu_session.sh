@@ -66,6 +66,15 @@ if [[ " $MODE " == *" ab "* ]]; then
         --impls $impls --no-compile --json "$OUT/ab-$side-$r.json" 2>&1 | grep -vi warn | tail -${AB_TAIL:-12}
     done
   done 2>&1 | tee "$OUT/ab.log"
+  # One file back (the device returns at most 8): {"A-1": records, "B-1": ..., "env_B": AB_ENV}.
+  python - "$OUT" "${AB_ENV}" <<'PY'
+import glob, json, os, sys
+out, merged = sys.argv[1], {"env_B": sys.argv[2]}
+for f in sorted(glob.glob(os.path.join(out, "ab-*.json"))):
+    merged[os.path.basename(f)[3:-5]] = json.load(open(f))
+    os.remove(f)
+json.dump(merged, open(os.path.join(out, "ab.json"), "w"), indent=1)
+PY
 fi
 if [[ " $MODE " == *" profile "* ]]; then
   timeout ${PROFILE_TIMEOUT:-120} python tools/gpu_profile_engines.py ${PROFILE_ARGS:-} 2>&1 | tee "$OUT/profile.txt" | grep -E "^==|^ +[0-9.]+ +[0-9.]+ +[0-9]+ " | head -${PROFILE_TAIL:-40}
