@@ -298,7 +298,8 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision):
     """A frame with fresh outputs gets new tensors equal to the graph's own outputs of that input.
     fp16/bf16: motion_heads writes them itself (its launch retargeted before the replay), so the
     graph's buffers keep the last copy_outputs=False frame; fp32 clones them (the replay rewrote
-    them). copy_outputs=False after fresh frames returns the same buffers, rewritten again."""
+    them). copy_outputs=False after fresh frames returns the same buffers, rewritten again, and
+    leaves the last fresh frame's tensors alone."""
     eng = _engine(net.state_dict(), precision, "cuda")
     a, b = _bev(1, 32, 48, seed=3).cuda(), _bev(1, 32, 48, seed=4).cuda()
     with torch.inference_mode():
@@ -310,22 +311,23 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision):
         fa2 = eng.run_frame(a)                                         # the last replay: a
         torch.cuda.synchronize()
         buf_after = [t.clone() for t in buf]
-        buf2 = eng.run_frame(b, copy_outputs=False)
+        fb2 = eng.run_frame(b)               # fused: the launch now writes fb2's tensors
+        buf2 = eng.run_frame(a, copy_outputs=False)  # ... and must write the buffers again
         torch.cuda.synchronize()
     fused = precision != "fp32"
     rep = "\n".join(eng.report())
     assert ("fresh outputs written by motion_heads itself" in rep) == fused, rep
     assert ("fresh outputs are clones of the graph's buffers" in rep) == (not fused), rep
     assert not torch.equal(ga[2], gb[2])  # the two inputs give different frames
-    for frame, want in ((fa, ga), (fa2, ga), (fb, gb)):
+    for frame, want in ((fa, ga), (fa2, ga), (fb, gb), (fb2, gb)):
         for got, ref in zip(frame, want):
             assert got.dtype == ref.dtype and got.shape == ref.shape and got.is_contiguous()
             assert torch.equal(got, ref)
-    ptrs = [{t.data_ptr() for t in f} for f in (fa, fb, fa2, buf)]
+    ptrs = [{t.data_ptr() for t in f} for f in (fa, fb, fa2, fb2, buf)]
     assert all(not (p & q) for i, p in enumerate(ptrs) for q in ptrs[i + 1:])  # all distinct
     # The graph's buffers after fresh frames: left alone (fused) or rewritten by the last replay.
     for got, ref in zip(buf_after, gb if fused else ga):
         assert torch.equal(got, ref)
     assert [t.data_ptr() for t in buf2] == [t.data_ptr() for t in buf]
-    for got, ref in zip(buf2, gb):
+    for got, ref in zip(buf2, ga):
         assert torch.equal(got, ref)
