@@ -321,7 +321,7 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision):
     assert not torch.equal(ga[2], gb[2])  # the two inputs give different frames
     for frame, want in ((fa, ga), (fa2, ga), (fb, gb), (fb2, gb)):
         for got, ref in zip(frame, want):
-            assert got.dtype == ref.dtype and got.shape == ref.shape and got.is_contiguous()
+            assert got.dtype == ref.dtype and got.shape == ref.shape and got.stride() == ref.stride()
             assert torch.equal(got, ref)
     ptrs = [{t.data_ptr() for t in f} for f in (fa, fb, fa2, fb2, buf)]
     assert all(not (p & q) for i, p in enumerate(ptrs) for q in ptrs[i + 1:])  # all distinct

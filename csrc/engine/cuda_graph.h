@@ -44,6 +44,7 @@ class CudaGraphRunner {
   // and the instantiated graph they run in (cudaGraphExec_t): a final kernel's arguments may be
   // changed there between replays (cudaGraphExecKernelNodeSetParams) without a new capture.
   std::vector<void*> final_kernel_nodes() const;
+  void* graph() const;  // cudaGraph_t, the nodes' graph
   void* exec() const;
 
  private:

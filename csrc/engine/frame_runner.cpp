@@ -48,7 +48,7 @@ std::shared_ptr<motion_heads_detail::GraphNode> find_heads(const CudaGraphRunner
   const std::vector<at::Tensor>& o = graph.outputs();
   if (o.size() != kHeadsSlot.size()) return nullptr;
   for (void* node : graph.final_kernel_nodes()) {
-    std::unique_ptr<motion_heads_detail::GraphNode> heads = motion_heads_detail::GraphNode::find(node);
+    std::unique_ptr<motion_heads_detail::GraphNode> heads = motion_heads_detail::GraphNode::find(graph.graph(), node);
     if (!heads) continue;
     bool writes_all = true;
     for (size_t i = 0; i < o.size(); ++i)

@@ -40,7 +40,7 @@ namespace priormotion::motion_heads_detail {
 struct GraphNode::Impl {};
 GraphNode::GraphNode(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 GraphNode::~GraphNode() = default;
-std::unique_ptr<GraphNode> GraphNode::find(void*) { return nullptr; }
+std::unique_ptr<GraphNode> GraphNode::find(void*, void*) { return nullptr; }
 const OutputPointers& GraphNode::captured() const {
   C10_THROW_ERROR(Error, "motion_heads graph nodes: this priormotion build has no CUDA");
 }

@@ -20,9 +20,10 @@ using OutputPointers = std::array<void*, 5>;
 
 class GraphNode {
  public:
-  // node: a cudaGraphNode_t of a captured graph. The launch it holds when that is motion_heads'
-  // fused kernel, else nullptr. Its arguments are copied, so the graph may change afterwards.
-  static std::unique_ptr<GraphNode> find(void* node);
+  // node: a cudaGraphNode_t of the captured graph `graph` (cudaGraph_t, kept alive by the caller).
+  // The launch it holds when that is motion_heads' fused kernel, else nullptr. Its arguments are
+  // copied.
+  static std::unique_ptr<GraphNode> find(void* graph, void* node);
   ~GraphNode();
   // Where the captured launch writes (the graph's own buffers).
   const OutputPointers& captured() const;

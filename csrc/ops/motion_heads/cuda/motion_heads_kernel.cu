@@ -27,8 +27,11 @@
 #include <cuda_fp16.h>
 #include <torch/library.h>
 
+#include <cstdio>
+#include <cstdlib>
 #include <cstring>
 #include <memory>
+#include <string>
 
 
 #include "common/cuda_launch.cuh"
@@ -279,18 +282,37 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
   return {inc, cls, state, disp, keep};
 }
 
-// Whether a graph node's function is the fused kernel: the runtime reports a <<<>>> launch by its
-// host stub; the driver's handle of the same kernel is accepted too.
-bool is_fused_kernel(const void* func) {
+// The fused kernel's host stub when a graph node's function is one of its instantiations: the
+// runtime reports a <<<>>> launch by its host stub; the driver's handle of the same kernel is
+// accepted too (and mapped back to the stub). nullptr otherwise.
+const void* fused_kernel_stub(const void* func) {
   for (const void* stub : {reinterpret_cast<const void*>(motion_heads_kernel<__half>),
                            reinterpret_cast<const void*>(motion_heads_kernel<__nv_bfloat16>)}) {
     cudaFunction_t handle = nullptr;
-    if (func == stub) return true;
+    if (func == stub) return stub;
     if (cudaGetFuncBySymbol(&handle, stub) == cudaSuccess && func == static_cast<const void*>(handle))
-      return true;
+      return stub;
     (void)cudaGetLastError();
   }
-  return false;
+  return nullptr;
+}
+
+// $PRIORMOTION_GRAPH_RETARGET (read once), how a retarget reaches the instantiated graph:
+// "exec" (default) cudaGraphExecKernelNodeSetParams with the node's own function; "exec_stub" the
+// same with the host stub; "exec_node" cudaGraphExecNodeSetParams; "update" the node's params set
+// in the graph, then cudaGraphExecUpdate. $PRIORMOTION_GRAPH_DEBUG=1 prints what find and retarget
+// see (stderr).
+int retarget_mode() {
+  static const int mode = [] {
+    const char* v = std::getenv("PRIORMOTION_GRAPH_RETARGET");
+    const std::string m = v ? v : "exec";
+    return m == "exec_stub" ? 1 : m == "exec_node" ? 2 : m == "update" ? 3 : 0;
+  }();
+  return mode;
+}
+bool graph_debug() {
+  static const bool on = std::getenv("PRIORMOTION_GRAPH_DEBUG") != nullptr;
+  return on;
 }
 
 }  // namespace
@@ -299,7 +321,9 @@ namespace motion_heads_detail {
 
 // The captured launch: its configuration and its arguments by value, in the kernel's order.
 struct GraphNode::Impl {
+  cudaGraph_t graph = nullptr;
   cudaGraphNode_t node = nullptr;
+  const void* stub = nullptr;     // the kernel's host stub
   cudaKernelNodeParams params{};  // func, grid, block, shared memory
   const void* feats = nullptr;
   const void* w1 = nullptr;
@@ -314,16 +338,24 @@ struct GraphNode::Impl {
 GraphNode::GraphNode(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
 GraphNode::~GraphNode() = default;
 
-std::unique_ptr<GraphNode> GraphNode::find(void* node_handle) {
+std::unique_ptr<GraphNode> GraphNode::find(void* graph, void* node_handle) {
   const auto node = static_cast<cudaGraphNode_t>(node_handle);
   cudaKernelNodeParams p{};
   if (cudaGraphKernelNodeGetParams(node, &p) != cudaSuccess) {
     (void)cudaGetLastError();  // not a kernel node we can read: not ours
     return nullptr;
   }
-  if (!is_fused_kernel(p.func) || p.kernelParams == nullptr) return nullptr;
+  const void* stub = fused_kernel_stub(p.func);
+  if (graph_debug() && stub)
+    std::fprintf(stderr, "[motion_heads graph] node %p func %p (stub %p) kernelParams %p extra %p "
+                 "grid %u block %u smem %u\n", static_cast<void*>(node), p.func, stub,
+                 static_cast<void*>(p.kernelParams), static_cast<void*>(p.extra), p.gridDim.x,
+                 p.blockDim.x, p.sharedMemBytes);
+  if (!stub || p.kernelParams == nullptr) return nullptr;
   auto impl = std::make_unique<Impl>();
+  impl->graph = static_cast<cudaGraph_t>(graph);
   impl->node = node;
+  impl->stub = stub;
   impl->params = p;
   impl->params.kernelParams = nullptr;
   impl->params.extra = nullptr;
@@ -340,14 +372,38 @@ std::unique_ptr<GraphNode> GraphNode::find(void* node_handle) {
 
 const OutputPointers& GraphNode::captured() const { return impl_->captured; }
 
-void GraphNode::retarget(void* exec, const OutputPointers& out) {
+void GraphNode::retarget(void* exec_handle, const OutputPointers& out) {
   Impl& m = *impl_;
+  const auto exec = static_cast<cudaGraphExec_t>(exec_handle);
   m.o = priormotion::Outputs{static_cast<float*>(out[0]), static_cast<float*>(out[1]),
-                static_cast<float*>(out[2]), static_cast<float*>(out[3]), static_cast<bool*>(out[4])};
+                             static_cast<float*>(out[2]), static_cast<float*>(out[3]),
+                             static_cast<bool*>(out[4])};
   void* args[] = {&m.feats, &m.w1, &m.b1, &m.w2, &m.b2, &m.o, &m.g};
   cudaKernelNodeParams p = m.params;
-  p.kernelParams = args;  // copied by the call
-  C10_CUDA_CHECK(cudaGraphExecKernelNodeSetParams(static_cast<cudaGraphExec_t>(exec), m.node, &p));
+  p.kernelParams = args;  // copied by the calls below
+  const int mode = retarget_mode();
+  if (mode == 1) p.func = const_cast<void*>(m.stub);
+  if (mode == 2) {
+    cudaGraphNodeParams np{};
+    np.type = cudaGraphNodeTypeKernel;
+    np.kernel.func = p.func;
+    np.kernel.gridDim = p.gridDim;
+    np.kernel.blockDim = p.blockDim;
+    np.kernel.sharedMemBytes = p.sharedMemBytes;
+    np.kernel.kernelParams = args;
+    C10_CUDA_CHECK(cudaGraphExecNodeSetParams(exec, m.node, &np));
+  } else if (mode == 3) {
+    C10_CUDA_CHECK(cudaGraphKernelNodeSetParams(m.node, &p));
+    cudaGraphExecUpdateResultInfo info{};
+    C10_CUDA_CHECK(cudaGraphExecUpdate(exec, m.graph, &info));
+    TORCH_CHECK(info.result == cudaGraphExecUpdateSuccess, "motion_heads graph: exec update ",
+                static_cast<int>(info.result));
+  } else {
+    C10_CUDA_CHECK(cudaGraphExecKernelNodeSetParams(exec, m.node, &p));
+  }
+  if (graph_debug())
+    std::fprintf(stderr, "[motion_heads graph] retarget mode %d exec %p node %p: disp %p keep %p\n",
+                 mode, exec_handle, static_cast<void*>(m.node), out[3], out[4]);
 }
 
 }  // namespace motion_heads_detail
