@@ -292,14 +292,28 @@ def test_several_cuda_engines_and_threads(net):
     assert all(torch.equal(r, e) for r, e in zip(results, expected))
 
 
+# PRIORMOTION_GRAPH_OUTPUTS=write (motion_heads retargeted to write fresh outputs itself) is not
+# proven: on an H100 (session 11) its fresh tensors came back unwritten. Its fp16/bf16 cases run
+# and are expected to fail until tools/gpu_graph_outputs_probe.py finds a way that works there.
+WRITE_PROVEN = False
+
+
 @pytest.mark.cuda
+@pytest.mark.parametrize("outputs", ["default", "write"])
 @pytest.mark.parametrize("precision", ["fp16", "bf16", "fp32"])
-def test_cuda_graph_replays_write_fresh_outputs(net, precision):
-    """A frame with fresh outputs gets new tensors equal to the graph's own outputs of that input.
-    fp16/bf16: motion_heads writes them itself (its launch retargeted before the replay), so the
-    graph's buffers keep the last copy_outputs=False frame; fp32 clones them (the replay rewrote
-    them). copy_outputs=False after fresh frames returns the same buffers, rewritten again, and
-    leaves the last fresh frame's tensors alone."""
+def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeypatch, request):
+    """A frame with fresh outputs gets new tensors equal to the graph's own outputs of that input,
+    whatever came before. By default (and always in fp32) they are clones, and the graph's buffers
+    hold the last replay. With PRIORMOTION_GRAPH_OUTPUTS=write in fp16/bf16 motion_heads writes
+    them itself (its launch retargeted before the replay), so the graph's buffers keep the last
+    copy_outputs=False frame. copy_outputs=False after fresh frames returns the same buffers,
+    rewritten again, and leaves the last fresh frame's tensors alone."""
+    fused = outputs == "write" and precision != "fp32"
+    if outputs == "write":
+        monkeypatch.setenv("PRIORMOTION_GRAPH_OUTPUTS", "write")  # read at the capture
+        if fused and not WRITE_PROVEN:
+            request.applymarker(pytest.mark.xfail(reason="the retarget is unproven on a GPU",
+                                                  strict=False))
     eng = _engine(net.state_dict(), precision, "cuda")
     a, b = _bev(1, 32, 48, seed=3).cuda(), _bev(1, 32, 48, seed=4).cuda()
     with torch.inference_mode():
@@ -314,7 +328,6 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision):
         fb2 = eng.run_frame(b)               # fused: the launch now writes fb2's tensors
         buf2 = eng.run_frame(a, copy_outputs=False)  # ... and must write the buffers again
         torch.cuda.synchronize()
-    fused = precision != "fp32"
     rep = "\n".join(eng.report())
     assert ("fresh outputs written by motion_heads itself" in rep) == fused, rep
     assert ("fresh outputs are clones of the graph's buffers" in rep) == (not fused), rep

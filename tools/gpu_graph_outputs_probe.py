@@ -8,6 +8,8 @@ mode is $PRIORMOTION_GRAPH_RETARGET (how the retarget reaches the instantiated g
 ops/motion_heads/cuda/motion_heads_kernel.cu). Also the host time of a fresh frame's call.
 
     PRIORMOTION_GRAPH_RETARGET=exec python tools/gpu_graph_outputs_probe.py
+
+It sets PRIORMOTION_GRAPH_OUTPUTS=write itself (the engine's retarget is off by default).
 """
 from __future__ import annotations
 
@@ -28,6 +30,7 @@ def bev(h, w, seed):
 
 
 def main() -> int:
+    os.environ["PRIORMOTION_GRAPH_OUTPUTS"] = "write"  # read by the engine at each capture
     mode = os.environ.get("PRIORMOTION_GRAPH_RETARGET", "exec")
     torch.manual_seed(0)
     sd = MotionNet().state_dict()

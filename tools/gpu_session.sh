@@ -12,7 +12,7 @@
 #   breakdown tools/gpu_e2e_breakdown.py (an end-to-end frame's host time), both models, batch 1, 8
 #             ($BREAKDOWN_MODELS, $BREAKDOWN_BATCHES)
 #   ab        bench_e2e.py with $AB_ARGS in alternating processes, $AB_ROUNDS (default 2) rounds of
-#             the default environment then $AB_ENV (e.g. "PRIORMOTION_GRAPH_OUTPUTS=clone"); the
+#             the default environment then $AB_ENV (e.g. "PRIORMOTION_STAGING=points"); the
 #             first process also runs $AB_FIRST_IMPLS (e.g. the eager baseline); JSON to $OUT
 # Several modes: MODE="test sanitize". Logs land in $OUT (at most 8 files come back, so logs are
 # grouped). Needs .fixtures/ (a copy of ../shared's conformance/ and data/) and .whl/ (wheels, used

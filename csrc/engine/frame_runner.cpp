@@ -40,11 +40,14 @@ constexpr std::array<int, 5> kHeadsSlot{3, 4, 0, 1, 2};
 
 // The launch that writes all five outputs of a captured frame, when it is motion_heads' fused
 // kernel and nothing in the graph runs after it; else none (the frame's outputs are cloned).
-// PRIORMOTION_GRAPH_OUTPUTS=clone always clones (for A/B runs).
+// Only with PRIORMOTION_GRAPH_OUTPUTS=write (read at each capture): the retarget is not proven.
+// On an H100 (session 11, bench/results/nvidia-h100-80gb-hbm3.md) the fresh tensors came back
+// unwritten after cudaGraphExecKernelNodeSetParams; tools/gpu_graph_outputs_probe.py tries the
+// other ways (PRIORMOTION_GRAPH_RETARGET). Until one passes there, frames clone.
 std::shared_ptr<motion_heads_detail::GraphNode> find_heads(const CudaGraphRunner& graph) {
 #if PRIORMOTION_WITH_CUDA
   const char* env = std::getenv("PRIORMOTION_GRAPH_OUTPUTS");
-  if (env && std::strcmp(env, "clone") == 0) return nullptr;
+  if (!(env && std::strcmp(env, "write") == 0)) return nullptr;
   const std::vector<at::Tensor>& o = graph.outputs();
   if (o.size() != kHeadsSlot.size()) return nullptr;
   for (void* node : graph.final_kernel_nodes()) {

@@ -95,10 +95,11 @@ class FrameRunner {
   struct Graphed {
     at::Tensor input;
     std::unique_ptr<CudaGraphRunner> graph;
-    // When the graph's five outputs are all written by its last launch, motion_heads' fused
-    // kernel (MotionNet fp16/bf16): a frame with fresh outputs points that launch at new tensors
-    // before the replay instead of cloning the graph's buffers. retargeted: it points at the last
-    // such frame's tensors (copy_outputs=false points it back first).
+    // With PRIORMOTION_GRAPH_OUTPUTS=write (experimental, frame_runner.cpp) and when the graph's
+    // five outputs are all written by its last launch, motion_heads' fused kernel (MotionNet
+    // fp16/bf16): a frame with fresh outputs points that launch at new tensors before the replay
+    // instead of cloning the graph's buffers. retargeted: it points at the last such frame's
+    // tensors (copy_outputs=false points it back first).
     std::shared_ptr<motion_heads_detail::GraphNode> heads;
     bool retargeted = false;
   };

@@ -4,10 +4,12 @@
 // exist only in CUDA builds).
 //
 // Why: a graph replay rewrites the graph's own output buffers, so a frame that must hand the
-// caller fresh tensors would copy them (23 MB for a MotionNet frame at batch 1). When the fused
-// heads kernel is the launch that writes those buffers, the engine instead points that launch at
-// freshly allocated tensors before each replay (cudaGraphExecKernelNodeSetParams): the kernel
-// writes the caller's outputs itself and nothing is copied.
+// caller fresh tensors copies them (23 MB for a MotionNet frame at batch 1). When the fused heads
+// kernel is the launch that writes those buffers, the engine can instead point that launch at
+// freshly allocated tensors before each replay, so the kernel writes the caller's outputs itself.
+// Experimental: the engine does so only with PRIORMOTION_GRAPH_OUTPUTS=write, because on an H100
+// the first way tried (cudaGraphExecKernelNodeSetParams) left the fresh tensors unwritten
+// (engine/frame_runner.cpp: find_heads; tools/gpu_graph_outputs_probe.py).
 #pragma once
 
 #include <array>
