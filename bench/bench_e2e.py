@@ -34,7 +34,8 @@ own setup turns it on (--eager-tf32: the fp32 baselines with PyTorch's default, 
 in TF32); the row's "tf32" says what was in force while it was timed. cuDNN benchmark mode is on
 (as in bench_kernels.py; --no-cudnn-benchmark), recorded as "cudnn_benchmark".
 
-Correctness: each impl's outputs (CPU: its last timed frame; CUDA: its last warm-up frame) against
+Correctness: each impl's outputs (CPU: its last timed frame; CUDA: its last warm-up frame, for ours
+one run right after two frames of another input, decoy_samples) against
 the fp32 eager reference on the same device: max |displacement difference| (the masked output, and
 where both keep), max |difference| of the unmasked cumulative motion and of the logits, and the
 number of cells whose keep mask disagrees. With the random-initialised weights (timings do not
@@ -234,6 +235,22 @@ def batch_samples(inputs: list[list[np.ndarray]], batch: int) -> list[list[np.nd
     return [inputs[i % len(inputs)] for i in range(batch)]
 
 
+def decoy_samples(samples: list[list[np.ndarray]]) -> list[list[np.ndarray]]:
+    """The samples with every point moved 20 m along x: another frame of the same shapes. Ours run
+    a few of these right before the frame whose outputs are checked, so outputs that a frame fails
+    to write (fresh tensors left as allocated) hold the decoy's values, not a stale copy of an
+    earlier frame of the same input, which the caching allocator would otherwise hand back."""
+    out = []
+    for sweeps in samples:
+        moved = []
+        for p in sweeps:
+            q = np.array(p, dtype=np.float32, copy=True)
+            q[:, 0] += 20.0
+            moved.append(q)
+        out.append(moved)
+    return out
+
+
 # -- building one implementation -------------------------------------------------------------------
 def _set_tf32(on: bool, matmul: bool | None = None) -> None:
     """cuDNN convolutions (and matmuls, unless `matmul` says otherwise) in TF32 or not."""
@@ -289,6 +306,8 @@ def build(spec: Impl, name: str, models: Models, samples, device: torch.device,
             fn = None
         if fn is not None:
             fn.runtime = rt  # for the CUDA stage pass (run_group)
+            decoys = decoy_samples(samples)
+            fn.decoy = lambda: rt.predict_many(decoys)  # noqa: E731  (run_group's checked frame)
             return fn, extra
         extra["note"] = "Runtime has no predict_many: voxelize per sample + predict_bev"
 
@@ -507,6 +526,12 @@ def run_group(name: str, batch: int, impls: list[Impl], models: Models, inputs, 
                 torch.cuda.synchronize(device)
                 torch.cuda.reset_peak_memory_stats(device)
                 for _ in range(warmup):
+                    out = fn()
+                decoy = getattr(fn, "decoy", None)
+                if decoy is not None:  # the checked frame follows frames of another input
+                    out = None  # (decoy_samples: unwritten outputs would hold the decoy's values)
+                    for _ in range(2):
+                        decoy()
                     out = fn()
                 torch.cuda.synchronize(device)
                 last, out = outputs(out), None

@@ -119,7 +119,7 @@ def test_fail_soft_and_report(tmp_path, capsys, monkeypatch):
 
 def test_cuda_branch_control_flow(monkeypatch):
     """The CUDA branch of run_group on the CPU, torch.cuda's calls stubbed: warm-up and timed frame
-    counts, peak memory read once per impl, the profile pass of a Runtime with `profile`, and an
+    counts, ours' checked frame after two decoy frames, peak memory read once per impl, the profile pass of a Runtime with `profile`, and an
     impl that raises in the middle (the others still run)."""
     calls = {"sync": 0, "reset": 0, "frames": {}}
     monkeypatch.setattr(torch.cuda, "synchronize", lambda *a: calls.__setitem__("sync", calls["sync"] + 1))
@@ -155,6 +155,9 @@ def test_cuda_branch_control_flow(monkeypatch):
             n[0] += 1
             return Pred(rt.profile) if spec.kind == "ours" else ref
         fn.runtime = rt if spec.kind == "ours" else None
+        if spec.kind == "ours":
+            d = calls["frames"].setdefault("decoy", [0])
+            fn.decoy = lambda: d.__setitem__(0, d[0] + 1)
         return fn, {}
     monkeypatch.setattr(E2E, "build", fake_build)
     specs = [E2E.Impl("ours_fp16", "fp16", "ours"), E2E.Impl("torch_eager_fp16", "fp16", "eager"),
@@ -162,7 +165,9 @@ def test_cuda_branch_control_flow(monkeypatch):
     rows = E2E.run_group("motionnet", 1, specs, None, [[]], torch.device("cuda"), 7, 10, None, False)
     frames = {r["impl"]: r for r in rows if "stage" not in r}
     assert frames["ours_fp16"]["frames"] == 7 and frames["ours_fp16"]["peak_mem_mb"] == 3.0
-    assert calls["frames"]["ours_fp16"][0] == 10 + 7 + 2 + 7  # warm-up, timed, profile warm-up + pass
+    # warm-up, the checked frame after the decoys, timed, profile warm-up + pass
+    assert calls["frames"]["ours_fp16"][0] == 10 + 1 + 7 + 2 + 7
+    assert calls["frames"]["decoy"][0] == 2
     stages = {r["stage"]: r for r in rows if "stage" in r}
     assert stages["model"]["median_ms"] == 5.0 and stages["model"]["frames"] == 7  # the profile pass
     assert frames["ours_fp16"]["graph_log"] == ["captured (1, 5, 4, 4, 13)"]
