@@ -292,32 +292,31 @@ def test_several_cuda_engines_and_threads(net):
     assert all(torch.equal(r, e) for r, e in zip(results, expected))
 
 
-# PRIORMOTION_GRAPH_OUTPUTS=write (motion_heads retargeted to write fresh outputs itself) is not
-# proven: on an H100 (session 11) its fresh tensors came back unwritten. Its fp16/bf16 cases run
-# and are expected to fail until tools/gpu_graph_outputs_probe.py finds a way that works there.
-WRITE_PROVEN = False
-
-
 @pytest.mark.cuda
-@pytest.mark.parametrize("outputs", ["default", "write"])
+@pytest.mark.parametrize("outputs", ["default", "clone"])
 @pytest.mark.parametrize("precision", ["fp16", "bf16", "fp32"])
-def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeypatch, request):
+def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeypatch):
     """A frame with fresh outputs gets new tensors equal to the graph's own outputs of that input,
-    whatever came before. By default (and always in fp32) they are clones, and the graph's buffers
-    hold the last replay. With PRIORMOTION_GRAPH_OUTPUTS=write in fp16/bf16 motion_heads writes
-    them itself (its launch retargeted before the replay), so the graph's buffers keep the last
-    copy_outputs=False frame. copy_outputs=False after fresh frames returns the same buffers,
-    rewritten again, and leaves the last fresh frame's tensors alone."""
-    fused = outputs == "write" and precision != "fp32"
-    if outputs == "write":
-        monkeypatch.setenv("PRIORMOTION_GRAPH_OUTPUTS", "write")  # read at the capture
-        if fused and not WRITE_PROVEN:
-            request.applymarker(pytest.mark.xfail(reason="the retarget is unproven on a GPU",
-                                                  strict=False))
+    whatever came before. In fp16/bf16 by default motion_heads' captured launch writes them itself
+    (it reads where from a device table, pointed at new tensors before the replay); in fp32, or with
+    PRIORMOTION_GRAPH_OUTPUTS=clone, they are clones and the buffers hold the last replay. After a
+    written fresh frame the graph's buffers hold scratch: the graph's private pool gave their
+    memory to earlier kernels' intermediates too, which is why copy_outputs=False buffers are valid
+    only until the next frame. copy_outputs=False after fresh frames returns the same buffers,
+    rewritten again, and leaves the last fresh frame's tensors alone.
+
+    The graph is captured on a third input c, so the allocator's freed blocks (the capture's
+    warm-up frames) hold c's outputs: a fresh tensor left unwritten cannot pass as a or b."""
+    fused = outputs == "default" and precision != "fp32"
+    if outputs == "clone":
+        monkeypatch.setenv("PRIORMOTION_GRAPH_OUTPUTS", "clone")  # read at the capture
+    else:
+        monkeypatch.delenv("PRIORMOTION_GRAPH_OUTPUTS", raising=False)
     eng = _engine(net.state_dict(), precision, "cuda")
-    a, b = _bev(1, 32, 48, seed=3).cuda(), _bev(1, 32, 48, seed=4).cuda()
+    a, b, c = (_bev(1, 32, 48, seed=s).cuda() for s in (3, 4, 5))
     with torch.inference_mode():
-        fa = eng.run_frame(a)                                          # captures; fresh outputs
+        fc = eng.run_frame(c)[2].clone()                               # captures
+        fa = eng.run_frame(a)                                          # fresh outputs
         ga = [t.clone() for t in eng.run_frame(a, copy_outputs=False)]
         buf = eng.run_frame(b, copy_outputs=False)                     # the graph's buffers, b
         gb = [t.clone() for t in buf]
@@ -331,16 +330,16 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeyp
     rep = "\n".join(eng.report())
     assert ("fresh outputs written by motion_heads itself" in rep) == fused, rep
     assert ("fresh outputs are clones of the graph's buffers" in rep) == (not fused), rep
-    assert not torch.equal(ga[2], gb[2])  # the two inputs give different frames
-    for frame, want in ((fa, ga), (fa2, ga), (fb, gb), (fb2, gb)):
+    assert not torch.equal(ga[2], gb[2]) and not torch.equal(ga[2], fc)  # different frames
+    for frame, want in ((fa, ga), (fa2, ga), (fb, gb), (fb2, gb)):  # fb2: after buf2's replay too
         for got, ref in zip(frame, want):
             assert got.dtype == ref.dtype and got.shape == ref.shape and got.stride() == ref.stride()
             assert torch.equal(got, ref)
     ptrs = [{t.data_ptr() for t in f} for f in (fa, fb, fa2, fb2, buf)]
     assert all(not (p & q) for i, p in enumerate(ptrs) for q in ptrs[i + 1:])  # all distinct
-    # The graph's buffers after fresh frames: left alone (fused) or rewritten by the last replay.
-    for got, ref in zip(buf_after, gb if fused else ga):
-        assert torch.equal(got, ref)
+    if not fused:  # the graph's buffers after fresh frames: rewritten by the last replay
+        for got, ref in zip(buf_after, ga):
+            assert torch.equal(got, ref)
     assert [t.data_ptr() for t in buf2] == [t.data_ptr() for t in buf]
     for got, ref in zip(buf2, ga):
         assert torch.equal(got, ref)

@@ -1,15 +1,18 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Does a fresh-output CUDA-graph frame really write its own tensors? (MotionNet engine, fp16.)
+"""Does a fresh-output CUDA-graph frame really write its own tensors, and what does it save?
+(MotionNet engine, fp16.)
 
-For each grid size: the graph's buffers are filled with frame b (copy_outputs=False), then a fresh
-frame of a runs. The fresh tensors must equal the eager engine's frame of a, and the graph's
-buffers must still hold b. Prints one line per size and a final "RESULT <mode> OK|FAIL", where
-mode is $PRIORMOTION_GRAPH_RETARGET (how the retarget reaches the instantiated graph, see
-ops/motion_heads/cuda/motion_heads_kernel.cu). Also the host time of a fresh frame's call.
+For each grid size, with the default PRIORMOTION_GRAPH_OUTPUTS (motion_heads writes fresh frames
+itself through its output table) and with "clone": the graph is captured on input c, the graph's
+own frame of a (copy_outputs=False) is cloned as the reference, the allocator's free blocks are
+filled with NaN, the buffers are filled with frame b, then a fresh frame of a runs. No freed block
+ever held a's outputs, so an unwritten fresh tensor cannot pass: the fresh tensors must equal the
+reference exactly, and also the eager engine's frame. Whether the graph's buffers still hold b is
+printed, not required: the graph's pool lends their memory to earlier kernels' intermediates.
+Then the host time of a fresh frame's call and the time per frame of back-to-back fresh frames
+(synchronised at the end). Prints one line per case and "RESULT OK|FAIL".
 
-    PRIORMOTION_GRAPH_RETARGET=exec python tools/gpu_graph_outputs_probe.py
-
-It sets PRIORMOTION_GRAPH_OUTPUTS=write itself (the engine's retarget is off by default).
+    python tools/gpu_graph_outputs_probe.py
 """
 from __future__ import annotations
 
@@ -30,36 +33,47 @@ def bev(h, w, seed):
 
 
 def main() -> int:
-    os.environ["PRIORMOTION_GRAPH_OUTPUTS"] = "write"  # read by the engine at each capture
-    mode = os.environ.get("PRIORMOTION_GRAPH_RETARGET", "exec")
     torch.manual_seed(0)
     sd = MotionNet().state_dict()
     ok = True
     with torch.inference_mode():
         for h, w in ((32, 48), (256, 256)):
-            eng = _native._C.MotionNetEngine(sd, "fp16", "cuda")
+            a, b, c = bev(h, w, 1), bev(h, w, 2), bev(h, w, 3)
             eager = _native._C.MotionNetEngine(sd, "fp16", "cuda", cuda_graph=False)
-            a, b = bev(h, w, 1), bev(h, w, 2)
-            ra = [t.clone() for t in eager.run_frame(a)]
-            buf = eng.run_frame(b, copy_outputs=False)
-            gb = [t.clone() for t in buf]
-            fa = eng.run_frame(a)
-            torch.cuda.synchronize()
-            written = max((x.float() - y.float()).abs().max().item() for x, y in zip(fa, ra))
-            untouched = all(torch.equal(x, y) for x, y in zip(buf, gb))
-            n = 50
-            t0 = time.perf_counter()
-            for _ in range(n):
-                eng.run_frame(a)
-            host_us = (time.perf_counter() - t0) / n * 1e6
-            torch.cuda.synchronize()
-            line = next((l for l in eng.report() if "fresh outputs" in l), "no graph line")
-            good = written < 1e-2 and untouched
-            ok = ok and good
-            print(f"{mode} {h}x{w}: fresh vs eager max|d| {written:.3g}, graph buffers untouched "
-                  f"{untouched}, host {host_us:.1f} us/frame call; {'ok' if good else 'FAIL'}; "
-                  f"{line.split(';')[-1].strip()}", flush=True)
-    print(f"RESULT {mode} {'OK' if ok else 'FAIL'}")
+            ra = eager.run_frame(a)  # kept: a freed block never holds a's outputs
+            for mode in ("write", "clone"):
+                os.environ["PRIORMOTION_GRAPH_OUTPUTS"] = mode  # read by the engine at each capture
+                eng = _native._C.MotionNetEngine(sd, "fp16", "cuda")
+                eng.run_frame(c)
+                ga = [t.clone() for t in eng.run_frame(a, copy_outputs=False)]
+                poison = [torch.full(t.shape, float("nan"), device="cuda").to(t.dtype) for t in ga]
+                del poison
+                buf = eng.run_frame(b, copy_outputs=False)
+                gb = [t.clone() for t in buf]
+                fa = eng.run_frame(a)
+                torch.cuda.synchronize()
+                same = all(torch.equal(x, y) for x, y in zip(fa, ga))
+                written = max((x.float() - y.float()).abs().max().item() for x, y in zip(fa, ra))
+                untouched = all(torch.equal(x, y) for x, y in zip(buf, gb))
+                n = 200
+                torch.cuda.synchronize()
+                t0 = time.perf_counter()
+                host = 0.0
+                for _ in range(n):
+                    t1 = time.perf_counter()
+                    out = eng.run_frame(a)
+                    host += time.perf_counter() - t1
+                    del out
+                torch.cuda.synchronize()
+                per_frame = (time.perf_counter() - t0) / n * 1e6
+                line = next((l for l in eng.report() if "fresh outputs" in l), "no graph line")
+                good = same and written < 1e-2
+                ok = ok and good
+                print(f"{mode} {h}x{w}: fresh == graph frame {same}, vs eager max|d| {written:.3g}, "
+                      f"graph buffers still b {untouched}; host {host / n * 1e6:.1f} us/call, back-to-back {per_frame:.1f} "
+                      f"us/frame; {'ok' if good else 'FAIL'}; {line.split(';')[-1].strip()}",
+                      flush=True)
+    print(f"RESULT {'OK' if ok else 'FAIL'}")
     return 0 if ok else 1
 
 

@@ -93,8 +93,6 @@ std::vector<void*> CudaGraphRunner::final_kernel_nodes() const {
   return finals;
 }
 
-void* CudaGraphRunner::graph() const { return impl_->graph.raw_cuda_graph(); }
-void* CudaGraphRunner::exec() const { return impl_->graph.raw_cuda_graph_exec(); }
 
 struct PinnedStaging::Impl {
   at::Tensor pinned;                      // uint8 page-locked bytes, grown as needed
@@ -140,8 +138,6 @@ const std::vector<at::Tensor>& CudaGraphRunner::outputs() const {
   C10_THROW_ERROR(Error, "CUDA graphs: this priormotion build has no CUDA");
 }
 std::vector<void*> CudaGraphRunner::final_kernel_nodes() const { return {}; }
-void* CudaGraphRunner::graph() const { return nullptr; }
-void* CudaGraphRunner::exec() const { return nullptr; }
 struct PinnedStaging::Impl {};
 PinnedStaging::PinnedStaging() = default;
 PinnedStaging::~PinnedStaging() = default;

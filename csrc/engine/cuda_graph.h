@@ -40,12 +40,9 @@ class CudaGraphRunner {
   // Replays on the device's current stream; returns the graph's output buffers.
   const std::vector<at::Tensor>& replay();
   const std::vector<at::Tensor>& outputs() const;
-  // The captured graph's kernel launches that no other node depends on (cudaGraphNode_t handles),
-  // and the instantiated graph they run in (cudaGraphExec_t): a final kernel's arguments may be
-  // changed there between replays (cudaGraphExecKernelNodeSetParams) without a new capture.
+  // The captured graph's kernel launches that no other node depends on (cudaGraphNode_t handles,
+  // valid while this runner lives): what may write the frame's outputs last.
   std::vector<void*> final_kernel_nodes() const;
-  void* graph() const;  // cudaGraph_t, the nodes' graph
-  void* exec() const;
 
  private:
   struct Impl;

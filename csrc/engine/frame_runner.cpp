@@ -38,31 +38,28 @@ std::string key_of(at::IntArrayRef sizes, at::ScalarType dtype) {
 // (increments, class, state, displacement, keep).
 constexpr std::array<int, 5> kHeadsSlot{3, 4, 0, 1, 2};
 
-// The launch that writes all five outputs of a captured frame, when it is motion_heads' fused
-// kernel and nothing in the graph runs after it; else none (the frame's outputs are cloned).
-// Only with PRIORMOTION_GRAPH_OUTPUTS=write (read at each capture): the retarget is not proven.
-// On an H100 (session 11, bench/results/nvidia-h100-80gb-hbm3.md) the fresh tensors came back
-// unwritten after cudaGraphExecKernelNodeSetParams; tools/gpu_graph_outputs_probe.py tries the
-// other ways (PRIORMOTION_GRAPH_RETARGET). Until one passes there, frames clone.
-std::shared_ptr<motion_heads_detail::GraphNode> find_heads(const CudaGraphRunner& graph) {
-#if PRIORMOTION_WITH_CUDA
+// PRIORMOTION_GRAPH_OUTPUTS (read at each capture): "clone" makes fresh frames clone the graph's
+// buffers, whatever the graph; otherwise ("write", the default) motion_heads' captured launch
+// reads its output pointers from a table (motion_heads_graph.h), so that fresh frames can be
+// written by it where writes_fresh holds.
+bool heads_write_fresh() {
   const char* env = std::getenv("PRIORMOTION_GRAPH_OUTPUTS");
-  if (!(env && std::strcmp(env, "write") == 0)) return nullptr;
+  return !(env && std::strcmp(env, "clone") == 0);
+}
+
+// Whether a fresh frame may be written by motion_heads' captured launch: it is the graph's only
+// fused heads launch reading the table, it writes exactly the frame's five outputs (the whole of
+// each buffer), and it is a final node (nothing in the graph reads those buffers after it).
+bool writes_fresh(const CudaGraphRunner& graph, const motion_heads_detail::CapturedOutputs& heads) {
   const std::vector<at::Tensor>& o = graph.outputs();
-  if (o.size() != kHeadsSlot.size()) return nullptr;
-  for (void* node : graph.final_kernel_nodes()) {
-    std::unique_ptr<motion_heads_detail::GraphNode> heads = motion_heads_detail::GraphNode::find(graph.graph(), node);
-    if (!heads) continue;
-    bool writes_all = true;
-    for (size_t i = 0; i < o.size(); ++i)
-      writes_all = writes_all && o[i].is_contiguous() && o[i].storage_offset() == 0 &&
-                   heads->captured()[kHeadsSlot[i]] == o[i].data_ptr();
-    if (writes_all) return std::shared_ptr<motion_heads_detail::GraphNode>(std::move(heads));
-  }
-#else
-  (void)graph;
-#endif
-  return nullptr;
+  if (heads.launches != 1 || o.size() != kHeadsSlot.size()) return false;
+  for (size_t i = 0; i < o.size(); ++i)
+    if (!o[i].is_contiguous() || o[i].storage_offset() != 0 ||
+        heads.captured[kHeadsSlot[i]] != o[i].data_ptr())
+      return false;
+  for (void* node : graph.final_kernel_nodes())
+    if (motion_heads_detail::is_fused_launch(node)) return true;
+  return false;
 }
 
 }  // namespace
@@ -117,6 +114,12 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
     Graphed g;
     g.input = at::empty(bev.sizes(), bev.options().device(opt.device));
     to_device(g.input, bev);
+    std::optional<motion_heads_detail::CaptureOutputsScope> table_scope;
+    if (heads_write_fresh()) {  // allocated outside the capture: the graph's pool never frees it
+      g.output_table = at::empty({5}, bev.options().device(opt.device).dtype(at::kLong));
+      g.heads.table = g.output_table.data_ptr();
+      table_scope.emplace(&g.heads);
+    }
     CudnnBenchmarkScope benchmark(opt.cudnn_benchmark);  // each shape searched before the capture
     g.graph = std::make_unique<CudaGraphRunner>(
         [body, input = g.input] {
@@ -125,13 +128,17 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
                                          f.class_logits, f.state_logits};
         },
         opt.device, /*warmup=*/2);
-    g.heads = find_heads(*g.graph);
+    table_scope.reset();
+    // The captured launch reads the table at every replay: it must hold the graph's own buffers
+    // before the first (stream-ordered after the capture on the caller's stream, as replays are).
+    if (g.heads.launches > 0) motion_heads_detail::point_outputs(g.heads.table, g.heads.captured);
+    g.fresh_by_heads = writes_fresh(*g.graph, g.heads);
     log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> " + pipeline +
                    ", one replay per frame" +
                    (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up" : "") +
-                   (g.heads ? "; fresh outputs written by motion_heads itself, its launch pointed "
-                              "at new tensors before each replay)"
-                            : "; fresh outputs are clones of the graph's buffers)"));
+                   (g.fresh_by_heads ? "; fresh outputs written by motion_heads itself, pointed "
+                                       "at new tensors by a 40-byte table copy before each replay)"
+                                     : "; fresh outputs are clones of the graph's buffers)"));
     it = graphs_.emplace(key, std::move(g)).first;
   } else if (!(bev.data_ptr() == it->second.input.data_ptr() && bev.sizes() == it->second.input.sizes())) {
     to_device(it->second.input, bev);  // else voxelize(for_run) wrote the graph's input in place
@@ -141,21 +148,21 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
 
 Frame FrameRunner::replay(Graphed& g, bool copy_outputs) {
   const std::vector<at::Tensor>& o = g.graph->outputs();
-  if (g.heads && copy_outputs) {
+  if (g.fresh_by_heads && copy_outputs) {
     std::vector<at::Tensor> fresh(o.size());
     motion_heads_detail::OutputPointers to{};
     for (size_t i = 0; i < o.size(); ++i) {
       fresh[i] = at::empty(o[i].sizes(), o[i].options());  // on the current stream, as the replay
       to[kHeadsSlot[i]] = fresh[i].data_ptr();
     }
-    g.heads->retarget(g.graph->exec(), to);
-    g.retargeted = true;
+    motion_heads_detail::point_outputs(g.heads.table, to);
+    g.table_fresh = true;
     g.graph->replay();
     return Frame{fresh[0], fresh[1], fresh[2], fresh[3], fresh[4]};
   }
-  if (g.retargeted) {  // the graph's own buffers again
-    g.heads->retarget(g.graph->exec(), g.heads->captured());
-    g.retargeted = false;
+  if (g.table_fresh) {  // the graph's own buffers again
+    motion_heads_detail::point_outputs(g.heads.table, g.heads.captured);
+    g.table_fresh = false;
   }
   g.graph->replay();
   auto out = [&](size_t i) { return copy_outputs ? o[i].clone() : o[i]; };

@@ -36,10 +36,7 @@
 #include "engine/packed_conv.h"
 #include "engine/point_staging.h"
 #include "engine/state_dict.h"
-
-namespace priormotion::motion_heads_detail {
-class GraphNode;  // ops/motion_heads/motion_heads_graph.h
-}
+#include "ops/motion_heads/motion_heads_graph.h"
 
 namespace priormotion::engine {
 
@@ -95,13 +92,15 @@ class FrameRunner {
   struct Graphed {
     at::Tensor input;
     std::unique_ptr<CudaGraphRunner> graph;
-    // With PRIORMOTION_GRAPH_OUTPUTS=write (experimental, frame_runner.cpp) and when the graph's
-    // five outputs are all written by its last launch, motion_heads' fused kernel (MotionNet
-    // fp16/bf16): a frame with fresh outputs points that launch at new tensors before the replay
-    // instead of cloning the graph's buffers. retargeted: it points at the last such frame's
-    // tensors (copy_outputs=false points it back first).
-    std::shared_ptr<motion_heads_detail::GraphNode> heads;
-    bool retargeted = false;
+    // MotionNet fp16/bf16: the graph's five outputs are all written by its last launch,
+    // motion_heads' fused kernel, which reads where to write from a device table
+    // (motion_heads_graph.h). A frame with fresh outputs then points the table at new tensors
+    // before the replay instead of cloning the graph's buffers (frame_runner.cpp: writes_fresh;
+    // PRIORMOTION_GRAPH_OUTPUTS=clone turns this off at the next capture).
+    at::Tensor output_table;                // 5 device pointers (int64), empty when not used
+    motion_heads_detail::CapturedOutputs heads;
+    bool fresh_by_heads = false;            // fresh frames are written by motion_heads itself
+    bool table_fresh = false;               // the table holds the last fresh frame's tensors
   };
   Frame replay(Graphed& g, bool copy_outputs);
   std::map<std::string, Graphed> graphs_;  // by input shape and dtype

@@ -29,23 +29,29 @@ TORCH_LIBRARY_FRAGMENT(priormotion, m) {
 
 }  // namespace priormotion::ops
 
-#if !PRIORMOTION_WITH_CUDA
-// A build without CUDA has no captured graphs: no node is ever the fused kernel's
-// (motion_heads_graph.h; the CUDA definitions are in cuda/motion_heads_kernel.cu).
-#include <c10/util/Exception.h>
-
+// motion_heads_graph.h: the capture scope (any build; only CUDA launches look at it).
 #include "ops/motion_heads/motion_heads_graph.h"
 
 namespace priormotion::motion_heads_detail {
-struct GraphNode::Impl {};
-GraphNode::GraphNode(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
-GraphNode::~GraphNode() = default;
-std::unique_ptr<GraphNode> GraphNode::find(void*, void*) { return nullptr; }
-const OutputPointers& GraphNode::captured() const {
-  C10_THROW_ERROR(Error, "motion_heads graph nodes: this priormotion build has no CUDA");
+namespace {
+thread_local CapturedOutputs* t_capturing = nullptr;
 }
-void GraphNode::retarget(void*, const OutputPointers&) {
-  TORCH_CHECK(false, "motion_heads graph nodes: this priormotion build has no CUDA");
+CaptureOutputsScope::CaptureOutputsScope(CapturedOutputs* into) : previous_(t_capturing) {
+  t_capturing = into;
 }
+CaptureOutputsScope::~CaptureOutputsScope() { t_capturing = previous_; }
+CapturedOutputs* capturing_outputs() { return t_capturing; }
+}  // namespace priormotion::motion_heads_detail
+
+#if !PRIORMOTION_WITH_CUDA
+// A build without CUDA has no captured graphs and no device tables (the CUDA definitions are in
+// cuda/motion_heads_kernel.cu).
+#include <c10/util/Exception.h>
+
+namespace priormotion::motion_heads_detail {
+void point_outputs(void*, const OutputPointers&) {
+  TORCH_CHECK(false, "motion_heads output tables: this priormotion build has no CUDA");
+}
+bool is_fused_launch(void*) { return false; }
 }  // namespace priormotion::motion_heads_detail
 #endif

@@ -1,42 +1,54 @@
 // SPDX-License-Identifier: Apache-2.0
-// motion_heads' fused kernel inside a captured CUDA graph (no CUDA types here, so the engine's
-// CPU-only build compiles against it; the definitions live in cuda/motion_heads_kernel.cu and
-// exist only in CUDA builds).
+// motion_heads' fused kernel inside a captured CUDA graph: output pointers read from a device table.
+// No CUDA types here, so the engine's CPU-only build compiles against it; the definitions live in
+// cuda/motion_heads_kernel.cu, with stubs in motion_heads.cpp for builds without CUDA.
 //
-// Why: a graph replay rewrites the graph's own output buffers, so a frame that must hand the
-// caller fresh tensors copies them (23 MB for a MotionNet frame at batch 1). When the fused heads
-// kernel is the launch that writes those buffers, the engine can instead point that launch at
-// freshly allocated tensors before each replay, so the kernel writes the caller's outputs itself.
-// Experimental: the engine does so only with PRIORMOTION_GRAPH_OUTPUTS=write, because on an H100
-// the first way tried (cudaGraphExecKernelNodeSetParams) left the fresh tensors unwritten
-// (engine/frame_runner.cpp: find_heads; tools/gpu_graph_outputs_probe.py).
+// Why: a graph replay rewrites the graph's own output buffers, so a frame that must hand the caller
+// fresh tensors copies them (23 MB for a MotionNet frame at batch 1). When the fused heads kernel is
+// the launch that writes those buffers, the engine can have that launch write fresh tensors instead.
+// Updating the launch's arguments in the instantiated graph (cudaGraphExecKernelNodeSetParams, or
+// cudaGraphExecUpdate) did not take effect on an H100 (session 12: the replays kept writing the
+// captured buffers, whichever of four ways was used). So a launch captured under a
+// CaptureOutputsScope does not take its output pointers as arguments: it reads them, when it runs,
+// from a 5-pointer table in device memory, which the engine rewrites with a 40-byte copy on the
+// frame's stream before each replay. Nothing in the graph changes.
 #pragma once
 
 #include <array>
-#include <memory>
 
 namespace priormotion::motion_heads_detail {
 
 // In the kernel's output order: increments, class logits, state logits, displacement, keep mask.
 using OutputPointers = std::array<void*, 5>;
 
-class GraphNode {
+// What the captured launch was told.
+struct CapturedOutputs {
+  void* table = nullptr;      // device memory for one OutputPointers, owned by the engine
+  OutputPointers captured{};  // where the captured launch wrote (the graph's own buffers)
+  int launches = 0;           // fused launches captured with the table: only the first reads it
+};
+
+// While alive on this thread, the first fused motion_heads launch captured into a CUDA graph reads
+// its output pointers from `into->table` and records them in `into->captured` (launches outside a
+// capture, such as a graph's warm-up, take them as arguments as before). The engine must then write
+// `captured` into the table before the first replay (point_outputs).
+class CaptureOutputsScope {
  public:
-  // node: a cudaGraphNode_t of the captured graph `graph` (cudaGraph_t, kept alive by the caller).
-  // The launch it holds when that is motion_heads' fused kernel, else nullptr. Its arguments are
-  // copied.
-  static std::unique_ptr<GraphNode> find(void* graph, void* node);
-  ~GraphNode();
-  // Where the captured launch writes (the graph's own buffers).
-  const OutputPointers& captured() const;
-  // Points the launch, in the instantiated graph exec (cudaGraphExec_t) of the node's graph, at
-  // `outputs` (same shapes and dtypes as the captured ones, contiguous) for the following replays.
-  void retarget(void* exec, const OutputPointers& outputs);
+  explicit CaptureOutputsScope(CapturedOutputs* into);
+  ~CaptureOutputsScope();
+  CaptureOutputsScope(const CaptureOutputsScope&) = delete;
+  CaptureOutputsScope& operator=(const CaptureOutputsScope&) = delete;
 
  private:
-  struct Impl;
-  explicit GraphNode(std::unique_ptr<Impl> impl);
-  std::unique_ptr<Impl> impl_;
+  CapturedOutputs* previous_;
 };
+CapturedOutputs* capturing_outputs();  // this thread's scope's, else nullptr
+
+// Writes `to` into `table` on the current CUDA stream (from pageable memory: the driver stages the
+// 40 bytes before returning, so `to` may go right away); the next replay's launch writes there.
+void point_outputs(void* table, const OutputPointers& to);
+
+// Whether a graph node (cudaGraphNode_t) launches motion_heads' fused kernel.
+bool is_fused_launch(void* node);
 
 }  // namespace priormotion::motion_heads_detail

@@ -27,12 +27,7 @@
 #include <cuda_fp16.h>
 #include <torch/library.h>
 
-#include <cstdio>
-#include <cstdlib>
-#include <cstring>
-#include <memory>
-#include <string>
-
+#include <cstddef>
 
 #include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
@@ -66,6 +61,10 @@ struct Outputs {
   float *inc, *cls, *state, *disp;
   bool* keep;
 };
+// A device table of motion_heads_detail::OutputPointers is read as one (motion_heads_graph.h).
+static_assert(sizeof(Outputs) == sizeof(motion_heads_detail::OutputPointers) &&
+                  offsetof(Outputs, disp) == 3 * sizeof(void*) && offsetof(Outputs, keep) == 4 * sizeof(void*),
+              "Outputs is laid out as OutputPointers");
 
 struct Layout {
   static constexpr int x = 0;                                 // T [kHY * kHX][kXS]
@@ -95,7 +94,8 @@ template <typename T>  // __half or __nv_bfloat16
 __global__ void __launch_bounds__(kThreads, 2)  // 2 CTAs an SM (shared memory): <= 128 registers
     motion_heads_kernel(const T* __restrict__ feats, const T* __restrict__ w1,
                         const float* __restrict__ b1, const T* __restrict__ w2,
-                        const float* __restrict__ b2, Outputs o, Geometry g) {
+                        const float* __restrict__ b2, Outputs o_arg,
+                        const Outputs* __restrict__ table, Geometry g) {
   extern __shared__ __align__(16) unsigned char smem[];
   T* s_x = reinterpret_cast<T*>(smem + Layout::x);
   T* s_w1 = reinterpret_cast<T*>(smem + Layout::w1);
@@ -202,6 +202,8 @@ __global__ void __launch_bounds__(kThreads, 2)  // 2 CTAs an SM (shared memory):
                       argmax(v, g.C) != 0;
     const int yy = y0 + warp, xx = x0 + px;
     if (yy < g.H && xx < g.W) {
+      // A launch captured with an output table writes where the table says at this replay.
+      const Outputs o = table ? *table : o_arg;
       const int64_t pix = int64_t(yy) * g.W + xx;
       float* oi = o.inc + int64_t(b) * g.T * 2 * plane + d * plane + pix;
       float* od = o.disp + int64_t(b) * g.T * 2 * plane + d * plane + pix;
@@ -263,6 +265,16 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
   Outputs o{inc.mutable_data_ptr<float>(), cls.mutable_data_ptr<float>(),
             state.mutable_data_ptr<float>(), disp.mutable_data_ptr<float>(),
             keep.mutable_data_ptr<bool>()};
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  const Outputs* table = nullptr;  // motion_heads_graph.h: captured under a CaptureOutputsScope
+  if (motion_heads_detail::CapturedOutputs* c = motion_heads_detail::capturing_outputs()) {
+    cudaStreamCaptureStatus status = cudaStreamCaptureStatusNone;
+    C10_CUDA_CHECK(cudaStreamIsCapturing(stream, &status));
+    if (status == cudaStreamCaptureStatusActive && c->launches++ == 0) {
+      table = static_cast<const Outputs*>(c->table);
+      c->captured = {o.inc, o.cls, o.state, o.disp, o.keep};
+    }
+  }
   const auto launch = [&](auto tag, const auto* data) {
     using T = decltype(tag);
     const void* kernel = reinterpret_cast<const void*>(motion_heads_kernel<T>);
@@ -270,9 +282,10 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
     cuda_launch::allow_dynamic_shared_memory(kernel, Layout::total, dev);
     const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, Layout::total, dev,
                                                       int64_t(g.B) * g.tiles_x * g.tiles_y);
-    motion_heads_kernel<T><<<blocks, kThreads, Layout::total, c10::cuda::getCurrentCUDAStream()>>>(
+    motion_heads_kernel<T><<<blocks, kThreads, Layout::total, stream>>>(
         reinterpret_cast<const T*>(data), reinterpret_cast<const T*>(w1.const_data_ptr()),
-        cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), cuda_launch::ptr_or_null(b2), o, g);
+        cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()),
+        cuda_launch::ptr_or_null(b2), o, table, g);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
   };
   if (feats.scalar_type() == at::kHalf)
@@ -297,113 +310,22 @@ const void* fused_kernel_stub(const void* func) {
   return nullptr;
 }
 
-// $PRIORMOTION_GRAPH_RETARGET (read once), how a retarget reaches the instantiated graph:
-// "exec" (default) cudaGraphExecKernelNodeSetParams with the node's own function; "exec_stub" the
-// same with the host stub; "exec_node" cudaGraphExecNodeSetParams; "update" the node's params set
-// in the graph, then cudaGraphExecUpdate. $PRIORMOTION_GRAPH_DEBUG=1 prints what find and retarget
-// see (stderr).
-int retarget_mode() {
-  static const int mode = [] {
-    const char* v = std::getenv("PRIORMOTION_GRAPH_RETARGET");
-    const std::string m = v ? v : "exec";
-    return m == "exec_stub" ? 1 : m == "exec_node" ? 2 : m == "update" ? 3 : 0;
-  }();
-  return mode;
-}
-bool graph_debug() {
-  static const bool on = std::getenv("PRIORMOTION_GRAPH_DEBUG") != nullptr;
-  return on;
-}
-
 }  // namespace
 
 namespace motion_heads_detail {
 
-// The captured launch: its configuration and its arguments by value, in the kernel's order.
-struct GraphNode::Impl {
-  cudaGraph_t graph = nullptr;
-  cudaGraphNode_t node = nullptr;
-  const void* stub = nullptr;     // the kernel's host stub
-  cudaKernelNodeParams params{};  // func, grid, block, shared memory
-  const void* feats = nullptr;
-  const void* w1 = nullptr;
-  const float* b1 = nullptr;
-  const void* w2 = nullptr;
-  const float* b2 = nullptr;
-  priormotion::Outputs o{};  // the kernel's struct (motion_heads_detail::Outputs is the op's tuple)
-  priormotion::Geometry g{};
-  OutputPointers captured{};
-};
-
-GraphNode::GraphNode(std::unique_ptr<Impl> impl) : impl_(std::move(impl)) {}
-GraphNode::~GraphNode() = default;
-
-std::unique_ptr<GraphNode> GraphNode::find(void* graph, void* node_handle) {
-  const auto node = static_cast<cudaGraphNode_t>(node_handle);
-  cudaKernelNodeParams p{};
-  if (cudaGraphKernelNodeGetParams(node, &p) != cudaSuccess) {
-    (void)cudaGetLastError();  // not a kernel node we can read: not ours
-    return nullptr;
-  }
-  const void* stub = fused_kernel_stub(p.func);
-  if (graph_debug() && stub)
-    std::fprintf(stderr, "[motion_heads graph] node %p func %p (stub %p) kernelParams %p extra %p "
-                 "grid %u block %u smem %u\n", static_cast<void*>(node), p.func, stub,
-                 static_cast<void*>(p.kernelParams), static_cast<void*>(p.extra), p.gridDim.x,
-                 p.blockDim.x, p.sharedMemBytes);
-  if (!stub || p.kernelParams == nullptr) return nullptr;
-  auto impl = std::make_unique<Impl>();
-  impl->graph = static_cast<cudaGraph_t>(graph);
-  impl->node = node;
-  impl->stub = stub;
-  impl->params = p;
-  impl->params.kernelParams = nullptr;
-  impl->params.extra = nullptr;
-  std::memcpy(&impl->feats, p.kernelParams[0], sizeof(impl->feats));
-  std::memcpy(&impl->w1, p.kernelParams[1], sizeof(impl->w1));
-  std::memcpy(&impl->b1, p.kernelParams[2], sizeof(impl->b1));
-  std::memcpy(&impl->w2, p.kernelParams[3], sizeof(impl->w2));
-  std::memcpy(&impl->b2, p.kernelParams[4], sizeof(impl->b2));
-  std::memcpy(&impl->o, p.kernelParams[5], sizeof(impl->o));
-  std::memcpy(&impl->g, p.kernelParams[6], sizeof(impl->g));
-  impl->captured = {impl->o.inc, impl->o.cls, impl->o.state, impl->o.disp, impl->o.keep};
-  return std::unique_ptr<GraphNode>(new GraphNode(std::move(impl)));
+void point_outputs(void* table, const OutputPointers& to) {
+  C10_CUDA_CHECK(cudaMemcpyAsync(table, to.data(), sizeof(OutputPointers), cudaMemcpyHostToDevice,
+                                 c10::cuda::getCurrentCUDAStream()));
 }
 
-const OutputPointers& GraphNode::captured() const { return impl_->captured; }
-
-void GraphNode::retarget(void* exec_handle, const OutputPointers& out) {
-  Impl& m = *impl_;
-  const auto exec = static_cast<cudaGraphExec_t>(exec_handle);
-  m.o = priormotion::Outputs{static_cast<float*>(out[0]), static_cast<float*>(out[1]),
-                             static_cast<float*>(out[2]), static_cast<float*>(out[3]),
-                             static_cast<bool*>(out[4])};
-  void* args[] = {&m.feats, &m.w1, &m.b1, &m.w2, &m.b2, &m.o, &m.g};
-  cudaKernelNodeParams p = m.params;
-  p.kernelParams = args;  // copied by the calls below
-  const int mode = retarget_mode();
-  if (mode == 1) p.func = const_cast<void*>(m.stub);
-  if (mode == 2) {
-    cudaGraphNodeParams np{};
-    np.type = cudaGraphNodeTypeKernel;
-    np.kernel.func = p.func;
-    np.kernel.gridDim = p.gridDim;
-    np.kernel.blockDim = p.blockDim;
-    np.kernel.sharedMemBytes = p.sharedMemBytes;
-    np.kernel.kernelParams = args;
-    C10_CUDA_CHECK(cudaGraphExecNodeSetParams(exec, m.node, &np));
-  } else if (mode == 3) {
-    C10_CUDA_CHECK(cudaGraphKernelNodeSetParams(m.node, &p));
-    cudaGraphExecUpdateResultInfo info{};
-    C10_CUDA_CHECK(cudaGraphExecUpdate(exec, m.graph, &info));
-    TORCH_CHECK(info.result == cudaGraphExecUpdateSuccess, "motion_heads graph: exec update ",
-                static_cast<int>(info.result));
-  } else {
-    C10_CUDA_CHECK(cudaGraphExecKernelNodeSetParams(exec, m.node, &p));
+bool is_fused_launch(void* node) {
+  cudaKernelNodeParams p{};
+  if (cudaGraphKernelNodeGetParams(static_cast<cudaGraphNode_t>(node), &p) != cudaSuccess) {
+    (void)cudaGetLastError();  // not a kernel node we can read: not ours
+    return false;
   }
-  if (graph_debug())
-    std::fprintf(stderr, "[motion_heads graph] retarget mode %d exec %p node %p: disp %p keep %p\n",
-                 mode, exec_handle, static_cast<void*>(m.node), out[3], out[4]);
+  return fused_kernel_stub(p.func) != nullptr;
 }
 
 }  // namespace motion_heads_detail
