@@ -289,14 +289,15 @@ def build(spec: Impl, name: str, models: Models, samples, device: torch.device,
     """(frame callable, extra row fields). The callable runs one whole frame from raw points and
     returns a Prediction (ours) or the reference tuple (baselines). reuse_outputs: ours return
     their captured graphs' output buffers (pm.Runtime(reuse_outputs=True)), as the torch_compile
-    rows' CUDA-graph mode does, instead of fresh copies."""
+    rows' CUDA-graph mode does, instead of fresh tensors (written by the graph's last kernel
+    or cloned from its buffers: the engine's report says which)."""
     extra: dict = {}
     if spec.kind == "ours":
         rt = pm.Runtime(models.get(name), device=device, precision=spec.dtype,
                         reuse_outputs=reuse_outputs)
         if device.type == "cuda" and hasattr(rt, "cuda_graph"):
             extra["cuda_graph"] = bool(rt.cuda_graph)
-            extra["outputs"] = "graph buffers (reuse_outputs)" if reuse_outputs else "fresh copies"
+            extra["outputs"] = "graph buffers (reuse_outputs)" if reuse_outputs else "fresh tensors"
         if len(samples) == 1:
             sweeps = samples[0]
             fn = lambda: rt.predict(sweeps)  # noqa: E731
@@ -864,7 +865,7 @@ def main(argv=None) -> int:
                          "retain)")
     ap.add_argument("--reuse-outputs", action="store_true",
                     help="ours on CUDA return the captured graph's output buffers (pm.Runtime("
-                         "reuse_outputs=True)), as torch_compile's CUDA-graph mode, not fresh copies")
+                         "reuse_outputs=True)), as torch_compile's CUDA-graph mode, not fresh tensors")
     ap.add_argument("--quick", action="store_true", help="fewer frames")
     ap.add_argument("--checkpoint", help="a MotionNet or PriorMotion checkpoint instead of random weights")
     ap.add_argument("--inputs", nargs="+", help=".npz files with points_0..4 (5 sweeps) cycled over the "

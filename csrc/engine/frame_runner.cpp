@@ -117,8 +117,9 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
     std::optional<motion_heads_detail::CaptureOutputsScope> table_scope;
     if (heads_write_fresh()) {  // allocated outside the capture: the graph's pool never frees it
       g.output_table = at::empty({5}, bev.options().device(opt.device).dtype(at::kLong));
-      g.heads.table = g.output_table.data_ptr();
-      table_scope.emplace(&g.heads);
+      g.heads = std::make_shared<motion_heads_detail::CapturedOutputs>();
+      g.heads->table = g.output_table.data_ptr();
+      table_scope.emplace(g.heads.get());
     }
     CudnnBenchmarkScope benchmark(opt.cudnn_benchmark);  // each shape searched before the capture
     g.graph = std::make_unique<CudaGraphRunner>(
@@ -131,8 +132,9 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
     table_scope.reset();
     // The captured launch reads the table at every replay: it must hold the graph's own buffers
     // before the first (stream-ordered after the capture on the caller's stream, as replays are).
-    if (g.heads.launches > 0) motion_heads_detail::point_outputs(g.heads.table, g.heads.captured);
-    g.fresh_by_heads = writes_fresh(*g.graph, g.heads);
+    if (g.heads && g.heads->launches > 0)
+      motion_heads_detail::point_outputs(g.heads->table, g.heads->captured);
+    g.fresh_by_heads = g.heads && writes_fresh(*g.graph, *g.heads);
     log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> " + pipeline +
                    ", one replay per frame" +
                    (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up" : "") +
@@ -155,13 +157,13 @@ Frame FrameRunner::replay(Graphed& g, bool copy_outputs) {
       fresh[i] = at::empty(o[i].sizes(), o[i].options());  // on the current stream, as the replay
       to[kHeadsSlot[i]] = fresh[i].data_ptr();
     }
-    motion_heads_detail::point_outputs(g.heads.table, to);
+    motion_heads_detail::point_outputs(g.heads->table, to);
     g.table_fresh = true;
     g.graph->replay();
     return Frame{fresh[0], fresh[1], fresh[2], fresh[3], fresh[4]};
   }
   if (g.table_fresh) {  // the graph's own buffers again
-    motion_heads_detail::point_outputs(g.heads.table, g.heads.captured);
+    motion_heads_detail::point_outputs(g.heads->table, g.heads->captured);
     g.table_fresh = false;
   }
   g.graph->replay();

@@ -36,7 +36,10 @@
 #include "engine/packed_conv.h"
 #include "engine/point_staging.h"
 #include "engine/state_dict.h"
-#include "ops/motion_heads/motion_heads_graph.h"
+
+namespace priormotion::motion_heads_detail {
+struct CapturedOutputs;  // ops/motion_heads/motion_heads_graph.h (not installed: engine-internal)
+}
 
 namespace priormotion::engine {
 
@@ -98,7 +101,7 @@ class FrameRunner {
     // before the replay instead of cloning the graph's buffers (frame_runner.cpp: writes_fresh;
     // PRIORMOTION_GRAPH_OUTPUTS=clone turns this off at the next capture).
     at::Tensor output_table;                // 5 device pointers (int64), empty when not used
-    motion_heads_detail::CapturedOutputs heads;
+    std::shared_ptr<motion_heads_detail::CapturedOutputs> heads;  // set when the table is used
     bool fresh_by_heads = false;            // fresh frames are written by motion_heads itself
     bool table_fresh = false;               // the table holds the last fresh frame's tensors
   };

@@ -6,12 +6,11 @@
 // Why: a graph replay rewrites the graph's own output buffers, so a frame that must hand the caller
 // fresh tensors copies them (23 MB for a MotionNet frame at batch 1). When the fused heads kernel is
 // the launch that writes those buffers, the engine can have that launch write fresh tensors instead.
-// Updating the launch's arguments in the instantiated graph (cudaGraphExecKernelNodeSetParams, or
-// cudaGraphExecUpdate) did not take effect on an H100 (session 12: the replays kept writing the
-// captured buffers, whichever of four ways was used). So a launch captured under a
-// CaptureOutputsScope does not take its output pointers as arguments: it reads them, when it runs,
-// from a 5-pointer table in device memory, which the engine rewrites with a 40-byte copy on the
-// frame's stream before each replay. Nothing in the graph changes.
+// Changing the launch's arguments in the instantiated graph (cudaGraphExecKernelNodeSetParams or
+// cudaGraphExecUpdate) was never shown to work on the H100 (sessions 11-12). So a launch captured
+// under a CaptureOutputsScope does not take its output pointers as arguments. It reads them, when
+// it runs, from a 5-pointer table in device memory. The engine rewrites the table with a 40-byte
+// copy on the frame's stream before each replay, and nothing in the graph changes.
 #pragma once
 
 #include <array>
