@@ -293,6 +293,42 @@ def test_several_cuda_engines_and_threads(net):
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("entry", ["run_frame", "run_points"])
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+def test_one_engine_on_two_streams_orders_its_frames(net, precision, entry):
+    """Frames on two streams share the engine's buffers (graph input, output table, point
+    staging). Frame a is queued on stream A behind a long sleep; frame b follows at once on the
+    idle stream B. Without the engine's handoff, b's input copy and table write would run first
+    and a would compute b or write b's tensors. Each frame must equal its own reference."""
+    eng = _engine(net.state_dict(), precision, "cuda")
+    if entry == "run_frame":
+        inputs = [_bev(1, 32, 48, seed=s).cuda() for s in (6, 7)]
+        run = eng.run_frame
+    else:
+        from priormotion_rt.pointio import load_sample  # the bundled nuScenes frame
+        sweeps = [torch.from_numpy(p) for p in load_sample()]
+        moved = [p.clone() for p in sweeps]
+        for p in moved:
+            p[:, 0] += 12.5
+        inputs = [[sweeps], [moved]]
+        run = eng.run_points
+    with torch.inference_mode():
+        refs = [[t.clone() for t in run(x)] for x in inputs]
+        torch.cuda.synchronize()
+        assert not torch.equal(refs[0][2], refs[1][2])
+        sa, sb = torch.cuda.Stream(), torch.cuda.Stream()
+        for _ in range(2):
+            with torch.cuda.stream(sa):
+                torch.cuda._sleep(50_000_000)  # ~30 ms of GPU time ahead of frame a
+                fa = run(inputs[0])
+            with torch.cuda.stream(sb):
+                fb = run(inputs[1])
+            torch.cuda.synchronize()
+            for got, want in ((fa, refs[0]), (fb, refs[1])):
+                assert all(torch.equal(g, w) for g, w in zip(got, want))
+
+
+@pytest.mark.cuda
 @pytest.mark.parametrize("outputs", ["default", "clone"])
 @pytest.mark.parametrize("precision", ["fp16", "bf16", "fp32"])
 def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeypatch):

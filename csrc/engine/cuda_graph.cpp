@@ -123,6 +123,34 @@ void PinnedStaging::copy(at::Tensor& dst, const at::Tensor& src_in) {
   impl_->copied->record(stream);
 }
 
+struct StreamHandoff::Impl {
+  std::optional<at::cuda::CUDAEvent> queued;  // recorded after the last frame's work
+  std::optional<c10::Stream> last;            // its stream (compared, never used)
+  c10::DeviceIndex device = -1;
+};
+StreamHandoff::StreamHandoff() : impl_(std::make_unique<Impl>()) {}
+StreamHandoff::~StreamHandoff() = default;
+
+StreamHandoff::Scope::Scope(StreamHandoff& handoff, c10::Device device) : handoff_(&handoff) {
+  Impl& m = *handoff.impl_;
+  m.device = device.index();
+  const at::cuda::CUDAStream now = at::cuda::getCurrentCUDAStream(m.device);
+  if (m.queued && m.last && *m.last != now.unwrap()) m.queued->block(now);
+}
+
+StreamHandoff::Scope::~Scope() {
+  Impl& m = *handoff_->impl_;
+  const at::cuda::CUDAStream now = at::cuda::getCurrentCUDAStream(m.device);
+  try {
+    if (!m.queued) m.queued.emplace();
+    m.queued->record(now);
+    m.last = now.unwrap();
+  } catch (...) {  // a destructor must not throw; the next frame then has nothing to wait for
+    m.queued.reset();
+    m.last.reset();
+  }
+}
+
 #else  // a CPU-only build
 
 bool cuda_built() { return false; }
@@ -141,6 +169,11 @@ std::vector<void*> CudaGraphRunner::final_kernel_nodes() const { return {}; }
 struct PinnedStaging::Impl {};
 PinnedStaging::PinnedStaging() = default;
 PinnedStaging::~PinnedStaging() = default;
+struct StreamHandoff::Impl {};  // no CUDA streams: nothing to order
+StreamHandoff::StreamHandoff() = default;
+StreamHandoff::~StreamHandoff() = default;
+StreamHandoff::Scope::Scope(StreamHandoff& handoff, c10::Device) : handoff_(&handoff) {}
+StreamHandoff::Scope::~Scope() = default;
 void PinnedStaging::copy(at::Tensor&, const at::Tensor&) {
   TORCH_CHECK(false, "pinned staging: this priormotion build has no CUDA");
 }

@@ -9,19 +9,30 @@
 // and allocates workspaces, lazy inits happen), then captured once (thread-local capture mode, so
 // other threads of the process may keep using CUDA). Its input tensors must be fixed buffers the
 // callable reads (the caller copies new inputs into them before replay); its outputs are the
-// graph's buffers, rewritten by every replay, unless the caller points the launch that writes them
-// at other tensors (final_kernel_nodes, exec: FrameRunner does so for motion_heads).
+// graph's buffers, rewritten by every replay. final_kernel_nodes tells whether a given kernel is
+// the graph's last launch (FrameRunner: motion_heads writes fresh outputs through its table).
 //
 // PinnedStaging: host inputs go through one reusable page-locked buffer, so the host-to-device copy
 // is a true asynchronous DMA on the caller's stream; an event recorded after the copy is waited on
 // before the buffer is overwritten by the next call.
+//
+// StreamHandoff: an engine's frames share its buffers (a graph's input, the output table, the
+// point staging's device buffers), and frames on two different streams are otherwise unordered on
+// the GPU: a frame queued behind other work on stream A could read an input or table that the next
+// call, on stream B, has already rewritten. Each frame records an event on its stream when its
+// work is queued; a call on another stream than the last one first makes its stream wait for that
+// event. (Recording at the end rather than when the stream changes: the last stream may be a
+// host's own, destroyed by then.)
 #pragma once
 
 #include <ATen/core/Tensor.h>
 #include <c10/core/Device.h>
 
+#include <c10/core/Stream.h>
+
 #include <functional>
 #include <memory>
+#include <optional>
 #include <vector>
 
 namespace priormotion::engine {
@@ -56,6 +67,27 @@ class PinnedStaging {
   // dst (CUDA) <- src (CPU) on the current stream of dst's device, through the pinned buffer; returns
   // without waiting for the copy.
   void copy(at::Tensor& dst, const at::Tensor& src);
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+class StreamHandoff {
+ public:
+  StreamHandoff();
+  ~StreamHandoff();
+  // A frame entry's scope on `device` (CUDA), opened after the caller's stream is made current.
+  class Scope {
+   public:
+    Scope(StreamHandoff& handoff, c10::Device device);  // waits for the last frame if needed
+    ~Scope();                                          // records this frame's event
+    Scope(const Scope&) = delete;
+    Scope& operator=(const Scope&) = delete;
+
+   private:
+    StreamHandoff* handoff_;
+  };
 
  private:
   struct Impl;

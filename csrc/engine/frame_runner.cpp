@@ -81,6 +81,8 @@ at::Tensor FrameRunner::voxelize(const EngineOptions& opt, const std::vector<Swe
                 b, "] holds ", samples[b].size());
   std::optional<c10::StreamGuard> on_stream;
   enter_callers_stream(on_stream, opt, stream);
+  std::optional<StreamHandoff::Scope> ordered;
+  if (opt.device.is_cuda()) ordered.emplace(handoff_, opt.device);
   if (!points_) points_ = std::make_unique<PointStaging>();
   at::Tensor into;  // run_points hands the grid over as bool (motionnet_engine.cpp)
   if (for_run && opt.device.is_cuda() && opt.cuda_graph) {
@@ -97,6 +99,8 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
                        const std::string& pipeline) {
   std::optional<c10::StreamGuard> on_stream;
   enter_callers_stream(on_stream, opt, stream);
+  std::optional<StreamHandoff::Scope> ordered;  // declared after on_stream: ends on the same stream
+  if (opt.device.is_cuda()) ordered.emplace(handoff_, opt.device);
   if (bev.device().is_cpu() && bev.is_floating_point())  // host data: checked without a GPU sync
     TORCH_CHECK(at::isfinite(bev).all().item<bool>(), "bev contains NaN or infinite values");
   if (!opt.device.is_cuda()) return body(bev);

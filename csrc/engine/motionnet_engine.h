@@ -16,7 +16,8 @@
 //                  run_frame; voxelize(samples) is the first half alone.
 // Thread-safety: every entry holds the engine's mutex (pack caches and graphs fill on first use), so
 // threads sharing one engine are serialised; several engines in one process are independent. Use
-// one engine per thread to run in parallel.
+// one engine per thread to run in parallel. On CUDA, frames on different streams are ordered on
+// the GPU too: a frame on another stream than the engine's last waits for it (StreamHandoff).
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -109,6 +110,7 @@ class FrameRunner {
   std::map<std::string, Graphed> graphs_;  // by input shape and dtype
   std::unique_ptr<PinnedStaging> staging_;
   std::unique_ptr<PointStaging> points_;
+  StreamHandoff handoff_;  // orders a frame after the last one when the caller's stream changed
   std::vector<std::string> log_;
 };
 
