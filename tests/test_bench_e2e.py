@@ -119,8 +119,9 @@ def test_fail_soft_and_report(tmp_path, capsys, monkeypatch):
 
 def test_cuda_branch_control_flow(monkeypatch):
     """The CUDA branch of run_group on the CPU, torch.cuda's calls stubbed: warm-up and timed frame
-    counts, ours' checked frame after two decoy frames, peak memory read once per impl, the profile pass of a Runtime with `profile`, and an
-    impl that raises in the middle (the others still run)."""
+    counts, ours' checked frame after two decoy frames, peak memory read once per impl, the
+    profile pass of a Runtime with `profile`, and an impl that raises in the middle (the others
+    still run)."""
     calls = {"sync": 0, "reset": 0, "frames": {}}
     monkeypatch.setattr(torch.cuda, "synchronize", lambda *a: calls.__setitem__("sync", calls["sync"] + 1))
     monkeypatch.setattr(torch.cuda, "reset_peak_memory_stats",

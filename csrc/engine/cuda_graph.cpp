@@ -93,7 +93,6 @@ std::vector<void*> CudaGraphRunner::final_kernel_nodes() const {
   return finals;
 }
 
-
 struct PinnedStaging::Impl {
   at::Tensor pinned;                      // uint8 page-locked bytes, grown as needed
   std::optional<at::cuda::CUDAEvent> copied;  // the last copy out of `pinned`
@@ -126,21 +125,20 @@ void PinnedStaging::copy(at::Tensor& dst, const at::Tensor& src_in) {
 struct StreamHandoff::Impl {
   std::optional<at::cuda::CUDAEvent> queued;  // recorded after the last frame's work
   std::optional<c10::Stream> last;            // its stream (compared, never used)
-  c10::DeviceIndex device = -1;
 };
 StreamHandoff::StreamHandoff() : impl_(std::make_unique<Impl>()) {}
 StreamHandoff::~StreamHandoff() = default;
 
-StreamHandoff::Scope::Scope(StreamHandoff& handoff, c10::Device device) : handoff_(&handoff) {
+StreamHandoff::Scope::Scope(StreamHandoff& handoff, c10::Device device)
+    : handoff_(&handoff), device_(device.index()) {
   Impl& m = *handoff.impl_;
-  m.device = device.index();
-  const at::cuda::CUDAStream now = at::cuda::getCurrentCUDAStream(m.device);
+  const at::cuda::CUDAStream now = at::cuda::getCurrentCUDAStream(device_);
   if (m.queued && m.last && *m.last != now.unwrap()) m.queued->block(now);
 }
 
 StreamHandoff::Scope::~Scope() {
   Impl& m = *handoff_->impl_;
-  const at::cuda::CUDAStream now = at::cuda::getCurrentCUDAStream(m.device);
+  const at::cuda::CUDAStream now = at::cuda::getCurrentCUDAStream(device_);
   try {
     if (!m.queued) m.queued.emplace();
     m.queued->record(now);
@@ -172,7 +170,8 @@ PinnedStaging::~PinnedStaging() = default;
 struct StreamHandoff::Impl {};  // no CUDA streams: nothing to order
 StreamHandoff::StreamHandoff() = default;
 StreamHandoff::~StreamHandoff() = default;
-StreamHandoff::Scope::Scope(StreamHandoff& handoff, c10::Device) : handoff_(&handoff) {}
+StreamHandoff::Scope::Scope(StreamHandoff& handoff, c10::Device device)
+    : handoff_(&handoff), device_(device.index()) {}
 StreamHandoff::Scope::~Scope() = default;
 void PinnedStaging::copy(at::Tensor&, const at::Tensor&) {
   TORCH_CHECK(false, "pinned staging: this priormotion build has no CUDA");

@@ -28,11 +28,8 @@
 #include <ATen/core/Tensor.h>
 #include <c10/core/Device.h>
 
-#include <c10/core/Stream.h>
-
 #include <functional>
 #include <memory>
-#include <optional>
 #include <vector>
 
 namespace priormotion::engine {
@@ -87,6 +84,7 @@ class StreamHandoff {
 
    private:
     StreamHandoff* handoff_;
+    c10::DeviceIndex device_;
   };
 
  private:

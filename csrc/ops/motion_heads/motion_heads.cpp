@@ -4,8 +4,10 @@
 // and a block-diagonal 1x1) and their post-processing. The CUDA kernel keeps the M-channel map and
 // the logits on chip and writes only the float32 outputs.
 #include <ATen/core/dispatch/Dispatcher.h>
+#include <c10/util/Exception.h>
 #include <torch/library.h>
 
+#include "ops/motion_heads/motion_heads_graph.h"
 #include "ops/ops.h"
 
 namespace priormotion::ops {
@@ -30,8 +32,6 @@ TORCH_LIBRARY_FRAGMENT(priormotion, m) {
 }  // namespace priormotion::ops
 
 // motion_heads_graph.h: the capture scope (any build; only CUDA launches look at it).
-#include "ops/motion_heads/motion_heads_graph.h"
-
 namespace priormotion::motion_heads_detail {
 namespace {
 thread_local CapturedOutputs* t_capturing = nullptr;
@@ -46,8 +46,6 @@ CapturedOutputs* capturing_outputs() { return t_capturing; }
 #if !PRIORMOTION_WITH_CUDA
 // A build without CUDA has no captured graphs and no device tables (the CUDA definitions are in
 // cuda/motion_heads_kernel.cu).
-#include <c10/util/Exception.h>
-
 namespace priormotion::motion_heads_detail {
 void point_outputs(void*, const OutputPointers&) {
   TORCH_CHECK(false, "motion_heads output tables: this priormotion build has no CUDA");
