@@ -7,6 +7,7 @@
 #include <ATen/cuda/CUDAEvent.h>
 #include <ATen/cuda/CUDAGraph.h>
 #include <ATen/ops/empty.h>
+#include <c10/cuda/CUDACachingAllocator.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
@@ -149,6 +150,51 @@ StreamHandoff::Scope::~Scope() {
   }
 }
 
+struct SideStream::Impl {
+  bool cuda;
+  std::optional<at::cuda::CUDAStream> main, side;
+  at::cuda::CUDAEvent forked, done;
+  bool pending = false;
+};
+
+SideStream::SideStream(c10::Device device) : impl_(std::make_unique<Impl>()) {
+  impl_->cuda = device.is_cuda();
+  if (!impl_->cuda) return;
+  impl_->main = at::cuda::getCurrentCUDAStream(device.index());
+  impl_->side = at::cuda::getStreamFromPool(/*isHighPriority=*/false, device.index());
+}
+
+SideStream::~SideStream() {
+  try {
+    join();
+  } catch (...) {  // a destructor must not throw (a failed wait surfaces at the next CUDA call)
+  }
+}
+
+at::Tensor SideStream::run(const std::function<at::Tensor()>& fn) {
+  Impl& m = *impl_;
+  if (!m.cuda) return fn();
+  m.forked.record(*m.main);
+  m.forked.block(*m.side);
+  at::Tensor out;
+  {
+    c10::cuda::CUDAStreamGuard on_side(*m.side);
+    out = fn();
+  }
+  if (out.defined() && out.storage().nbytes() > 0)
+    c10::cuda::CUDACachingAllocator::recordStream(out.storage().data_ptr(), *m.main);
+  m.done.record(*m.side);
+  m.pending = true;
+  return out;
+}
+
+void SideStream::join() {
+  Impl& m = *impl_;
+  if (!m.pending) return;
+  m.done.block(*m.main);
+  m.pending = false;
+}
+
 #else  // a CPU-only build
 
 bool cuda_built() { return false; }
@@ -167,6 +213,11 @@ std::vector<void*> CudaGraphRunner::final_kernel_nodes() const { return {}; }
 struct PinnedStaging::Impl {};
 PinnedStaging::PinnedStaging() = default;
 PinnedStaging::~PinnedStaging() = default;
+struct SideStream::Impl {};  // no CUDA streams: the work runs in place
+SideStream::SideStream(c10::Device) {}
+SideStream::~SideStream() = default;
+at::Tensor SideStream::run(const std::function<at::Tensor()>& fn) { return fn(); }
+void SideStream::join() {}
 struct StreamHandoff::Impl {};  // no CUDA streams: nothing to order
 StreamHandoff::StreamHandoff() = default;
 StreamHandoff::~StreamHandoff() = default;

@@ -23,6 +23,13 @@
 // work is queued; a call on another stream than the last one first makes its stream wait for that
 // event. (Recording at the end rather than when the stream changes: the last stream may be a
 // host's own, destroyed by then.)
+//
+// SideStream: work of a frame that no launch before a later point needs runs on a pool stream
+// beside the frame's own (inside a capture, a parallel branch of the graph): run(fn) makes the side
+// stream wait for the current stream's work so far, runs fn there and returns its result (recorded
+// for the current stream, so the allocator keeps its memory until the current stream is done with
+// it); join() makes the current stream wait for everything run so far. A capture must not end with
+// side work unjoined: the destructor joins what is left.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -86,6 +93,20 @@ class StreamHandoff {
     StreamHandoff* handoff_;
     c10::DeviceIndex device_;
   };
+
+ private:
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
+class SideStream {
+ public:
+  explicit SideStream(c10::Device device);  // a CUDA device; on the CPU run() calls fn in place
+  ~SideStream();
+  SideStream(const SideStream&) = delete;
+  SideStream& operator=(const SideStream&) = delete;
+  at::Tensor run(const std::function<at::Tensor()>& fn);
+  void join();
 
  private:
   struct Impl;

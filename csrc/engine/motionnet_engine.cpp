@@ -4,6 +4,7 @@
 #include <ATen/TensorOperators.h>
 #include <ATen/ops/cat.h>
 #include <ATen/ops/einsum.h>
+#include <ATen/ops/empty.h>
 #include <ATen/ops/sqrt.h>
 #include <ATen/ops/zeros.h>
 #include <c10/core/impl/DeviceGuardImplInterface.h>
@@ -11,8 +12,10 @@
 
 #include <array>
 #include <cmath>
+#include <cstdlib>
 #include <sstream>
 
+#include "engine/cuda_graph.h"
 #include "ops/ops.h"
 
 namespace priormotion::engine {
@@ -67,6 +70,8 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
       phase_decoder_(opt_.phase_decoder.value_or(opt_.dtype == at::kFloat &&
                                                  opt_.device.is_cpu())) {
   if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
+  const char* overlap = std::getenv("PRIORMOTION_SKIP_OVERLAP");
+  skip_overlap_ = opt_.device.is_cuda() && !phase_decoder_ && overlap && std::string(overlap) == "1";
   const at::ScalarType dtype = opt_.dtype;
   const c10::Device dev = opt_.device;
   TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16 || dtype == at::kHalf,
@@ -195,6 +200,14 @@ at::Tensor MotionNetEngine::decode(const std::string& name, const at::Tensor& lo
   return skip_conv(skip, true, up);
 }
 
+// (B*T, C, H, W) -> (B, C, H, W): the NaN-propagating max over each sample's T frames, as
+// upsample_concat takes it (with no low half to upsample).
+at::Tensor MotionNetEngine::frame_max(const at::Tensor& frames, int64_t batch) {
+  const at::Tensor none = at::empty({batch, 0, frames.size(2) / 2, frames.size(3) / 2},
+                                    frames.options(), at::MemoryFormat::ChannelsLast);
+  return ops::upsample_concat(none, frames, 2, frames.size(0) / batch);
+}
+
 void MotionNetEngine::check_bev(const at::Tensor& bev, bool any_device) const {
   TORCH_CHECK(bev.dim() == 5 && bev.size(1) == 5 && bev.size(4) == 13,
               "bev must be (B, 5, H, W, 13), got ", bev.sizes());
@@ -232,12 +245,22 @@ at::Tensor MotionNetEngine::features_locked(const at::Tensor& bev_in) {
   }
   at::Tensor x1 = temporal(temporal1_, c.at("1_2")(c.at("1_1")(x, true), true), b);
   at::Tensor x2 = temporal(temporal2_, c.at("2_2")(c.at("2_1")(x1, true), true), b);
+  // The last two decoders' skip halves are maxima over frames of x and x1 (exact, so taking them
+  // early changes no bit): on a side stream they overlap the small layers below.
+  std::optional<SideStream> side;
+  at::Tensor skip7 = x1, skip8 = x;
+  if (skip_overlap_) {
+    side.emplace(opt_.device);
+    skip8 = side->run([&] { return frame_max(x, b); });
+    skip7 = side->run([&] { return frame_max(x1, b); });
+  }
   at::Tensor x3 = c.at("3_2")(c.at("3_1")(x2, true), true);
   at::Tensor x4 = c.at("4_2")(c.at("4_1")(x3, true), true);
   at::Tensor x5 = c.at("5_2")(decode("5_1", x4, x3, b), true);
   at::Tensor x6 = c.at("6_2")(decode("6_1", x5, x2, b), true);
-  at::Tensor x7 = c.at("7_2")(decode("7_1", x6, x1, b), true);
-  return c.at("8_2")(decode("8_1", x7, x, b), true);
+  if (side) side->join();
+  at::Tensor x7 = c.at("7_2")(decode("7_1", x6, skip7, b), true);
+  return c.at("8_2")(decode("8_1", x7, skip8, b), true);
 }
 
 at::Tensor MotionNetEngine::features(const at::Tensor& bev) {
@@ -348,7 +371,10 @@ std::vector<std::string> MotionNetEngine::report() {
   r.push_back(phase_decoder_
                   ? "decoder: 2x2 corner conv at low resolution + priormotion::phase_shuffle, skip "
                     "half fused with the residual add"
-                  : "decoder up/max/cat: priormotion::upsample_concat, then the conv");
+                  : std::string("decoder up/max/cat: priormotion::upsample_concat, then the conv") +
+                        (skip_overlap_ ? "; the frame maxima of x and x1 (decoders 8_1, 7_1) on a "
+                                         "side stream beside conv3_1 .. conv6_2"
+                                       : ""));
   r.push_back(fused_kernels()
                   ? "heads + post-processing (run_frame): priormotion::motion_heads (one kernel: "
                     "the heads, the float32 outputs, motion_postprocess's rules; run and "

@@ -154,12 +154,17 @@ class MotionNetEngine {
   // run_frame / run_points after the lock: checks, guards, FrameRunner::run.
   Frame run_frame_locked(const at::Tensor& bev, std::optional<c10::Stream> stream, bool copy_outputs);
   at::Tensor temporal(PackedConv& conv, const at::Tensor& x, int64_t batch);
+  at::Tensor frame_max(const at::Tensor& frames, int64_t batch);
   at::Tensor decode(const std::string& name, const at::Tensor& low, const at::Tensor& skip,
                     int64_t batch);
   void check_bev(const at::Tensor& bev, bool any_device) const;
 
   EngineOptions opt_;
   bool phase_decoder_;
+  // CUDA, upsample_concat decoder: the frame maxima of x and x1 (the skip halves of decoders 8_1
+  // and 7_1) computed on a side stream while conv3_1 .. conv6_2 leave SMs idle
+  // ($PRIORMOTION_SKIP_OVERLAP=1 at construction; off by default until measured on a GPU).
+  bool skip_overlap_ = false;
   std::map<std::string, PackedConv> convs_;
   std::map<std::string, std::pair<PackedConv, PackedConv>> decoder_;  // corner, skip half
   PackedConv temporal1_, temporal2_, head1_, head2_;
