@@ -315,6 +315,37 @@ def test_run_frame_on_the_device(model, path, device, precision, cuda_graph):
     assert ("CUDA graph captured" in rep) == (device == "cuda" and cuda_graph)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+@pytest.mark.parametrize("cuda_graph", [True, False])
+def test_side_streams_change_no_bit(path, device, precision, cuda_graph, monkeypatch):
+    """$PRIORMOTION_SIDE_STREAMS=1 (CUDA): RVpE's vector prior and local branch run on side
+    streams beside the global branch (parallel branches of the captured graph), and stage 1's last
+    decoders take their frame maxima from one. The frames equal the serial ones bit for bit, on a
+    caller's stream too, and the report says so. The CPU ignores it (the same launch order)."""
+    if device == "cpu" and (precision == "fp16" or not cuda_graph):
+        pytest.skip("the CPU case checks only that the setting is ignored")
+    bev = _bev(2, seed=13)
+    serial = _engine(path, precision, device, cuda_graph=cuda_graph)
+    monkeypatch.setenv("PRIORMOTION_SIDE_STREAMS", "1")
+    side = _engine(path, precision, device, cuda_graph=cuda_graph)
+    rep = "\n".join(side.report())
+    assert ("RVpE branches:" in rep and "side stream" in rep) == (device == "cuda")
+    assert "side stream" not in "\n".join(serial.report())
+    with torch.inference_mode():
+        want = serial.run_frame(bev)
+        stream = torch.cuda.Stream() if device == "cuda" else None
+        for _ in range(3):  # a capture, then replays, on a stream of the caller's
+            if stream is None:
+                got = side.run_frame(bev)
+            else:
+                with torch.cuda.stream(stream):
+                    got = side.run_frame(bev.cuda())
+                stream.synchronize()
+            for a, b in zip(got, want):
+                assert torch.equal(a, b)
+
+
 @pytest.mark.cuda
 def test_cuda_frame_runs_on_the_callers_stream(path):
     eng = _engine(path, "fp16", "cuda")

@@ -14,6 +14,8 @@
 #include <cuda_runtime_api.h>
 
 #include <cstring>
+#include <string>
+#include <cstdlib>
 #include <optional>
 #endif
 
@@ -157,8 +159,8 @@ struct SideStream::Impl {
   bool pending = false;
 };
 
-SideStream::SideStream(c10::Device device) : impl_(std::make_unique<Impl>()) {
-  impl_->cuda = device.is_cuda();
+SideStream::SideStream(c10::Device device, bool enabled) : impl_(std::make_unique<Impl>()) {
+  impl_->cuda = enabled && device.is_cuda();
   if (!impl_->cuda) return;
   impl_->main = at::cuda::getCurrentCUDAStream(device.index());
   impl_->side = at::cuda::getStreamFromPool(/*isHighPriority=*/false, device.index());
@@ -171,18 +173,19 @@ SideStream::~SideStream() {
   }
 }
 
-at::Tensor SideStream::run(const std::function<at::Tensor()>& fn) {
+std::vector<at::Tensor> SideStream::run(const std::function<std::vector<at::Tensor>()>& fn) {
   Impl& m = *impl_;
   if (!m.cuda) return fn();
   m.forked.record(*m.main);
   m.forked.block(*m.side);
-  at::Tensor out;
+  std::vector<at::Tensor> out;
   {
     c10::cuda::CUDAStreamGuard on_side(*m.side);
     out = fn();
   }
-  if (out.defined() && out.storage().nbytes() > 0)
-    c10::cuda::CUDACachingAllocator::recordStream(out.storage().data_ptr(), *m.main);
+  for (const at::Tensor& t : out)
+    if (t.defined() && t.storage().nbytes() > 0)
+      c10::cuda::CUDACachingAllocator::recordStream(t.storage().data_ptr(), *m.main);
   m.done.record(*m.side);
   m.pending = true;
   return out;
@@ -214,9 +217,11 @@ struct PinnedStaging::Impl {};
 PinnedStaging::PinnedStaging() = default;
 PinnedStaging::~PinnedStaging() = default;
 struct SideStream::Impl {};  // no CUDA streams: the work runs in place
-SideStream::SideStream(c10::Device) {}
+SideStream::SideStream(c10::Device, bool) {}
 SideStream::~SideStream() = default;
-at::Tensor SideStream::run(const std::function<at::Tensor()>& fn) { return fn(); }
+std::vector<at::Tensor> SideStream::run(const std::function<std::vector<at::Tensor>()>& fn) {
+  return fn();
+}
 void SideStream::join() {}
 struct StreamHandoff::Impl {};  // no CUDA streams: nothing to order
 StreamHandoff::StreamHandoff() = default;
@@ -229,5 +234,10 @@ void PinnedStaging::copy(at::Tensor&, const at::Tensor&) {
 }
 
 #endif
+
+bool side_streams_requested() {
+  const char* v = std::getenv("PRIORMOTION_SIDE_STREAMS");
+  return v != nullptr && std::string(v) == "1";
+}
 
 }  // namespace priormotion::engine

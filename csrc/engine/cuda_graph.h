@@ -26,10 +26,11 @@
 //
 // SideStream: work of a frame that no launch before a later point needs runs on a pool stream
 // beside the frame's own (inside a capture, a parallel branch of the graph): run(fn) makes the side
-// stream wait for the current stream's work so far, runs fn there and returns its result (recorded
-// for the current stream, so the allocator keeps its memory until the current stream is done with
-// it); join() makes the current stream wait for everything run so far. A capture must not end with
-// side work unjoined: the destructor joins what is left.
+// stream wait for the current stream's work so far, runs fn there and returns its results (recorded
+// for the current stream, so the allocator keeps their memory until the current stream is done
+// with them); join() makes the current stream wait for everything run so far. A capture must not
+// end with side work unjoined: the destructor joins what is left. Disabled (or on the CPU), run()
+// calls fn in place and join() does nothing: the same launches in the same order.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -43,6 +44,10 @@ namespace priormotion::engine {
 
 // Whether this library was built with CUDA (graphs and staging work only then).
 bool cuda_built();
+
+// $PRIORMOTION_SIDE_STREAMS=1: the engines run independent parts of a CUDA frame on side streams
+// (SideStream). Off by default until measured on a GPU; read by each engine at construction.
+bool side_streams_requested();
 
 class CudaGraphRunner {
  public:
@@ -101,11 +106,14 @@ class StreamHandoff {
 
 class SideStream {
  public:
-  explicit SideStream(c10::Device device);  // a CUDA device; on the CPU run() calls fn in place
+  explicit SideStream(c10::Device device, bool enabled = true);
   ~SideStream();
   SideStream(const SideStream&) = delete;
   SideStream& operator=(const SideStream&) = delete;
-  at::Tensor run(const std::function<at::Tensor()>& fn);
+  std::vector<at::Tensor> run(const std::function<std::vector<at::Tensor>()>& fn);
+  at::Tensor run(const std::function<at::Tensor()>& fn) {
+    return run(std::function<std::vector<at::Tensor>()>([&fn] { return std::vector<at::Tensor>{fn()}; }))[0];
+  }
   void join();
 
  private:

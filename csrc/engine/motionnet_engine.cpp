@@ -70,8 +70,7 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
       phase_decoder_(opt_.phase_decoder.value_or(opt_.dtype == at::kFloat &&
                                                  opt_.device.is_cpu())) {
   if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
-  const char* overlap = std::getenv("PRIORMOTION_SKIP_OVERLAP");
-  skip_overlap_ = opt_.device.is_cuda() && !phase_decoder_ && overlap && std::string(overlap) == "1";
+  skip_overlap_ = opt_.device.is_cuda() && !phase_decoder_ && side_streams_requested();
   const at::ScalarType dtype = opt_.dtype;
   const c10::Device dev = opt_.device;
   TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16 || dtype == at::kHalf,

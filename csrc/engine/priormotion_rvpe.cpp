@@ -26,6 +26,7 @@
 #include <tuple>
 #include <utility>
 
+#include "engine/cuda_graph.h"
 #include "engine/cumulative_motion.h"
 #include "engine/priormotion_parts.h"
 #include "engine/tsa_tokens.h"
@@ -87,6 +88,9 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   m0_fused_ = t.device.is_cpu() && !env_is_one("PRIORMOTION_M0_ATEN");
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
+  // The vector and local branches on side streams beside the global one (CUDA): off by default
+  // until measured on a GPU (engine/cuda_graph.h: side_streams_requested).
+  side_streams_ = t.device.is_cuda() && side_streams_requested();
   tsa_fused_ = !env_is_one("PRIORMOTION_TSA_ATEN") &&
                tsa_tokens_supported(t.device, t.dtype, cfg.pattern_channels);
   auto [w1, b1] = w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3});
@@ -234,16 +238,37 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   }
   at::Tensor cs = at::cat({cls_p, st_p}, 1);  // (B, 7, H, W)
 
+  // Three branches meet only at the integration: the vector prior (instances, LSTM, PCA), the
+  // local raster branch and the global one (TSA, SSA). With side streams (CUDA) the first two run
+  // beside the third, each a chain of small launches that leaves most SMs idle; the same launches
+  // either way, so the same bits.
+  SideStream vector_side(t_.device, side_streams_), local_side(t_.device, side_streams_);
+
+  // Vector prior: instances, their LSTM states, and the PCA of the cells (bf_down) over them.
+  const std::vector<at::Tensor> vec = vector_side.run([&] {
+    at::Tensor valid;
+    at::Tensor p_v = instances(m0f, cls_p, st_p.select(1, 1), valid);  // (B, Nins, Hv) float32
+    at::Tensor bf_down = bf_down_(features, true);                    // (B, D, h, w) channels-last
+    const int64_t n_ins = p_v.size(1), hv = p_v.size(2);
+    at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d}))).view({b, h * w, d});
+    at::Tensor kv = pca_kv_(pca_norm_kv_(p_v.to(dt).reshape({b * n_ins, hv}))).view({b, n_ins, 2 * d});
+    at::Tensor pa = ops::window_attention_pca(q, kv.slice(2, 0, d), kv.slice(2, d), cfg_.pca_heads, valid);
+    // Zero (not out_proj's bias) for a sample without valid instances, as the reference.
+    at::Tensor pca = pca_out_(pa.reshape({n, d})).view({b, h, w, d}) *
+                     valid.any(1).to(dt).view({b, 1, 1, 1});
+    return std::vector<at::Tensor>{bf_down, pca.permute({0, 3, 1, 2})};
+  });
+
   // Local branch: F_local = F_M_local + F_CS_local (B, D, h, w).
-  at::Tensor f_cs = cs_conv2_(cs_conv1_(cs.to(dt), true), true);
-  at::Tensor f_local;
-  if (lm_2d_) {  // (B, Tf * 2, H, W) -> (B, t2 * c1, H/2, W/2) -> (B, t4 * c2, h, w) -> (B, D, h, w)
-    at::Tensor xm = lm_conv2_(lm_conv1_(m0.reshape({b, tf * 2, hh, ww}), true), true);
-    f_local = lm_fold_(xm, false, f_cs);
-  } else {
+  const at::Tensor f_local = local_side.run([&] {
+    at::Tensor f_cs = cs_conv2_(cs_conv1_(cs.to(dt), true), true);
+    if (lm_2d_) {  // (B, Tf * 2, H, W) -> (B, t2 * c1, H/2, W/2) -> (B, t4 * c2, h, w) -> (B, D, h, w)
+      at::Tensor xm = lm_conv2_(lm_conv1_(m0.reshape({b, tf * 2, hh, ww}), true), true);
+      return lm_fold_(xm, false, f_cs);
+    }
     at::Tensor xm = lm_conv2_(lm_conv1_(m0.permute({0, 2, 1, 3, 4}), true), true);  // (B, c2, t, h, w)
-    f_local = lm_fold_(xm, false).select(2, 0) + f_cs;
-  }
+    return at::Tensor(lm_fold_(xm, false).select(2, 0) + f_cs);
+  });
 
   // Global branch: TSA over each cell's Tf motion tokens, mean over time.
   at::Tensor pooled = at::avg_pool2d(m0.reshape({b, tf * 2, hh, ww}), {kDown, kDown});
@@ -278,20 +303,11 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
     xs = attention_mlp(blk, xs, a);
   }
   at::Tensor f_global = xs.view({b, h, w, d}).permute({0, 3, 1, 2});  // channels-last view
-  at::Tensor raster = at::add(f_local * (1.0 - rho_), f_global, rho_);  // P_R
 
-  // Vector prior and integration.
-  at::Tensor valid;
-  at::Tensor p_v = instances(m0f, cls_p, st_p.select(1, 1), valid);  // (B, Nins, Hv) float32
-  at::Tensor bf_down = bf_down_(features, true);                    // (B, D, h, w) channels-last
-  const int64_t n_ins = p_v.size(1), hv = p_v.size(2);
-  at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d}))).view({b, h * w, d});
-  at::Tensor kv = pca_kv_(pca_norm_kv_(p_v.to(dt).reshape({b * n_ins, hv}))).view({b, n_ins, 2 * d});
-  at::Tensor pa = ops::window_attention_pca(q, kv.slice(2, 0, d), kv.slice(2, d), cfg_.pca_heads, valid);
-  // Zero (not out_proj's bias) for a sample without valid instances, as the reference.
-  at::Tensor pca = pca_out_(pa.reshape({n, d})).view({b, h, w, d}) *
-                   valid.any(1).to(dt).view({b, 1, 1, 1});
-  at::Tensor prior = integrate_(at::cat({bf_down, raster, pca.permute({0, 3, 1, 2})}, 1), true);
+  local_side.join();
+  vector_side.join();
+  at::Tensor raster = at::add(f_local * (1.0 - rho_), f_global, rho_);  // P_R
+  at::Tensor prior = integrate_(at::cat({vec[0], raster, vec[1]}, 1), true);
   at::Tensor p_moving = at::avg_pool2d(st_p.slice(1, 1, 2), {kDown, kDown}).to(dt);
   return {prior, p_moving};
 }
@@ -317,6 +333,9 @@ std::vector<std::string> RVpE::describe() const {
                           : "at::linear + add, at::mean"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
+  if (side_streams_)
+    r.push_back("RVpE branches: the vector prior (instances, LSTM, PCA) and the local branch each "
+                "on a side stream beside the global one (TSA, SSA), joined before the integration");
   r.push_back("RVpE instances: float32 peak score + stable at::sort top-k (fixed size, no host "
               "sync) + gathers; LSTM in float32: priormotion::lstm_final_state (CUDA: all steps in "
               "one kernel; CPU: ATen's LSTM layer)");
