@@ -34,6 +34,21 @@ def randomise_bn(model: torch.nn.Module, seed: int = 0, bias: bool = True) -> to
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)]
 
 
+def assert_frames_repeat(engine, bev, want, device: str, runs: int = 3) -> None:
+    """engine.run_frame(bev) equals `want` bit for bit `runs` times over; on CUDA on a stream of
+    the caller's (the first call captures the graph, the later ones replay it)."""
+    stream = torch.cuda.Stream() if device == "cuda" else None
+    for _ in range(runs):
+        if stream is None:
+            got = engine.run_frame(bev)
+        else:
+            with torch.cuda.stream(stream):
+                got = engine.run_frame(bev.cuda())
+            stream.synchronize()
+        for a, b in zip(got, want):
+            assert torch.equal(a, b)
+
+
 def shared_file(rel: str) -> Path:
     """Path of a file under shared/, or skip the test naming where it was looked for."""
     p = SHARED / rel

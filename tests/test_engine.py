@@ -14,7 +14,7 @@ from priormotion_rt import _native
 from priormotion_rt.frozen import FrozenMotionNet, supports_packing
 from priormotion_rt.models import MotionNet
 
-from conftest import DEVICES, randomise_bn
+from conftest import DEVICES, assert_frames_repeat, randomise_bn
 
 pytestmark = pytest.mark.skipif(
     not _native.available() or not hasattr(_native._C, "MotionNetEngine")
@@ -276,17 +276,7 @@ def test_skip_maxima_on_a_side_stream_change_no_bit(net, device, precision, cuda
     assert any("side stream" in line for line in side.report()) == (device == "cuda")
     assert not any("side stream" in line for line in serial.report())
     with torch.inference_mode():
-        want = serial.run_frame(bev)
-        stream = torch.cuda.Stream() if device == "cuda" else None
-        for _ in range(3):  # a capture, then replays, on a stream of the caller's
-            if stream is None:
-                got = side.run_frame(bev)
-            else:
-                with torch.cuda.stream(stream):
-                    got = side.run_frame(bev.cuda())
-                stream.synchronize()
-            for a, b in zip(got, want):
-                assert torch.equal(a, b)
+        assert_frames_repeat(side, bev, serial.run_frame(bev), device)
 
 
 @pytest.mark.cuda

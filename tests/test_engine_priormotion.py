@@ -17,7 +17,7 @@ from priormotion_rt.frozen import supports_packing
 from priormotion_rt.models import MotionNet
 from priormotion_rt.models.priormotion import build_priormotion
 
-from conftest import DEVICES, randomise_bn
+from conftest import DEVICES, assert_frames_repeat, randomise_bn
 
 pytestmark = pytest.mark.skipif(
     not _native.available() or not hasattr(_native._C, "PriorMotionEngine")
@@ -333,17 +333,7 @@ def test_side_streams_change_no_bit(path, device, precision, cuda_graph, monkeyp
     assert ("RVpE branches:" in rep and "side stream" in rep) == (device == "cuda")
     assert "side stream" not in "\n".join(serial.report())
     with torch.inference_mode():
-        want = serial.run_frame(bev)
-        stream = torch.cuda.Stream() if device == "cuda" else None
-        for _ in range(3):  # a capture, then replays, on a stream of the caller's
-            if stream is None:
-                got = side.run_frame(bev)
-            else:
-                with torch.cuda.stream(stream):
-                    got = side.run_frame(bev.cuda())
-                stream.synchronize()
-            for a, b in zip(got, want):
-                assert torch.equal(a, b)
+        assert_frames_repeat(side, bev, serial.run_frame(bev), device)
 
 
 @pytest.mark.cuda
