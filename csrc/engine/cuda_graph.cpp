@@ -14,10 +14,11 @@
 #include <cuda_runtime_api.h>
 
 #include <cstring>
-#include <string>
-#include <cstdlib>
 #include <optional>
 #endif
+
+#include <cstdlib>
+#include <string>
 
 namespace priormotion::engine {
 
