@@ -13,6 +13,7 @@
 #include <algorithm>
 #include <cstdlib>
 
+#include "engine/cuda_graph.h"
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
 
@@ -51,6 +52,7 @@ DSpG::Branch DSpG::branch(Weights& w, const std::string& p, int64_t in, int64_t 
 }
 
 DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg), t_(t) {
+  side_streams_ = t.device.is_cuda() && side_streams_requested();  // off by default (cuda_graph.h)
   const int64_t pc = cfg.prior_channels, dyn = cfg.dynamic_channels, lat = cfg.latent_channels;
   const int64_t hid = cfg.hidden_channels, fc = cfg.feature_channels, fsd = cfg.fsd_channels;
   auto conv = [&t](const at::Tensor& wt, const std::optional<at::Tensor>& bias, int64_t pad) {
@@ -113,16 +115,30 @@ at::Tensor DSpG::run_body(Branch& b, const at::Tensor& x_in) {
 std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor& features,
                                                                 const RVpEOutput& r) {
   const int64_t hh = features.size(2), ww = features.size(3);
+  // With side streams (CUDA): the FSD base (of the features only) from the start, the dynamic body
+  // and h0 beside the static body, and the refined heads (of Z0 only) beside the rollout and the
+  // FSD decode, a chain of small launches. The same launches either way, so the same bits.
+  SideStream base_side(t_.device, side_streams_), body_side(t_.device, side_streams_),
+      heads_side(t_.device, side_streams_);
+  const at::Tensor base = base_side.run([&] { return fsd_base_(features, false); });  // (B, fsd, H, W)
   // Dynamic/static split; the static projection adds the dynamic output as a fused post-op.
-  at::Tensor dyn = run_body(dynamic_, r.prior * r.p_moving);
+  const std::vector<at::Tensor> dyn_h0 = body_side.run([&] {
+    return std::vector<at::Tensor>{run_body(dynamic_, r.prior * r.p_moving), h0_(r.prior, false)};
+  });
   at::Tensor sta = run_body(static_, r.prior * at::rsub(r.p_moving, 1));
+  body_side.join();
+  const at::Tensor& dyn = dyn_h0[0];
   at::Tensor split = static_.proj ? (*static_.proj)(sta, false, dyn) : dyn + sta;
   at::Tensor z0 = mu_(split, false);  // (B, latent, h, w): Z0 = mu
-  at::Tensor h0 = h0_(r.prior, false);
+  // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads.
+  const at::Tensor y = heads_side.run([&] {
+    at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
+    return head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
+  });
   // (B, Tf, hid, h, w) over a (Tf, B, h, w, hid) buffer: each step a dense channels-last map.
-  at::Tensor hs = ops::sgru_rollout(z0, h0, gate_w_, gate_b_, cand_w_, cand_b_, cfg_.out_seq_len,
-                                    cfg_.sgru_candidate);
-  at::Tensor base = fsd_base_(features, false);  // (B, fsd, H, W), once per frame
+  at::Tensor hs = ops::sgru_rollout(z0, dyn_h0[1], gate_w_, gate_b_, cand_w_, cand_b_,
+                                    cfg_.out_seq_len, cfg_.sgru_candidate);
+  base_side.join();
   // The corner conv of many steps in one library call (step by step it was 20 convs of a 64 x 64
   // map each, too small to fill a GPU): the rollout buffer viewed as (Tf * B, hid, h, w)
   // channels-last (no copy), whole steps per call, at most corner_maps() maps alive at once; then
@@ -140,19 +156,22 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
         base, fsd_w2_, fsd_b2_, kUp));
   }
   at::Tensor inc = chunks.size() == 1 ? chunks[0] : at::cat(chunks, 1);  // (B, Tf, 2, H, W)
-  // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads.
-  at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
-  at::Tensor y = head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
+  heads_side.join();
   return {inc, y.slice(1, 0, cfg_.num_classes),
           y.slice(1, cfg_.num_classes, cfg_.num_classes + cfg_.num_states)};
 }
 
 std::vector<std::string> DSpG::describe() const {
-  return {"DSpG branches, latent mu, h0, latent_to_feature, refined heads (32->64 3x3 + "
-          "block-diagonal 64->7 1x1): " + head1_.describe(),
-          "DSpG rollout: priormotion::sgru_rollout (Z0 halves once), FSD: 2x2 corner conv of h_t at "
-          "1/4 resolution (CUDA: up to 20 maps per call; CPU: per step) + priormotion::fsd_decode "
-          "over those steps in one pass (phase pick + base + ReLU + 1x1)"};
+  std::vector<std::string> r{
+      "DSpG branches, latent mu, h0, latent_to_feature, refined heads (32->64 3x3 + "
+      "block-diagonal 64->7 1x1): " + head1_.describe(),
+      "DSpG rollout: priormotion::sgru_rollout (Z0 halves once), FSD: 2x2 corner conv of h_t at "
+      "1/4 resolution (CUDA: up to 20 maps per call; CPU: per step) + priormotion::fsd_decode "
+      "over those steps in one pass (phase pick + base + ReLU + 1x1)"};
+  if (side_streams_)
+    r.push_back("DSpG side streams: the FSD base from the start, the dynamic body and h0 beside "
+                "the static body, the refined heads beside the rollout and the FSD decode");
+  return r;
 }
 
 }  // namespace priormotion::engine::pm_detail

@@ -138,6 +138,7 @@ class DSpG {
 
   PriorMotionConfig cfg_;
   Target t_;
+  bool side_streams_ = false;  // CUDA: independent parts beside the rollout (operator())
   Branch dynamic_, static_;
   PackedConv mu_, h0_, fsd_base_, fsd_corner_, to_feature_, head1_, head2_;
   at::Tensor gate_w_, gate_b_, cand_w_, cand_b_;  // SGRU, engine dtype
