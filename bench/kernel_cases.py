@@ -28,6 +28,7 @@ from priormotion_rt.models.dspg import SGRU  # noqa: E402
 from priormotion_rt.ops import (fsd_decode, fsd_decode_reference, layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
                                 lstm_final_state, lstm_final_state_reference, occupancy_conv,
                                 occupancy_stem,
+                                motion_outputs, motion_outputs_reference,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
                                 upsample_concat_reference, voxel_cells, voxel_cells_reference,
@@ -42,6 +43,7 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "ssa_shift0": "window_attention.ssa", "ssa_shift4": "window_attention.ssa",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
+         "motion_outputs": "motion_outputs",
          "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
          "motion_heads": "motion_heads", "fsd_decode": "fsd_decode"}
@@ -277,6 +279,34 @@ def build_motion_postprocess(dtype: str, dev: torch.device) -> Case:
     nbytes, flops = KR.motion_postprocess_cost(1, t, classes, hw, hw, _elem(dtype))
     return Case("motion_postprocess", f"T={t} {classes} classes {hw}x{hw}", nbytes, flops,
                 (motion_postprocess_reference, (inc, cls, st)), {"ours": ours})
+
+
+def build_motion_outputs(dtype: str, dev: torch.device) -> Case:
+    """The engines' frame tail at 256 x 256 in the PriorMotion engine's layout (logits as slices
+    of one channels-last head output). "unfused": the three float32 casts and the native
+    motion_postprocess (the engines' tail before the op)."""
+    dt, t, classes, hw = DTYPES[dtype], 20, 5, 256
+    g = torch.Generator().manual_seed(4)
+    inc = (0.05 * torch.randn(1, t, 2, hw, hw, generator=g)).to(dev, dt)
+    y = torch.randn(1, 8, hw, hw, generator=g).to(dev, dt).contiguous(memory_format=torch.channels_last)
+    cls, st = y[:, :classes], y[:, classes:classes + 2]
+
+    def ours():
+        _need_kernel("motion_outputs", dev)
+        return lambda: motion_outputs(inc, cls, st, backend="native")
+
+    def unfused():
+        _need_kernel("motion_postprocess", dev)
+
+        def run():
+            i, c, s = inc.float(), cls.float(), st.float()
+            return (i, c, s) + tuple(motion_postprocess(i, c, s, backend="native"))
+        return run
+
+    nbytes, flops = KR.motion_outputs_cost(1, t, classes, hw, hw, _elem(dtype))
+    return Case("motion_outputs", f"T={t} {classes} classes {hw}x{hw}, channels-last logits",
+                nbytes, flops, (motion_outputs_reference, (inc, cls, st)),
+                {"ours": ours, "unfused": unfused})
 
 
 def build_upsample_concat(dtype: str, dev: torch.device) -> Case:

@@ -77,6 +77,14 @@ def motion_postprocess_cost(b: int, t: int, classes: int, h: int, w: int,
     return cells * ((2 * t + classes + 2) * elem + 2 * t * 4 + 1), 0
 
 
+def motion_outputs_cost(b: int, t: int, classes: int, h: int, w: int,
+                        elem: int) -> tuple[int, int]:
+    """Reads increments, class and state logits; writes their float32 copies, the float32
+    displacement and the bool mask."""
+    cells = b * h * w
+    return cells * ((2 * t + classes + 2) * (elem + 4) + 2 * t * 4 + 1), 0
+
+
 def upsample_concat_cost(b: int, c_low: int, c_skip: int, h: int, w: int, scale: int,
                          frames: int, elem: int) -> tuple[int, int]:
     """Reads low (h x w) and every skip frame (h*s x w*s); writes the concatenation."""

@@ -351,13 +351,15 @@ def test_one_engine_on_two_streams_orders_its_frames(net, precision, entry):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("outputs", ["default", "clone"])
+@pytest.mark.parametrize("outputs", ["default", "clone", "no_motion_outputs"])
 @pytest.mark.parametrize("precision", ["fp16", "bf16", "fp32"])
 def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeypatch):
     """A frame with fresh outputs gets new tensors equal to the graph's own outputs of that input,
-    whatever came before. In fp16/bf16 by default motion_heads' captured launch writes them itself
-    (it reads where from a device table, pointed at new tensors before the replay); in fp32, or with
-    PRIORMOTION_GRAPH_OUTPUTS=clone, they are clones and the buffers hold the last replay. After a
+    whatever came before. By default the graph's last kernel writes them itself (it reads where
+    from a device table, pointed at new tensors before the replay): motion_heads' fused launch in
+    fp16/bf16, motion_outputs' in fp32. With PRIORMOTION_GRAPH_OUTPUTS=clone, or with
+    PRIORMOTION_MOTION_OUTPUTS=0 in fp32 (casts and motion_postprocess, no table kernel), they are
+    clones and the buffers hold the last replay. After a
     written fresh frame the graph's buffers hold scratch: the graph's private pool gave their
     memory to earlier kernels' intermediates too, which is why copy_outputs=False buffers are valid
     only until the next frame. copy_outputs=False after fresh frames returns the same buffers,
@@ -365,7 +367,9 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeyp
 
     The graph is captured on a third input c, so the allocator's freed blocks (the capture's
     warm-up frames) hold c's outputs: a fresh tensor left unwritten cannot pass as a or b."""
-    fused = outputs == "default" and precision != "fp32"
+    if outputs == "no_motion_outputs":
+        monkeypatch.setenv("PRIORMOTION_MOTION_OUTPUTS", "0")  # read at the capture
+    fused = outputs == "default" or (outputs == "no_motion_outputs" and precision != "fp32")
     if outputs == "clone":
         monkeypatch.setenv("PRIORMOTION_GRAPH_OUTPUTS", "clone")  # read at the capture
     else:
@@ -386,7 +390,7 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeyp
         buf2 = eng.run_frame(a, copy_outputs=False)  # ... and must write the buffers again
         torch.cuda.synchronize()
     rep = "\n".join(eng.report())
-    assert ("fresh outputs written by motion_heads itself" in rep) == fused, rep
+    assert ("fresh outputs written by its last kernel itself" in rep) == fused, rep
     assert ("fresh outputs are clones of the graph's buffers" in rep) == (not fused), rep
     assert not torch.equal(ga[2], gb[2]) and not torch.equal(ga[2], fc)  # different frames
     for frame, want in ((fa, ga), (fa2, ga), (fb, gb), (fb2, gb)):  # fb2: after buf2's replay too

@@ -352,6 +352,42 @@ def test_cuda_frame_runs_on_the_callers_stream(path):
     assert torch.equal(out, expected)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("tail", ["default", "no_motion_outputs", "clone"])
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+def test_cuda_graph_fresh_outputs_are_written_by_motion_outputs(path, precision, tail, monkeypatch):
+    """By default a PriorMotion CUDA frame ends with motion_outputs, whose captured launch writes a
+    fresh frame's tensors itself (through the output table); with PRIORMOTION_MOTION_OUTPUTS=0
+    (casts and motion_postprocess) or PRIORMOTION_GRAPH_OUTPUTS=clone they are clones. Either way
+    every frame is fresh, equals the eager engine's frame of its input bit for bit, and a later
+    replay leaves earlier frames alone. Captured on a third input, so an unwritten fresh tensor
+    (holding the warm-up's values) cannot pass."""
+    monkeypatch.delenv("PRIORMOTION_MOTION_OUTPUTS", raising=False)
+    monkeypatch.delenv("PRIORMOTION_GRAPH_OUTPUTS", raising=False)
+    eager = _engine(path, precision, "cuda", cuda_graph=False)
+    if tail == "no_motion_outputs":
+        monkeypatch.setenv("PRIORMOTION_MOTION_OUTPUTS", "0")
+    elif tail == "clone":
+        monkeypatch.setenv("PRIORMOTION_GRAPH_OUTPUTS", "clone")
+    eng = _engine(path, precision, "cuda")
+    a, b, c = (_bev(1, seed=s).cuda() for s in (21, 22, 23))
+    with torch.inference_mode():
+        want = [[t.clone() for t in eager.run_frame(x)] for x in (a, b)]
+        eng.run_frame(c)                                   # captures
+        fa, fb = eng.run_frame(a), eng.run_frame(b)
+        fa2 = eng.run_frame(a)
+        torch.cuda.synchronize()
+    rep = "\n".join(eng.report())
+    assert ("motion_outputs" in rep) == (tail != "no_motion_outputs"), rep
+    assert ("fresh outputs written by its last kernel itself" in rep) == (tail == "default"), rep
+    for frame, ref in ((fa, want[0]), (fb, want[1]), (fa2, want[0])):
+        for got, exp in zip(frame, ref):
+            assert got.dtype == exp.dtype and got.shape == exp.shape and torch.equal(got, exp)
+    assert not torch.equal(want[0][2], want[1][2])
+    ptrs = [{t.data_ptr() for t in f} for f in (fa, fb, fa2)]
+    assert all(not (p & q) for i, p in enumerate(ptrs) for q in ptrs[i + 1:])
+
+
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
     """The local motion encoder's two forms (CUDA's time-folded 2-D convs with time-banded
     weights, the CPU's Conv3d) compute the same function; forced here on the CPU. The local branch

@@ -13,6 +13,7 @@
 
 #include "engine/motionnet_engine.h"
 #include "ops/motion_heads/motion_heads_graph.h"
+#include "ops/ops.h"
 
 namespace priormotion::engine {
 namespace {
@@ -58,11 +59,41 @@ bool writes_fresh(const CudaGraphRunner& graph, const motion_heads_detail::Captu
         heads.captured[kHeadsSlot[i]] != o[i].data_ptr())
       return false;
   for (void* node : graph.final_kernel_nodes())
-    if (motion_heads_detail::is_fused_launch(node)) return true;
+    if (motion_heads_detail::is_table_launch(node)) return true;
   return false;
 }
 
+// $PRIORMOTION_MOTION_OUTPUTS (read at each eager frame and capture, a getenv): "0" keeps the
+// casts + motion_postprocess tail on CUDA.
+bool motion_outputs_on_cuda() {
+  const char* v = std::getenv("PRIORMOTION_MOTION_OUTPUTS");
+  return !(v && std::strcmp(v, "0") == 0);
+}
+
 }  // namespace
+
+Frame frame_from_heads(const at::Tensor& inc, const at::Tensor& cls, const at::Tensor& state,
+                       double threshold) {
+  Frame f;
+  if (inc.is_cuda() && motion_outputs_on_cuda()) {
+    std::tie(f.increments, f.class_logits, f.state_logits, f.displacement, f.keep_mask) =
+        ops::motion_outputs(inc, cls, state, threshold);
+    return f;
+  }
+  f.increments = inc.to(at::kFloat);
+  f.class_logits = cls.to(at::kFloat);
+  f.state_logits = state.to(at::kFloat);
+  std::tie(f.displacement, f.keep_mask) =
+      ops::motion_postprocess(f.increments, f.class_logits, f.state_logits, threshold);
+  return f;
+}
+
+std::string frame_from_heads_describe(c10::Device device) {
+  return device.is_cuda() && motion_outputs_on_cuda()
+             ? "post-processing (run_frame): priormotion::motion_outputs (one kernel: the float32 "
+               "outputs and motion_postprocess's rules)"
+             : "post-processing (run_frame): float32 casts, then priormotion::motion_postprocess";
+}
 
 void FrameRunner::to_device(at::Tensor& dst, const at::Tensor& src) {
   if (src.device().is_cpu()) {
@@ -142,7 +173,7 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
     log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> " + pipeline +
                    ", one replay per frame" +
                    (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up" : "") +
-                   (g.fresh_by_heads ? "; fresh outputs written by motion_heads itself, pointed "
+                   (g.fresh_by_heads ? "; fresh outputs written by its last kernel itself, pointed "
                                        "at new tensors by a 40-byte table copy before each replay)"
                                      : "; fresh outputs are clones of the graph's buffers)"));
     it = graphs_.emplace(key, std::move(g)).first;

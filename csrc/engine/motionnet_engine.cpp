@@ -299,13 +299,7 @@ Frame MotionNetEngine::frame_locked(const at::Tensor& bev) {
     return Frame{disp, keep, inc, cls, state};
   }
   auto [inc, cls, state] = heads_locked(features_locked(bev));
-  Frame f;
-  f.increments = inc.to(at::kFloat);
-  f.class_logits = cls.to(at::kFloat);
-  f.state_logits = state.to(at::kFloat);
-  std::tie(f.displacement, f.keep_mask) =
-      ops::motion_postprocess(f.increments, f.class_logits, f.state_logits, opt_.threshold);
-  return f;
+  return frame_from_heads(inc, cls, state, opt_.threshold);
 }
 
 Frame MotionNetEngine::run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream,
@@ -320,7 +314,7 @@ Frame MotionNetEngine::run_frame_locked(const at::Tensor& bev, std::optional<c10
   check_bev(bev, true);
   return frames_.run(opt_, bev, stream, copy_outputs,
                      [this](const at::Tensor& x) { return frame_locked(x); },
-                     "STPN -> heads -> motion_postprocess");
+                     "STPN -> heads -> post-processing");
 }
 
 at::Tensor MotionNetEngine::voxelize(const std::vector<Sweeps>& samples,
@@ -378,7 +372,7 @@ std::vector<std::string> MotionNetEngine::report() {
                   ? "heads + post-processing (run_frame): priormotion::motion_heads (one kernel: "
                     "the heads, the float32 outputs, motion_postprocess's rules; run and "
                     "run_with_features: the convs above)"
-                  : "post-processing (run_frame): priormotion::motion_postprocess");
+                  : frame_from_heads_describe(opt_.device));
   r.insert(r.end(), frames_.log().begin(), frames_.log().end());
   return r;
 }

@@ -70,6 +70,16 @@ struct Frame {
   at::Tensor state_logits;  // (B, 2, H, W)
 };
 
+// A Frame from the heads' (increments (B, 20, 2, H, W), class logits, state logits) in the run's
+// dtype. On CUDA one ops::motion_outputs launch: the float32 copies and motion_postprocess in one
+// pass, and the launch that writes a graph's fresh outputs itself (FrameRunner). On the CPU, or
+// with $PRIORMOTION_MOTION_OUTPUTS=0 (read at each eager frame and capture; for measurements): the three float32 casts, then
+// ops::motion_postprocess. The same values either way.
+Frame frame_from_heads(const at::Tensor& increments, const at::Tensor& class_logits,
+                       const at::Tensor& state_logits, double threshold);
+// What frame_from_heads runs on `device`, for the engines' reports.
+std::string frame_from_heads_describe(c10::Device device);
+
 // The run_frame plumbing both engines share, after their own bev checks: the caller's stream, the
 // NaN/inf check of host data (no GPU sync), and on CUDA host input through pinned staging and, with
 // options.cuda_graph, one captured CUDA graph per input shape and dtype (cuDNN benchmark mode, per

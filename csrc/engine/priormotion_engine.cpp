@@ -295,13 +295,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> PriorMotionEngine::run(const at::
 
 Frame PriorMotionEngine::frame_locked(const at::Tensor& bev) {
   auto [inc, cls, state] = run_locked(bev);
-  Frame f;
-  f.increments = inc.to(at::kFloat);
-  f.class_logits = cls.to(at::kFloat);
-  f.state_logits = state.to(at::kFloat);
-  std::tie(f.displacement, f.keep_mask) =
-      ops::motion_postprocess(f.increments, f.class_logits, f.state_logits, opt_.threshold);
-  return f;
+  return frame_from_heads(inc, cls, state, opt_.threshold);
 }
 
 Frame PriorMotionEngine::run_frame(const at::Tensor& bev, std::optional<c10::Stream> stream,
@@ -318,7 +312,7 @@ Frame PriorMotionEngine::run_frame_locked(const at::Tensor& bev, std::optional<c
   CublasTf32Guard tf32(opt_);
   return frames_.run(opt_, bev, stream, copy_outputs,
                      [this](const at::Tensor& x) { return frame_locked(x); },
-                     "STPN -> RVpE -> DSpG rollout -> motion_postprocess");
+                     "STPN -> RVpE -> DSpG rollout -> post-processing");
 }
 
 at::Tensor PriorMotionEngine::voxelize(const std::vector<Sweeps>& samples,
@@ -349,7 +343,7 @@ std::vector<std::string> PriorMotionEngine::report() {
   for (const std::string& l : stage1_->report()) r.push_back("stage 1: " + l);
   for (const std::string& l : rvpe_->describe()) r.push_back(l);
   for (const std::string& l : dspg_->describe()) r.push_back(l);
-  r.push_back("post-processing (run_frame): priormotion::motion_postprocess");
+  r.push_back(frame_from_heads_describe(opt_.device));
   r.insert(r.end(), frames_.log().begin(), frames_.log().end());
   return r;
 }

@@ -44,6 +44,15 @@ std::tuple<at::Tensor, at::Tensor> motion_postprocess(const at::Tensor& incremen
                                                       const at::Tensor& state_logits,
                                                       double threshold);
 
+// A frame's five float32 outputs from the heads in any float dtype (motion_postprocess's input
+// forms): (increments (B, T, 2, H, W), class_logits (B, C, H, W), state_logits (B, 2, H, W)) as
+// fresh contiguous float32 copies, then motion_postprocess(increments, class_logits, state_logits,
+// threshold) of the inputs as given, in motion_heads' output order. CUDA: one pass, which can write
+// a captured graph's fresh outputs (ops/motion_heads/motion_heads_graph.h).
+std::tuple<at::Tensor, at::Tensor, at::Tensor, at::Tensor, at::Tensor> motion_outputs(
+    const at::Tensor& increments, const at::Tensor& class_logits, const at::Tensor& state_logits,
+    double threshold);
+
 // Windowed attention read straight from the feature map (softmax accumulated in float32; inputs and
 // output share a dtype: float32, bfloat16 or float16). Semantics: priormotion_rt/models/attention.py.
 // TSA: qkv (N, T, 3*C), last axis [q | k | v], C = heads * d -> (N, T, C).

@@ -6,6 +6,7 @@ from .fsd_decode import fsd_corner_weight, fsd_decode, fsd_decode_reference
 from .layer_norm_rows import layer_norm_rows, layer_norm_rows_reference
 from .lstm_final_state import lstm_final_state, lstm_final_state_reference
 from .motion_heads import motion_heads, motion_heads_reference
+from .motion_outputs import motion_outputs, motion_outputs_reference
 from .motion_postprocess import motion_postprocess, motion_postprocess_reference
 from .occupancy_conv import occupancy_conv, occupancy_conv_reference
 from .occupancy_stem import occupancy_stem, occupancy_stem_reference
@@ -18,7 +19,7 @@ from .voxel_cells import voxel_cells, voxel_cells_reference
 from .voxel_scatter import (DEFAULT_EXTENTS, DEFAULT_VOXEL_SIZE, voxel_indices, voxel_scatter,
                             voxel_scatter_reference, voxelize)
 
-__all__ = ["motion_heads", "motion_heads_reference", "motion_postprocess",
+__all__ = ["motion_heads", "motion_heads_reference", "motion_outputs", "motion_outputs_reference", "motion_postprocess",
            "motion_postprocess_reference", "voxel_scatter",
            "voxel_scatter_reference", "voxelize", "voxel_indices", "DEFAULT_VOXEL_SIZE",
            "DEFAULT_EXTENTS", "sgru_step", "sgru_step_reference", "sgru_rollout",

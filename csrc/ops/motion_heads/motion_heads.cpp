@@ -50,6 +50,7 @@ namespace priormotion::motion_heads_detail {
 void point_outputs(void*, const OutputPointers&) {
   TORCH_CHECK(false, "motion_heads output tables: this priormotion build has no CUDA");
 }
-bool is_fused_launch(void*) { return false; }
+bool is_table_launch(void*) { return false; }
+void register_table_kernel(const void*) {}
 }  // namespace priormotion::motion_heads_detail
 #endif

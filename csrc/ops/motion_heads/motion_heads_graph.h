@@ -1,5 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
-// motion_heads' fused kernel inside a captured CUDA graph: output pointers read from a device table.
+// A frame's last kernel inside a captured CUDA graph: output pointers read from a device table.
+// motion_heads' fused kernel (MotionNet fp16/bf16) and motion_outputs' kernel (every other CUDA
+// frame) both do this, with the same five outputs in the same order.
 // No CUDA types here, so the engine's CPU-only build compiles against it; the definitions live in
 // cuda/motion_heads_kernel.cu, with stubs in motion_heads.cpp for builds without CUDA.
 //
@@ -24,13 +26,14 @@ using OutputPointers = std::array<void*, 5>;
 struct CapturedOutputs {
   void* table = nullptr;      // device memory for one OutputPointers, owned by the engine
   OutputPointers captured{};  // where the captured launch wrote (the graph's own buffers)
-  int launches = 0;           // fused launches captured with the table: only the first reads it
+  int launches = 0;           // table-capable launches captured: only the first reads the table
 };
 
-// While alive on this thread, the first fused motion_heads launch captured into a CUDA graph reads
-// its output pointers from `into->table` and records them in `into->captured` (launches outside a
-// capture, such as a graph's warm-up, take them as arguments as before). The engine must then write
-// `captured` into the table before the first replay (point_outputs).
+// While alive on this thread, the first fused motion_heads or motion_outputs launch captured into a
+// CUDA graph reads its output pointers from `into->table` and records them in `into->captured`
+// (launches outside a capture, such as a graph's warm-up, take them as arguments as before; a second
+// such launch in one capture takes arguments and is counted, so the engine falls back to clones).
+// The engine must then write `captured` into the table before the first replay (point_outputs).
 class CaptureOutputsScope {
  public:
   explicit CaptureOutputsScope(CapturedOutputs* into);
@@ -47,7 +50,10 @@ CapturedOutputs* capturing_outputs();  // this thread's scope's, else nullptr
 // 40 bytes before returning, so `to` may go right away); the next replay's launch writes there.
 void point_outputs(void* table, const OutputPointers& to);
 
-// Whether a graph node (cudaGraphNode_t) launches motion_heads' fused kernel.
-bool is_fused_launch(void* node);
+// Whether a graph node (cudaGraphNode_t) launches a kernel that reads the table: motion_heads' fused
+// kernel, or one registered with register_table_kernel (its host stub, at the capture that gave it
+// the table).
+bool is_table_launch(void* node);
+void register_table_kernel(const void* stub);
 
 }  // namespace priormotion::motion_heads_detail

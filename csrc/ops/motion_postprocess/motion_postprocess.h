@@ -32,4 +32,21 @@ inline void check_inputs(const at::Tensor& inc, const at::Tensor& cls, const at:
               threshold);
 }
 
+// The shapes and element strides every kernel of motion_postprocess (and motion_outputs) reads:
+// increments (B, T, 2, H, W), class logits (B, C, H, W), state logits (B, 2, H, W). Plain data, so
+// CUDA kernels take it by value.
+struct Params {
+  int64_t B, T, H, W, C;
+  int64_t inc_s[5], cls_s[4], st_s[4];
+  double threshold;
+};
+
+inline Params params_of(const at::Tensor& inc, const at::Tensor& cls, const at::Tensor& state,
+                        double threshold) {
+  Params p{inc.size(0), inc.size(1), inc.size(3), inc.size(4), cls.size(1), {}, {}, {}, threshold};
+  for (int i = 0; i < 5; ++i) p.inc_s[i] = inc.stride(i);
+  for (int i = 0; i < 4; ++i) p.cls_s[i] = cls.stride(i), p.st_s[i] = state.stride(i);
+  return p;
+}
+
 }  // namespace priormotion::motion_postprocess_detail

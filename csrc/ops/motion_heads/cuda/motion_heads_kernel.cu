@@ -27,7 +27,10 @@
 #include <cuda_fp16.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cstddef>
+#include <mutex>
+#include <vector>
 
 #include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
@@ -295,12 +298,25 @@ motion_heads_detail::Outputs motion_heads_cuda(const at::Tensor& feats_in, const
   return {inc, cls, state, disp, keep};
 }
 
-// The fused kernel's host stub when a graph node's function is one of its instantiations: the
-// runtime reports a <<<>>> launch by its host stub; the driver's handle of the same kernel is
-// accepted too (and mapped back to the stub). nullptr otherwise.
-const void* fused_kernel_stub(const void* func) {
-  for (const void* stub : {reinterpret_cast<const void*>(motion_heads_kernel<__half>),
-                           reinterpret_cast<const void*>(motion_heads_kernel<__nv_bfloat16>)}) {
+// Host stubs of the kernels that read the output table: motion_heads' own instantiations, then
+// those registered by other ops (motion_outputs) at their first table capture.
+std::mutex g_table_kernels_mutex;
+std::vector<const void*>& table_kernels() {
+  static std::vector<const void*> k{reinterpret_cast<const void*>(motion_heads_kernel<__half>),
+                                    reinterpret_cast<const void*>(motion_heads_kernel<__nv_bfloat16>)};
+  return k;
+}
+
+// The table kernel's host stub when a graph node's function is one of them: the runtime reports a
+// <<<>>> launch by its host stub; the driver's handle of the same kernel is accepted too (and
+// mapped back to the stub). nullptr otherwise.
+const void* table_kernel_stub(const void* func) {
+  std::vector<const void*> stubs;
+  {
+    std::lock_guard<std::mutex> lock(g_table_kernels_mutex);
+    stubs = table_kernels();
+  }
+  for (const void* stub : stubs) {
     cudaFunction_t handle = nullptr;
     if (func == stub) return stub;
     if (cudaGetFuncBySymbol(&handle, stub) == cudaSuccess && func == static_cast<const void*>(handle))
@@ -319,13 +335,19 @@ void point_outputs(void* table, const OutputPointers& to) {
                                  c10::cuda::getCurrentCUDAStream()));
 }
 
-bool is_fused_launch(void* node) {
+void register_table_kernel(const void* stub) {
+  std::lock_guard<std::mutex> lock(g_table_kernels_mutex);
+  std::vector<const void*>& k = table_kernels();
+  if (std::find(k.begin(), k.end(), stub) == k.end()) k.push_back(stub);
+}
+
+bool is_table_launch(void* node) {
   cudaKernelNodeParams p{};
   if (cudaGraphKernelNodeGetParams(static_cast<cudaGraphNode_t>(node), &p) != cudaSuccess) {
     (void)cudaGetLastError();  // not a kernel node we can read: not ours
     return false;
   }
-  return fused_kernel_stub(p.func) != nullptr;
+  return table_kernel_stub(p.func) != nullptr;
 }
 
 }  // namespace motion_heads_detail

@@ -45,11 +45,7 @@ inline int64_t argmax_strided(const T* p, int64_t n, int64_t stride) {
   return best;
 }
 
-struct Params {
-  int64_t B, T, H, W, C;
-  int64_t inc_s[5], cls_s[4], st_s[4];
-  double threshold;
-};
+using motion_postprocess_detail::Params;
 
 // Whether cell (b, h, w) passes the class and state rules (the motion rule needs the sums).
 template <typename TI>
@@ -183,9 +179,7 @@ std::tuple<at::Tensor, at::Tensor> motion_postprocess_cpu(const at::Tensor& inc,
                                                           double threshold) {
   motion_postprocess_detail::check_inputs(inc, cls, state, threshold);
   TORCH_CHECK(inc.device().is_cpu(), "increments must be a CPU tensor here, got ", describe(inc));
-  Params p{inc.size(0), inc.size(1), inc.size(3), inc.size(4), cls.size(1), {}, {}, {}, threshold};
-  for (int i = 0; i < 5; ++i) p.inc_s[i] = inc.stride(i);
-  for (int i = 0; i < 4; ++i) p.cls_s[i] = cls.stride(i), p.st_s[i] = state.stride(i);
+  const Params p = motion_postprocess_detail::params_of(inc, cls, state, threshold);
   auto out = at::empty({p.B, p.T, 2, p.H, p.W}, inc.options().dtype(at::kFloat));
   auto keep = at::empty({p.B, p.H, p.W}, inc.options().dtype(at::kBool));
   if (out.numel() == 0) return {out, keep};

@@ -16,11 +16,7 @@
 namespace priormotion {
 namespace {
 
-struct Params {
-  int64_t B, T, H, W, C;
-  int64_t inc_s[5], cls_s[4], st_s[4];
-  double threshold;
-};
+using motion_postprocess_detail::Params;
 
 template <typename T>
 __device__ __forceinline__ int64_t argmax_strided(const T* p, int64_t n, int64_t stride) {
@@ -80,9 +76,7 @@ std::tuple<at::Tensor, at::Tensor> motion_postprocess_cuda(const at::Tensor& inc
   motion_postprocess_detail::check_inputs(inc, cls, state, threshold);
   TORCH_CHECK(inc.is_cuda(), "increments must be a CUDA tensor here, got ", describe(inc));
   const c10::cuda::CUDAGuard guard(inc.device());
-  Params p{inc.size(0), inc.size(1), inc.size(3), inc.size(4), cls.size(1), {}, {}, {}, threshold};
-  for (int i = 0; i < 5; ++i) p.inc_s[i] = inc.stride(i);
-  for (int i = 0; i < 4; ++i) p.cls_s[i] = cls.stride(i), p.st_s[i] = state.stride(i);
+  const Params p = motion_postprocess_detail::params_of(inc, cls, state, threshold);
   auto out = at::empty({p.B, p.T, 2, p.H, p.W}, inc.options().dtype(at::kFloat));
   auto keep = at::empty({p.B, p.H, p.W}, inc.options().dtype(at::kBool));
   const int64_t cells = p.B * p.H * p.W;
