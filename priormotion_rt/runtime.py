@@ -64,23 +64,29 @@ class Prediction:
         return {k: v.detach().cpu().numpy() for k, v in out.items() if v is not None}
 
 
+class _Span:
+    """One timed stage of a _Timer (a module-level class: defining it per call cost ~5 us a frame)."""
+    __slots__ = ("timer", "name", "t0")
+
+    def __init__(self, timer: "_Timer", name: str):
+        self.timer, self.name = timer, name
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc):
+        timer = self.timer
+        if timer.device.type == "cuda" and timer.sync:
+            torch.cuda.synchronize(timer.device)
+        timer.timings[self.name] = (time.perf_counter() - self.t0) * 1e3
+
+
 class _Timer:
     def __init__(self, device: torch.device, timings: dict[str, float], sync: bool = True):
         self.device, self.timings, self.sync = device, timings, sync
 
-    def __call__(self, name: str):
-        timer = self
-
-        class _Span:
-            def __enter__(self):
-                self.t0 = time.perf_counter()
-
-            def __exit__(self, *exc):
-                if timer.device.type == "cuda" and timer.sync:
-                    torch.cuda.synchronize(timer.device)
-                timer.timings[name] = (time.perf_counter() - self.t0) * 1e3
-
-        return _Span()
+    def __call__(self, name: str) -> _Span:
+        return _Span(self, name)
 
 
 def build_model(loaded: ckpt.LoadedCheckpoint) -> torch.nn.Module:

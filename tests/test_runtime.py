@@ -97,6 +97,40 @@ def test_predict_from_points(net):
     assert out["displacement"].shape == (1, 20, 2, 256, 256) and "hypotheses" not in out
 
 
+def test_frames_leave_no_cyclic_garbage(net, bev):
+    """A frame's Python creates no reference cycles, so a service's frame loop never waits on the
+    cyclic garbage collector: from points and from grids on the CPU, and the CUDA engines' path
+    (_predict_points, the engine call stubbed). Session 15: a class defined per timed stage left
+    ~35 unreachable objects a frame and cost ~25 us of the ~40 us Python layer."""
+    import gc
+
+    rt = pm.Runtime(net)
+    g = np.random.default_rng(1)
+    sweeps = [g.uniform(-40, 40, size=(300, 4)).astype(np.float32) for _ in range(5)]
+    last = rt.predict(sweeps)
+    frame = (last.displacement, last.keep_mask, last.increments, last.category_logits,
+             last.state_logits)
+
+    class Stub:  # the C++ engine's run_points, replaced
+        def run_points(self, pts, tf, copy_outputs=True):
+            return frame
+
+    stub = Stub()
+    runs = [lambda: rt.predict(sweeps), lambda: rt.predict_bev(bev),
+            lambda: rt._predict_points(stub, [sweeps], None)]
+    for run in runs:
+        run()  # warm: first-call caches are not garbage
+    gc.collect()
+    gc.disable()
+    try:
+        for run in runs:
+            for _ in range(3):
+                run()
+            assert gc.collect() == 0, run
+    finally:
+        gc.enable()
+
+
 @pytest.mark.parametrize("bad, err, match", [
     (lambda b: b[0], ValueError, r"bev must be \(B, 5, H, W, 13\), got \[5, 32, 48, 13\]"),
     (lambda b: b[:, :4], ValueError, r"bev must be \(B, 5, H, W, 13\)"),
