@@ -37,7 +37,8 @@ sources = rel(glob.glob(os.path.join(ROOT, "csrc/ops/*/*.cpp"))
               + glob.glob(os.path.join(ROOT, "csrc/ops/*/cpu/*.cpp"))
               + glob.glob(os.path.join(ROOT, "csrc/engine/*.cpp"))
               + glob.glob(os.path.join(ROOT, "csrc/python/*.cpp")))
-cuda_sources = rel(glob.glob(os.path.join(ROOT, "csrc/ops/*/cuda/*.cu"))) if with_cuda else []
+cuda_sources = rel(glob.glob(os.path.join(ROOT, "csrc/ops/*/cuda/*.cu"))
+                   + glob.glob(os.path.join(ROOT, "csrc/engine/*.cu"))) if with_cuda else []
 
 # NB: -fopenmp at compile time only. at::parallel_for is inlined from ATen's OpenMP header, so without
 # the flag its pragma is ignored and every kernel runs on one thread; the symbols resolve against the

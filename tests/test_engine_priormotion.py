@@ -411,22 +411,30 @@ def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, 
         assert effect > 100 * max(diff, 1e-7), (diff, effect)
 
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_cpu_m0_pass_equals_atens_cumsum(model, path, monkeypatch, precision):
-    """The CPU engine's M0 (engine/cumulative_motion.h: one pass, float64 running sums, float32 and
-    engine-dtype outputs) gives the same bits as ATen's cumsum(inc, 1, float32) + cast
-    (PRIORMOTION_M0_ATEN=1): every output of a batch-2 frame is equal. M0 feeds the local motion
-    branch and the TSA tokens, so a wrong M0 moves every output."""
-    if precision == "bf16" and not supports_packing(torch.device("cpu"), torch.bfloat16):
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
+def test_m0_pass_equals_atens_cumsum(model, path, monkeypatch, device, precision):
+    """The engine's M0 in one pass (engine/cumulative_motion.h; CPU: float64 running sums as
+    ATen's CPU cumsum, CUDA: float32 running sums as ATen's CUDA cumsum; float32 and engine-dtype
+    outputs) gives the same bits as ATen's cumsum(inc, 1, float32) + cast (PRIORMOTION_M0_ATEN=1):
+    every output of a batch-2 frame is equal, and the report says which ran. M0 feeds the local
+    motion branch and the TSA tokens, so a wrong M0 moves every output."""
+    if device == "cpu" and precision == "fp16":
+        pytest.skip("fp16 has no fast CPU path")
+    if device == "cpu" and precision == "bf16" and not supports_packing(torch.device("cpu"), torch.bfloat16):
         pytest.skip("oneDNN lacks bf16 here")
     bev = _bev(2, h=64, w=96, seed=8)
 
     def frame(aten):
         monkeypatch.setenv("PRIORMOTION_M0_ATEN", aten)
+        eng = _engine(path, precision, device)
         with torch.inference_mode():
-            return _engine(path, precision).run_frame(bev)
+            out = [t.cpu() for t in eng.run_frame(bev)]
+        return out, "\n".join(eng.report())
 
-    for a, b in zip(frame("1"), frame("0")):
+    (ref, rep_aten), (got, rep) = frame("1"), frame("0")
+    assert "at::cumsum" in rep_aten and ("one CUDA pass" if device == "cuda" else "one AVX-512 pass") in rep
+    for a, b in zip(ref, got):
         assert torch.equal(a, b)
 
 

@@ -1,6 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
-// M0 of the PriorMotion engine on the CPU: the cumulative displacement over time, in float32 and in
-// the engine dtype, in one pass over the increments.
+// M0 of the PriorMotion engine on the CPU and on CUDA: the cumulative displacement over time, in
+// float32 and in the engine dtype, in one pass over the increments.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -19,5 +19,11 @@ namespace priormotion::engine {
 // H*W, one cell at a time, and .to(dtype) is a third pass: 5-6 ms of a bf16 frame on 2 cores.
 // Without AVX-512 (or for T > 64) it is exactly that ATen path.
 std::pair<at::Tensor, at::Tensor> cumulative_motion_cpu(const at::Tensor& inc, at::ScalarType dtype);
+
+// The same on CUDA (cumulative_motion_cuda.cu, CUDA builds only): the bits of at::cumsum(inc, 1,
+// at::kFloat) on CUDA, a float32 running sum in time order (ATen's CUDA cumsum accumulates in
+// float32), and its .to(dtype), in one pass. For dtype float32 both paths return m0f as m0 (as
+// .to() does).
+std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, at::ScalarType dtype);
 
 }  // namespace priormotion::engine

@@ -102,7 +102,7 @@ class RVpE {
   Target t_;
   PackedConv lm_conv1_, lm_conv2_, lm_fold_, cs_conv1_, cs_conv2_, bf_down_, integrate_;
   bool lm_2d_ = false;  // the local motion convs in their time-folded 2-D form (CUDA)
-  bool m0_fused_ = false;  // M0 by cumulative_motion_cpu (CPU), else ATen's cumsum + cast
+  bool m0_fused_ = false;  // M0 by cumulative_motion_cpu / _cuda, else ATen's cumsum + cast
   bool tsa_fused_ = false;  // motion tokens / time mean by engine/tsa_tokens.h (CPU)
   bool side_streams_ = false;  // CUDA: the vector and local branches beside the global one
   at::Tensor tok_weight_, tok_bias_;  // motion tokens: Linear(2 -> D) and bias + time embedding

@@ -83,9 +83,10 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   //   (B, Tf * 2, H, W) in (t, c) order. PRIORMOTION_LOCAL_MOTION_2D=1/0 forces a form (tests).
   lm_2d_ = t.device.is_cuda();
   if (const char* env = std::getenv("PRIORMOTION_LOCAL_MOTION_2D")) lm_2d_ = std::string(env) == "1";
-  // M0 on the CPU in one pass (engine/cumulative_motion.h, the same bits as ATen's cumsum + cast);
-  // PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
-  m0_fused_ = t.device.is_cpu() && !env_is_one("PRIORMOTION_M0_ATEN");
+  // M0 in one pass (engine/cumulative_motion.h, the same bits as ATen's cumsum + cast on the same
+  // device); PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
+  m0_fused_ = (t.device.is_cpu() || (t.device.is_cuda() && cuda_built())) &&
+              !env_is_one("PRIORMOTION_M0_ATEN");
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
@@ -230,8 +231,12 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   at::Tensor cls_p = at::softmax(cls_logits, 1, at::kFloat);  // (B, 5, H, W)
   at::Tensor st_p = at::softmax(state_logits, 1, at::kFloat);  // (B, 2, H, W)
   at::Tensor m0f, m0;  // (B, Tf, 2, H, W) float32 and dt
-  if (m0_fused_) {
+  if (m0_fused_ && inc.is_cpu()) {
     std::tie(m0f, m0) = cumulative_motion_cpu(inc, dt);
+#if PRIORMOTION_WITH_CUDA
+  } else if (m0_fused_ && inc.is_cuda()) {
+    std::tie(m0f, m0) = cumulative_motion_cuda(inc, dt);
+#endif
   } else {
     m0f = at::cumsum(inc, 1, at::kFloat);
     m0 = m0f.to(dt);
@@ -326,7 +331,8 @@ std::vector<std::string> RVpE::describe() const {
                                  : (cpu ? "at::linear" : "at::linear (cuBLAS)")) +
               "; LayerNorm priormotion::layer_norm_rows");
   r.push_back(std::string("RVpE M0: ") +
-              (m0_fused_ ? "one AVX-512 pass (engine/cumulative_motion.h, ATen's bits)"
+              (m0_fused_ ? (cpu ? "one AVX-512 pass (engine/cumulative_motion.h, ATen's bits)"
+                                : "one CUDA pass (engine/cumulative_motion_cuda.cu, ATen's bits)")
                          : "at::cumsum (float64 accumulation on the CPU) + cast") +
               "; motion tokens and TSA mean over time: " +
               (tsa_fused_ ? "one AVX-512 pass each (engine/tsa_tokens.h)"
