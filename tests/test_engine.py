@@ -405,3 +405,25 @@ def test_cuda_graph_replays_write_fresh_outputs(net, precision, outputs, monkeyp
     assert [t.data_ptr() for t in buf2] == [t.data_ptr() for t in buf]
     for got, ref in zip(buf2, ga):
         assert torch.equal(got, ref)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
+def test_cuda_conv_epilogue_changes_no_bit(net, precision, monkeypatch):
+    """PackedConv's one-pass bias/add/ReLU epilogue on CUDA (engine/conv_epilogue.h: every fp32
+    conv, and fp16 convs without a ReLU) gives ATen's bits: frames equal those with
+    PRIORMOTION_CONV_EPILOGUE=aten (y.add_(bias), y.add_(add), y.relu_()), from the dense and the
+    bool grid, and the report names it."""
+    bevs = (_bev(1, 64, 48, seed=31), _bev(2, 32, 40, seed=32).float())
+
+    def frames(mode):
+        monkeypatch.setenv("PRIORMOTION_CONV_EPILOGUE", mode)
+        eng = _engine(net.state_dict(), precision, "cuda", cuda_graph=False)
+        with torch.inference_mode():
+            return [[t.cpu() for t in eng.run_frame(b.cuda())] for b in bevs], "\n".join(eng.report())
+
+    (ref, _), (got, rep) = frames("aten"), frames("default")
+    assert "conv_epilogue" in rep, rep
+    for fr, fg in zip(ref, got):
+        for a, b in zip(fr, fg):
+            assert torch.equal(a, b)

@@ -388,6 +388,25 @@ def test_cuda_graph_fresh_outputs_are_written_by_motion_outputs(path, precision,
     assert all(not (p & q) for i, p in enumerate(ptrs) for q in ptrs[i + 1:])
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+def test_cuda_conv_epilogue_changes_no_bit(path, precision, monkeypatch):
+    """PackedConv's one-pass bias/add/ReLU epilogue on CUDA (engine/conv_epilogue.h) in a whole
+    PriorMotion frame (its non-ReLU convs: the heads' 1x1, the local fold with F_CS added, the
+    DSpG projections and refined heads; in fp32 every conv) equals ATen's ops bit for bit
+    (PRIORMOTION_CONV_EPILOGUE=aten)."""
+    bev = _bev(2, seed=33)
+
+    def frame(mode):
+        monkeypatch.setenv("PRIORMOTION_CONV_EPILOGUE", mode)
+        eng = _engine(path, precision, "cuda", cuda_graph=False)
+        with torch.inference_mode():
+            return [t.cpu() for t in eng.run_frame(bev)]
+
+    for a, b in zip(frame("aten"), frame("default")):
+        assert torch.equal(a, b)
+
+
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
     """The local motion encoder's two forms (CUDA's time-folded 2-D convs with time-banded
     weights, the CPU's Conv3d) compute the same function; forced here on the CPU. The local branch

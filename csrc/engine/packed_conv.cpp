@@ -13,9 +13,12 @@
 #include <ATen/Context.h>
 #include <c10/util/Exception.h>
 
+#include <cstdlib>
+#include <cstring>
 #include <string>
 
 #include "common/onednn.h"
+#include "engine/conv_epilogue.h"
 
 namespace priormotion::engine {
 using onednn::ops;
@@ -58,8 +61,10 @@ std::string PackedConv::describe() const {
   if (!cuda_) return "at::conv2d/conv3d (no oneDNN for this dtype)";
   const std::string prec = tf32_ ? "TF32" : c10::toString(weight_.scalar_type());
   if (weight_.scalar_type() != at::kFloat && cuda_fused_)
-    return "cuDNN fused conv+bias(+add)+ReLU where ReLU follows, " + prec + ", channels-last";
-  std::string d = "cuDNN conv, " + prec + ", channels-last, then bias/add/ReLU";
+    return "cuDNN fused conv+bias(+add)+ReLU where ReLU follows (else cuDNN conv + one-pass "
+           "bias/add epilogue, engine/conv_epilogue.h), " + prec + ", channels-last";
+  std::string d = "cuDNN conv, " + prec + ", channels-last, then bias/add/ReLU in one pass "
+                  "(engine/conv_epilogue.h)";
   if (!unfused_why_.empty()) d += " (fused form refused: " + unfused_why_ + ")";
   return d;
 }
@@ -84,13 +89,26 @@ at::Tensor PackedConv::run_cuda(const at::Tensor& x_in, bool relu,
   at::Tensor y = at::cudnn_convolution(x, weight_, padding_, stride_, dilation_, 1,
                                        at::globalContext().benchmarkCuDNN(),
                                        /*deterministic=*/false, /*allow_tf32=*/tf32_);
-  if (bias_) {
+  conv_epilogue(y, bias_, add, relu);
+  return y;
+}
+
+void conv_epilogue(at::Tensor& y, const std::optional<at::Tensor>& bias,
+                   const std::optional<at::Tensor>& add, bool relu) {
+  const char* env = std::getenv("PRIORMOTION_CONV_EPILOGUE");
+  const bool aten = env != nullptr && std::strcmp(env, "aten") == 0;
+#if PRIORMOTION_WITH_CUDA
+  if (!aten && conv_epilogue_cuda(y, bias, add, relu)) return;
+#else
+  (void)aten;
+#endif
+  if (bias) {
     std::vector<int64_t> shape(y.dim(), 1);
     shape[1] = -1;
-    y.add_(bias_->view(shape));
+    y.add_(bias->view(shape));
   }
   if (add) y.add_(*add);
-  return relu ? y.relu_() : y;
+  if (relu) y.relu_();
 }
 
 const at::Tensor& PackedConv::pack(const at::Tensor& x) {
