@@ -24,6 +24,10 @@ std::pair<at::Tensor, at::Tensor> cumulative_motion_cpu(const at::Tensor& inc, a
 // at::kFloat) on CUDA, a float32 running sum in time order (ATen's CUDA cumsum accumulates in
 // float32), and its .to(dtype), in one pass. For dtype float32 both paths return m0f as m0 (as
 // .to() does).
-std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, at::ScalarType dtype);
+// m0_cells_last: m0 (B, T, C, H, W) has strides with each cell's T * C values contiguous, so that
+// m0.reshape(B, T * C, H, W) is a channels-last view (what the CUDA local-motion convs read), and
+// is never m0f (also for dtype float32).
+std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, at::ScalarType dtype,
+                                                         bool m0_cells_last = false);
 
 }  // namespace priormotion::engine

@@ -1,10 +1,11 @@
 // SPDX-License-Identifier: Apache-2.0
-// M0 of the PriorMotion engine on CUDA (engine/cumulative_motion.h): one thread per (b, c, y, x),
-// adjacent threads on adjacent x, so every (t, c) plane is read and written coalesced; a float32
+// M0 of the PriorMotion engine on CUDA (engine/cumulative_motion.h): one thread per (b, y, x),
+// adjacent threads on adjacent x, so every (t, c) plane of m0f is written coalesced; a float32
 // running sum over t in time order, as ATen's CUDA cumsum (its outer-dimension scan: acc = 0, then
 // acc += x_t, written each step), each step also rounded to nearest even into the engine dtype.
 // It replaces ATen's four passes (the strided view made contiguous, the float32 conversion, the
-// scan, the .to(dtype)): about 38 us of a PriorMotion frame at 256 x 256 on an H200 (session 15).
+// scan, the .to(dtype)): about 38 us of a PriorMotion frame at 256 x 256 on an H200 (session 15),
+// and with m0_cells_last the local-motion conv's NCHW -> channels-last copy of m0 (13 us).
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
 #include <c10/cuda/CUDAException.h>
@@ -24,37 +25,50 @@ struct Geometry {
   int64_t sb, st, sc, sy, sx;  // inc's strides
 };
 
+// One thread per (b, y, x): its T * C increments, then the running sums of each of its C channels
+// in time order. m0 (when written) is addressed through its own strides: contiguous, or with the
+// cell's T * C values contiguous (m0_cells_last), which is what the local-motion convolution reads
+// as a channels-last (B, T * C, H, W) map.
 template <typename TI, typename TO>
 __global__ void cumulative_motion_kernel(const TI* __restrict__ in, float* __restrict__ m0f,
-                                         TO* __restrict__ m0, Geometry g) {
-  const int64_t plane = g.H * g.W, n = g.B * g.C * plane;
+                                         TO* __restrict__ m0, Geometry g, int64_t ot, int64_t oc,
+                                         int64_t oy, int64_t ox, int64_t ob) {
+  const int64_t plane = g.H * g.W, n = g.B * plane;
   for (int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; i < n;
        i += static_cast<int64_t>(gridDim.x) * blockDim.x) {
-    const int64_t x = i % g.W, y = (i / g.W) % g.H, c = (i / plane) % g.C, b = i / (plane * g.C);
-    const TI* p = in + b * g.sb + c * g.sc + y * g.sy + x * g.sx;
-    float acc = 0.0f;
-    for (int64_t t = 0; t < g.T; ++t) {
-      acc += static_cast<float>(p[t * g.st]);
-      const int64_t o = ((b * g.T + t) * g.C + c) * plane + y * g.W + x;
-      m0f[o] = acc;
-      if (m0 != nullptr) m0[o] = static_cast<TO>(acc);
+    const int64_t x = i % g.W, y = (i / g.W) % g.H, b = i / plane;
+    for (int64_t c = 0; c < g.C; ++c) {
+      const TI* p = in + b * g.sb + c * g.sc + y * g.sy + x * g.sx;
+      float acc = 0.0f;
+      for (int64_t t = 0; t < g.T; ++t) {
+        acc += static_cast<float>(p[t * g.st]);
+        m0f[((b * g.T + t) * g.C + c) * plane + y * g.W + x] = acc;
+        if (m0 != nullptr) m0[b * ob + t * ot + c * oc + y * oy + x * ox] = static_cast<TO>(acc);
+      }
     }
   }
 }
 
 }  // namespace
 
-std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, at::ScalarType dtype) {
+std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, at::ScalarType dtype,
+                                                         bool m0_cells_last) {
   TORCH_CHECK(inc.is_cuda() && inc.dim() == 5 && is_float_type(inc.scalar_type()) &&
                   is_float_type(dtype),
               "cumulative_motion_cuda: inc must be a float32/bfloat16/float16 CUDA (B, T, C, H, W) "
               "tensor and dtype a float type, got ", describe(inc), " and ", dtype);
   const c10::cuda::CUDAGuard guard(inc.device());
   at::Tensor m0f = at::empty(inc.sizes(), inc.options().dtype(at::kFloat));
-  at::Tensor m0 = dtype == at::kFloat ? m0f : at::empty(inc.sizes(), inc.options().dtype(dtype));
   const Geometry g{inc.size(0), inc.size(1), inc.size(2), inc.size(3), inc.size(4),
                    inc.stride(0), inc.stride(1), inc.stride(2), inc.stride(3), inc.stride(4)};
-  const int64_t n = g.B * g.C * g.H * g.W;
+  at::Tensor m0;
+  if (dtype == at::kFloat && !m0_cells_last)
+    m0 = m0f;
+  else if (m0_cells_last)  // (B, T, C, H, W) over a (B, H, W, T, C) buffer
+    m0 = at::empty({g.B, g.H, g.W, g.T, g.C}, inc.options().dtype(dtype)).permute({0, 3, 4, 1, 2});
+  else
+    m0 = at::empty(inc.sizes(), inc.options().dtype(dtype));
+  const int64_t n = g.B * g.H * g.W;
   if (n == 0 || g.T == 0) return {m0f, m0};
   constexpr int kThreads = 256;
   int sms = 0;
@@ -65,14 +79,15 @@ std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, 
     using TI = scalar_t;
     const auto go = [&](auto out_tag) {
       using TO = decltype(out_tag);
-      TO* out = dtype == at::kFloat ? nullptr : static_cast<TO*>(m0.mutable_data_ptr());
+      TO* out = m0.is_same(m0f) ? nullptr : static_cast<TO*>(m0.mutable_data_ptr());
       cumulative_motion_kernel<TI, TO><<<blocks, kThreads, 0, stream>>>(
-          inc.const_data_ptr<TI>(), m0f.mutable_data_ptr<float>(), out, g);
+          inc.const_data_ptr<TI>(), m0f.mutable_data_ptr<float>(), out, g, m0.stride(1),
+          m0.stride(2), m0.stride(3), m0.stride(4), m0.stride(0));
     };
     switch (dtype) {
       case at::kBFloat16: go(c10::BFloat16{}); break;
       case at::kHalf: go(c10::Half{}); break;
-      default: go(float{}); break;  // m0 is m0f: nothing more to write
+      default: go(float{}); break;  // m0 is m0f (nothing more to write) or its cells-last copy
     }
   });
   C10_CUDA_KERNEL_LAUNCH_CHECK();

@@ -235,7 +235,7 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
     std::tie(m0f, m0) = cumulative_motion_cpu(inc, dt);
 #if PRIORMOTION_WITH_CUDA
   } else if (m0_fused_ && inc.is_cuda()) {
-    std::tie(m0f, m0) = cumulative_motion_cuda(inc, dt);
+    std::tie(m0f, m0) = cumulative_motion_cuda(inc, dt, /*m0_cells_last=*/lm_2d_);
 #endif
   } else {
     m0f = at::cumsum(inc, 1, at::kFloat);
@@ -277,7 +277,8 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
 
   // Global branch: TSA over each cell's Tf motion tokens, mean over time.
   at::Tensor pooled = at::avg_pool2d(m0.reshape({b, tf * 2, hh, ww}), {kDown, kDown});
-  at::Tensor seq = pooled.reshape({b, tf, 2, h * w}).permute({0, 3, 1, 2}).reshape({n, tf, 2});
+  // (B, Tf * 2, h, w) -> (B*h*w, Tf, 2): a view where pooled is channels-last (CUDA M0 cells-last).
+  at::Tensor seq = pooled.permute({0, 2, 3, 1}).reshape({n, tf, 2});
   // One 2-D product: at B = 1 `seq` is a permuted view, on which a 3-D at::linear runs one small
   // bmm per cell (4096 of them).
   // CPU: one pass (engine/tsa_tokens.h), float32 math rounded once.
