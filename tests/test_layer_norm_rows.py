@@ -28,7 +28,8 @@ def _case(shape, seed=0, shift=0.0):
 
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("dtype", list(TOL))
-@pytest.mark.parametrize("shape", [(4096, 20, 64), (4096, 64), (3, 7, 33), (5, 1), (2, 300)])
+@pytest.mark.parametrize("shape", [(4096, 20, 64), (4096, 64), (3, 7, 33), (5, 1), (2, 300),
+                                   (37, 64), (5, 128), (3, 32)])
 @pytest.mark.parametrize("weights_in_x_dtype", [False, True])
 def test_matches_float64(device, dtype, shape, weights_in_x_dtype):
     x, w, b = _case(shape, shift=5.0)  # an offset mean: the centred variance matters
@@ -41,6 +42,26 @@ def test_matches_float64(device, dtype, shape, weights_in_x_dtype):
     ref = layer_norm_rows_reference(x.to(dtype), w.to(wd), b.to(wd), 1e-5)
     ref_err = (ref.double() - truth).abs().max().item()
     assert err <= max(TOL[dtype], 2 * ref_err), (err, ref_err)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", list(TOL))
+@pytest.mark.parametrize("c", [32, 64, 128])
+@pytest.mark.parametrize("aligned", [True, False])
+def test_cuda_row_paths(dtype, c, aligned):
+    """CUDA rows of 32, 64 or 128 elements take the register kernel (several rows a warp) when x is
+    16-byte aligned, else the generic warp-per-row one: each within twice the reference's error,
+    with a row count that leaves the last warp part empty."""
+    rows = 1000 + 3
+    x, w, b = _case((rows, c), seed=c + aligned, shift=1.5)
+    truth = F.layer_norm(x, (c,), w, b, 1e-5)
+    flat = torch.empty(rows * c + 1, dtype=dtype, device="cuda")
+    xs = (flat[:rows * c] if aligned else flat[1:]).view(rows, c)
+    xs.copy_(x.to(dtype))
+    out = layer_norm_rows(xs, w.float().cuda(), b.float().cuda(), 1e-5, backend="native")
+    ref = layer_norm_rows_reference(x.to(dtype), w.float(), b.float(), 1e-5)
+    err = (out.double().cpu() - truth).abs().max().item()
+    assert err <= max(TOL[dtype], 2 * (ref.double() - truth).abs().max().item()), err
 
 
 @pytest.mark.parametrize("dtype", list(TOL))
