@@ -414,7 +414,7 @@ def test_cuda_conv_epilogue_changes_no_bit(net, precision, monkeypatch):
     conv, and fp16 convs without a ReLU) gives ATen's bits: frames equal those with
     PRIORMOTION_CONV_EPILOGUE=aten (y.add_(bias), y.add_(add), y.relu_()), from the dense and the
     bool grid, and the report names it."""
-    bevs = (_bev(1, 64, 48, seed=31), _bev(2, 32, 40, seed=32).float())
+    bevs = (_bev(1, 64, 48, seed=31), _bev(2, 32, 48, seed=32).float())
 
     def frames(mode):
         monkeypatch.setenv("PRIORMOTION_CONV_EPILOGUE", mode)
