@@ -84,9 +84,13 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   lm_2d_ = t.device.is_cuda();
   if (const char* env = std::getenv("PRIORMOTION_LOCAL_MOTION_2D")) lm_2d_ = std::string(env) == "1";
   // M0 in one pass (engine/cumulative_motion.h, the same bits as ATen's cumsum + cast on the same
-  // device); PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
-  m0_fused_ = (t.device.is_cpu() || (t.device.is_cuda() && cuda_built())) &&
-              !env_is_one("PRIORMOTION_M0_ATEN");
+  // device). CPU: the default (PRIORMOTION_M0_ATEN=1 keeps ATen's). CUDA: only with
+  // PRIORMOTION_M0_ATEN=0: in the H200 A/B of session 16 its one-thread-per-cell kernel left
+  // PriorMotion frames ~20 us slower than ATen's four passes (tests compare the two either way).
+  const char* m0_env = std::getenv("PRIORMOTION_M0_ATEN");
+  m0_fused_ = t.device.is_cpu() ? !env_is_one("PRIORMOTION_M0_ATEN")
+                                : t.device.is_cuda() && cuda_built() && m0_env != nullptr &&
+                                      std::string(m0_env) == "0";
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
