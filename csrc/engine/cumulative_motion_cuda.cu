@@ -49,6 +49,53 @@ __global__ void cumulative_motion_kernel(const TI* __restrict__ in, float* __res
   }
 }
 
+// The engine's case: C = 2 and each cell's T * 2 increments one contiguous run (the heads' output
+// is a channels-last (B, T * 2, H, W) map), T known at compile time. One thread per cell reads its
+// run with 16-byte loads, all issued before the first sum (the generic kernel's 2 * T dependent
+// scalar loads per thread kept the H200 at ~20 us more a frame than ATen's four passes, session
+// 16), writes m0f plane by plane (coalesced across x) and a cells-last m0 as 16-byte stores of its
+// run. Same sums in the same order as the generic kernel, so the same bits.
+template <typename TI, typename TO, int T>
+__global__ void cumulative_motion_cells_kernel(const TI* __restrict__ in, float* __restrict__ m0f,
+                                               TO* __restrict__ m0, int64_t cells, int64_t plane,
+                                               bool m0_cells_last) {
+  constexpr int L = 2 * T;  // one cell's run
+  static_assert((L * sizeof(TI)) % 16 == 0 && (L * sizeof(TO)) % 16 == 0, "whole 16-byte vectors");
+  constexpr int NI = L * sizeof(TI) / 16, NO = L * sizeof(TO) / 16;
+  for (int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; i < cells;
+       i += static_cast<int64_t>(gridDim.x) * blockDim.x) {
+    const int64_t b = i / plane, yx = i - b * plane;
+    union { uint4 v[NI]; TI e[L]; } src;
+    const uint4* ip = reinterpret_cast<const uint4*>(in + i * L);
+#pragma unroll
+    for (int v = 0; v < NI; ++v) src.v[v] = __ldg(ip + v);
+    union { uint4 v[NO]; TO e[L]; } dst;
+    float acc0 = 0.0f, acc1 = 0.0f;
+    float* fp = m0f + b * L * plane + yx;
+#pragma unroll
+    for (int t = 0; t < T; ++t) {
+      acc0 += static_cast<float>(src.e[2 * t]);
+      acc1 += static_cast<float>(src.e[2 * t + 1]);
+      fp[(2 * t) * plane] = acc0;
+      fp[(2 * t + 1) * plane] = acc1;
+      dst.e[2 * t] = static_cast<TO>(acc0);
+      dst.e[2 * t + 1] = static_cast<TO>(acc1);
+    }
+    if (m0 == nullptr) continue;
+    if (m0_cells_last) {
+      uint4* op = reinterpret_cast<uint4*>(m0 + i * L);
+#pragma unroll
+      for (int v = 0; v < NO; ++v) op[v] = dst.v[v];
+    } else {
+      TO* op = m0 + b * L * plane + yx;
+#pragma unroll
+      for (int j = 0; j < L; ++j) op[j * plane] = dst.e[j];
+    }
+  }
+}
+
+constexpr int kEngineSteps = 20;  // the engines' out_seq_len (checked when a checkpoint loads)
+
 }  // namespace
 
 std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, at::ScalarType dtype,
@@ -75,11 +122,24 @@ std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, 
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, inc.device().index()));
   const int blocks = static_cast<int>(std::min<int64_t>((n + kThreads - 1) / kThreads, sms * 8));
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  // The run-per-cell layout of the fast kernel: (B, H, W, T, C) contiguous underneath, 16-byte
+  // aligned (every run then is: 40 elements of 2 or 4 bytes are whole vectors).
+  const int64_t run = g.T * g.C;
+  const bool cells = g.C == 2 && g.T == kEngineSteps && g.sc == 1 && g.st == 2 && g.sx == run &&
+                     g.sy == g.W * run && (g.B == 1 || g.sb == g.H * g.W * run) &&
+                     reinterpret_cast<uintptr_t>(inc.const_data_ptr()) % 16 == 0 &&
+                     reinterpret_cast<uintptr_t>(m0.const_data_ptr()) % 16 == 0;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, inc.scalar_type(), "cumulative_motion", [&] {
     using TI = scalar_t;
     const auto go = [&](auto out_tag) {
       using TO = decltype(out_tag);
       TO* out = m0.is_same(m0f) ? nullptr : static_cast<TO*>(m0.mutable_data_ptr());
+      if (cells) {
+        cumulative_motion_cells_kernel<TI, TO, kEngineSteps><<<blocks, kThreads, 0, stream>>>(
+            inc.const_data_ptr<TI>(), m0f.mutable_data_ptr<float>(), out, n, g.H * g.W,
+            m0_cells_last);
+        return;
+      }
       cumulative_motion_kernel<TI, TO><<<blocks, kThreads, 0, stream>>>(
           inc.const_data_ptr<TI>(), m0f.mutable_data_ptr<float>(), out, g, m0.stride(1),
           m0.stride(2), m0.stride(3), m0.stride(4), m0.stride(0));
