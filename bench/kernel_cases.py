@@ -25,7 +25,8 @@ from priormotion_rt import kernel_report as KR  # noqa: E402
 from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
-from priormotion_rt.ops import (fsd_decode, fsd_decode_reference, layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
+from priormotion_rt.ops import (fsd_corner_decode, fsd_corner_decode_reference, fsd_corner_weight,  # noqa: E402
+                                fsd_decode, fsd_decode_reference, layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
                                 lstm_final_state, lstm_final_state_reference, occupancy_conv,
                                 occupancy_stem,
                                 motion_outputs, motion_outputs_reference,
@@ -46,7 +47,8 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "motion_outputs": "motion_outputs",
          "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
-         "motion_heads": "motion_heads", "fsd_decode": "fsd_decode"}
+         "motion_heads": "motion_heads", "fsd_decode": "fsd_decode",
+         "fsd_corner_decode": "fsd_corner_decode"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",),  # ops with fewer dtypes than the suite's
                "voxel_cells": tuple(INDEX_DTYPES)}  # ops whose dtype is an index dtype
@@ -89,7 +91,7 @@ def impl_names(key: str) -> tuple[str, ...]:
     base = ("ours", "torch_eager", "torch_compile")
     if key == "lstm_final_state":
         return base + ("torch_lstm",)
-    if key in ("occupancy_stem", "motion_heads"):
+    if key in ("occupancy_stem", "motion_heads", "fsd_corner_decode"):
         return base + ("unfused",)
     if key == "fsd_decode":
         return base + ("per_step",)
@@ -355,6 +357,42 @@ def build_fsd_decode(dtype: str, dev: torch.device) -> Case:
                 f"{k} channels", nbytes, flops, (fsd_decode_reference, (corners, base, w2, b2, s)),
                 {"ours": ours, "per_step": per_step},
                 tol={"fp32": 1e-4, "fp16": 2e-2, "bf16": 1e-1}[dtype])
+
+
+def build_fsd_corner_decode(dtype: str, dev: torch.device) -> Case:
+    """PriorMotion's whole FSD after the rollout at batch 1: 20 steps of the (1, 64, 64, 64) hidden
+    map (the rollout's (T, B, h, w, C) buffer viewed (B, T, C, h, w)) + the (1, 32, 256, 256) base
+    -> (1, 20, 2, 256, 256). "unfused": the engine's route before the op, the library's corner conv
+    over the 20 maps (channels-last, in the dtype: 86 MB of fp16 corners) + fsd_decode."""
+    dt, b, t, cin, c, k, h, s = DTYPES[dtype], 1, 20, 64, 32, 2, 64, 4
+    g, mf = torch.Generator().manual_seed(11), torch.channels_last
+    buf = torch.randn(t, b, h, h, cin, generator=g).to(dev, dt)
+    hidden = buf.permute(1, 0, 4, 2, 3)  # (B, T, Cin, h, w), each map channels-last dense
+    w3 = torch.randn(c, cin, 3, 3, generator=g, dtype=torch.float64) / (3 * cin ** 0.5)
+    cw = fsd_corner_weight(w3, s).to(dev, dt).contiguous(memory_format=mf)
+    base = torch.randn(b, c, h * s, h * s, generator=g).to(dev, dt).contiguous(memory_format=mf)
+    w2, b2 = (torch.randn(k, c, generator=g) / 6).to(dev), torch.randn(k, generator=g).to(dev)
+
+    def ours():
+        _need_kernel("fsd_corner_decode", dev)
+        return lambda: fsd_corner_decode(hidden, cw, base, w2, b2, s, backend="native")
+
+    def unfused():
+        _need_kernel("fsd_decode", dev)
+        maps = buf.view(t * b, h, h, cin).permute(0, 3, 1, 2)  # channels-last, no copy
+
+        def run():
+            corners = torch.nn.functional.conv2d(maps, cw, padding=1)
+            return fsd_decode(corners.view(t, b, *corners.shape[1:]).transpose(0, 1), base, w2, b2, s,
+                              backend="native")
+        return run
+
+    nbytes, flops = KR.fsd_corner_decode_cost(b, t, cin, c, k, h, h, s, _elem(dtype))
+    return Case("fsd_corner_decode", f"{t} steps of {cin}@{h}^2 hidden -> {s * s * c}@{h + 1}^2 "
+                f"corners (not stored) + {c}@{h * s}^2 base -> {k} channels", nbytes, flops,
+                (fsd_corner_decode_reference, (hidden, cw, base, w2, b2, s)),
+                {"ours": ours, "unfused": unfused},
+                tol={"fp32": 1e-3, "fp16": 3e-2, "bf16": 2e-1}[dtype])
 
 
 def build_layer_norm_rows(dtype: str, dev: torch.device) -> Case:

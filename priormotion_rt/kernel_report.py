@@ -101,6 +101,17 @@ def fsd_decode_cost(b: int, steps: int, c: int, k: int, h: int, w: int, scale: i
     return b * (steps * corners + c * big + steps * k * big) * elem, b * steps * big * 2 * c * (k + 1)
 
 
+def fsd_corner_decode_cost(b: int, steps: int, cin: int, c: int, k: int, h: int, w: int,
+                           scale: int, elem: int) -> tuple[int, int]:
+    """Reads every step's hidden map, the corner weight and the base once; writes the steps' K
+    output planes (no corners). Flops: the corner GEMM (M = (h+1)(w+1) anchors a step, N = s*s*C,
+    K = 4 Cin) and fsd_decode's base add + 1x1."""
+    big = h * scale * w * scale
+    n, kd, anchors = scale * scale * c, 4 * cin, (h + 1) * (w + 1)
+    nbytes = (b * steps * cin * h * w + n * kd + b * c * big + b * steps * k * big) * elem
+    return nbytes, b * steps * (2 * anchors * n * kd + big * 2 * c * (k + 1))
+
+
 def occupancy_conv_cost(frames: int, h: int, w: int, z: int, c: int, nnz: int,
                         elem: int) -> tuple[int, int]:
     """Reads the bool grid once and writes the channels-last output; the adds that are done: each

@@ -407,6 +407,31 @@ def test_cuda_conv_epilogue_changes_no_bit(path, precision, monkeypatch):
         assert torch.equal(a, b)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "bf16"])
+def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, monkeypatch):
+    """The FSD as one op (fsd_corner_decode's tensor-core kernel: no corners in memory) against the
+    corner conv + fsd_decode ($PRIORMOTION_FSD_FUSED=0), in a graph-captured batch-2 frame: the
+    logits (which the FSD does not touch) are equal bit for bit; the increments are at least as
+    close to the float64 reference (within twice the split path's error: the fused corners are
+    float32 sums, the split ones are rounded to the engine dtype); the report names the route."""
+    bev = _bev(2, seed=34)
+    ref = _reference(model, bev)
+
+    def frame(fused):
+        monkeypatch.setenv("PRIORMOTION_FSD_FUSED", fused)
+        eng = _engine(path, precision, "cuda")
+        with torch.inference_mode():
+            return [t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())
+
+    (split, rep_split), (fused, rep) = frame("0"), frame("1")
+    assert "fsd_corner_decode" in rep and "fsd_corner_decode" not in rep_split
+    for a, b in zip(split[3:], fused[3:]):
+        assert torch.equal(a, b)
+    err_split, err = ((f[2].double() - ref[2]).abs().max().item() for f in (split, fused))
+    assert err <= 2 * err_split + 1e-6, (err, err_split)
+
+
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
     """The local motion encoder's two forms (CUDA's time-folded 2-D convs with time-banded
     weights, the CPU's Conv3d) compute the same function; forced here on the CPU. The local branch

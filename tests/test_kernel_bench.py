@@ -56,6 +56,10 @@ def test_costs_at_design_shapes():
     rb, rf = KR.sgru_rollout_cost(1, 64, 32, 64, 64, 20, 2)
     assert rf == 20 * 905_969_664 + 2 * 4096 * 9 * 32 * 192 and rb > 20 * 4096 * 64 * 2
     assert KR.motion_postprocess_cost(1, 20, 5, 256, 256, 4)[0] == 65536 * (47 * 4 + 160 + 1)
+    # FSD corner GEMM + decode: 20 steps of 65^2 anchors x 512 x 256, no corners in the bytes
+    fb, ff = KR.fsd_corner_decode_cost(1, 20, 64, 32, 2, 64, 64, 4, 2)
+    assert ff == 20 * (2 * 65 * 65 * 512 * 256 + 65536 * 2 * 32 * 3)
+    assert fb == (20 * 64 * 4096 + 512 * 256 + 32 * 65536 + 20 * 2 * 65536) * 2
 
 
 def test_case_dtypes():

@@ -44,6 +44,28 @@ __device__ __forceinline__ void ldmatrix_x4(uint32_t (&r)[4], const void* row) {
                : "r"(addr));
 }
 
+// 16 bytes global -> shared without a register round trip (sm_80+); both addresses 16-byte aligned.
+// Completion: cp_async_commit() closes a group, cp_async_wait<N>() waits until <= N groups pend.
+__device__ __forceinline__ void cp_async_16(void* smem_dst, const void* gmem_src) {
+  const auto addr = static_cast<uint32_t>(__cvta_generic_to_shared(smem_dst));
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(addr), "l"(gmem_src) : "memory");
+}
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
+template <int N>
+__device__ __forceinline__ void cp_async_wait() {
+  asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
+}
+
+// A packed pair of T (lo in the low half) widened to two floats.
+template <typename T>
+__device__ __forceinline__ float2 unpack2(uint32_t bits) {
+  if constexpr (std::is_same_v<T, __half>) {
+    return __half22float2(*reinterpret_cast<const __half2*>(&bits));
+  } else {
+    return __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&bits));
+  }
+}
+
 // Two floats -> a packed pair of T (lo in the low half), round to nearest even.
 template <typename T>
 __device__ __forceinline__ uint32_t pack2(float lo, float hi) {
@@ -56,6 +78,16 @@ __device__ __forceinline__ uint32_t pack2(float lo, float hi) {
     bits = *reinterpret_cast<const uint32_t*>(&h);
   }
   return bits;
+}
+
+// A float rounded to nearest even into T.
+template <typename T>
+__device__ __forceinline__ T from_float(float v) {
+  if constexpr (std::is_same_v<T, __half>) {
+    return __float2half_rn(v);
+  } else {
+    return __float2bfloat16_rn(v);
+  }
 }
 
 // ReLU that keeps NaN (as at::relu; -0 -> +0).

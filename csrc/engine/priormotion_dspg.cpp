@@ -12,6 +12,7 @@
 
 #include <algorithm>
 #include <cstdlib>
+#include <string>
 
 #include "engine/cuda_graph.h"
 #include "engine/priormotion_parts.h"
@@ -27,6 +28,11 @@ constexpr int64_t kUp = 4;  // the latent grid is 1/4 of the BEV grid
 // session 9).
 // $PRIORMOTION_FSD_CORNER_MAPS (read once, > 0) replaces both, for measurements.
 constexpr int64_t kCornerMapsCuda = 20, kCornerMapsCpu = 1;
+// $name set to "0": a default-on path switched off (for measurements and the A/B tests).
+bool env_is_zero(const char* name) {
+  const char* v = std::getenv(name);
+  return v != nullptr && std::string(v) == "0";
+}
 int64_t corner_maps(bool cuda) {
   static const int64_t fixed = [] {
     const char* v = std::getenv("PRIORMOTION_FSD_CORNER_MAPS");
@@ -75,7 +81,14 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   cand_b_ = cb.to(t.device, t.dtype);
   // FSD: conv1 over [up4(h_t), Bf] = corner conv of h_t (all 16 phases) + a step-invariant base.
   auto [f1w, f1b] = w.fold(p + "fsd.conv1", "", {fsd, hid + fc, 3, 3});
-  fsd_corner_ = conv(corner_weight(f1w.slice(1, 0, hid), kUp), std::nullopt, 1);
+  const at::Tensor corner_w = corner_weight(f1w.slice(1, 0, hid), kUp);
+  fsd_corner_ = conv(corner_w, std::nullopt, 1);
+  // The fused FSD where its tensor-core kernel applies (fsd_corner_decode's CUDA kernel: Cin 64,
+  // C 32, scale 4, 2 outputs; fp16/bf16). Its corners are float32 sums, never rounded to the engine
+  // dtype as the conv's output is, so its frames differ from the unfused path's in the last bits.
+  const bool half = t.dtype == at::kHalf || t.dtype == at::kBFloat16;
+  if (t.device.is_cuda() && half && hid == 64 && fsd == 32 && kUp == 4 && !env_is_zero("PRIORMOTION_FSD_FUSED"))
+    fsd_corner_w_ = corner_w.to(t.device, t.dtype).contiguous(at::MemoryFormat::ChannelsLast);
   fsd_base_ = conv(f1w.slice(1, hid), f1b, 1);
   auto [f2w, f2b] = w.fold(p + "fsd.conv2", "", {2, fsd, 1, 1});
   fsd_w2_ = f2w.reshape({2, fsd}).to(t.device, at::kFloat).contiguous();
@@ -145,6 +158,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   // one fsd_decode over those steps' corners, viewed (B, steps, ...) in place: on CUDA one launch
   // (it was one per step, then a stack), and the output is (B, steps, 2, H, W) already.
   const int64_t bsz = hs.size(0), steps = cfg_.out_seq_len;
+  if (fsd_corner_w_.defined()) {  // one launch, the rollout buffer read in place
+    at::Tensor inc = ops::fsd_corner_decode(hs, fsd_corner_w_, base, fsd_w2_, fsd_b2_, kUp);
+    heads_side.join();
+    return {inc, y.slice(1, 0, cfg_.num_classes),
+            y.slice(1, cfg_.num_classes, cfg_.num_classes + cfg_.num_states)};
+  }
   const at::Tensor maps = hs.transpose(0, 1).flatten(0, 1);
   const int64_t per_call = std::max<int64_t>(1, corner_maps(features.is_cuda()) / bsz);
   std::vector<at::Tensor> chunks;
@@ -166,9 +185,14 @@ std::vector<std::string> DSpG::describe() const {
       "DSpG branches, latent mu, h0, latent_to_feature, refined heads (32->64 3x3 + "
       "block-diagonal 64->7 1x1): " + head1_.describe(),
       "DSpG rollout: priormotion::sgru_rollout (Z0 halves once; CUDA fp16/bf16 at hid 64: all "
-      "steps in one persistent kernel unless $PRIORMOTION_SGRU_FUSED=0), FSD: 2x2 corner conv of h_t at "
-      "1/4 resolution (CUDA: up to 20 maps per call; CPU: per step) + priormotion::fsd_decode "
-      "over those steps in one pass (phase pick + base + ReLU + 1x1)"};
+      "steps in one persistent kernel unless $PRIORMOTION_SGRU_FUSED=0), FSD: " +
+      std::string(fsd_corner_w_.defined()
+                      ? "priormotion::fsd_corner_decode over all steps (the 2x2 corner conv of h_t "
+                        "as one tensor-core GEMM with fsd_decode as its epilogue; no corners in "
+                        "memory; $PRIORMOTION_FSD_FUSED=0 splits it)"
+                      : "2x2 corner conv of h_t at 1/4 resolution (CUDA: up to 20 maps per call; "
+                        "CPU: per step) + priormotion::fsd_decode over those steps in one pass "
+                        "(phase pick + base + ReLU + 1x1)")};
   if (side_streams_)
     r.push_back("DSpG side streams: the FSD base from the start, the dynamic body and h0 beside "
                 "the static body, the refined heads beside the rollout and the FSD decode");

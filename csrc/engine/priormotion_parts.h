@@ -143,6 +143,10 @@ class DSpG {
   PackedConv mu_, h0_, fsd_base_, fsd_corner_, to_feature_, head1_, head2_;
   at::Tensor gate_w_, gate_b_, cand_w_, cand_b_;  // SGRU, engine dtype
   at::Tensor fsd_w2_, fsd_b2_;                    // FSD 1x1 output conv, float32
+  // CUDA fp16/bf16 at FSD's shapes: the corner conv and the decode as one op (fsd_corner_decode,
+  // no corners in memory) with this channels-last corner weight; undefined where the corner conv
+  // + fsd_decode run ($PRIORMOTION_FSD_FUSED=0, the CPU, fp32/tf32, other widths).
+  at::Tensor fsd_corner_w_;
 };
 
 // fsd_corner_weight (ops/fsd_decode.py) of a (C, Cin, 3, 3) float64 weight for nearest x scale.

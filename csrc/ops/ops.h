@@ -98,6 +98,15 @@ at::Tensor upsample_concat(const at::Tensor& low, const at::Tensor& skip, int64_
 at::Tensor fsd_decode(const at::Tensor& corners, const at::Tensor& base, const at::Tensor& weight,
                       const at::Tensor& bias, int64_t scale);
 
+// fsd_decode of the corners conv2d(hidden, corner_weight, padding 1) without materialising them:
+// hidden (B, Cin, h, w) or (B, T, Cin, h, w) (any order of the two leading dims; each map
+// channels-last dense is read in place), corner_weight (s*s*C, Cin, 2, 2) (fsd_corner_weight), the
+// rest as fsd_decode. The corners are float32 sums, not rounded to the input dtype; output
+// (B, [T,] K, h*s, w*s) contiguous, input dtype.
+at::Tensor fsd_corner_decode(const at::Tensor& hidden, const at::Tensor& corner_weight,
+                             const at::Tensor& base, const at::Tensor& weight,
+                             const at::Tensor& bias, int64_t scale);
+
 // MotionNet's first 3x3 convolution (padding 1) read straight from the binary occupancy grid.
 // bev (B, T, H, W, Z) bool/uint8, nonzero = occupied, Z <= 16; weight (Cout, Z, 3, 3) float32;
 // bias (Cout,) float32 or none; relu fused. Returns (B*T, Cout, H, W) channels-last in dtype

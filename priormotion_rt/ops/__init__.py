@@ -2,6 +2,7 @@
 """The priormotion ops. Each is `torch.ops.priormotion.<name>` (native, dispatcher-registered) with a
 Python wrapper choosing native vs the plain PyTorch reference (`backend="auto"|"native"|"reference"`)
 and a `<name>_reference` function that is the test oracle and the definition of its semantics."""
+from .fsd_corner_decode import fsd_corner_decode, fsd_corner_decode_reference
 from .fsd_decode import fsd_corner_weight, fsd_decode, fsd_decode_reference
 from .layer_norm_rows import layer_norm_rows, layer_norm_rows_reference
 from .lstm_final_state import lstm_final_state, lstm_final_state_reference
@@ -25,7 +26,7 @@ __all__ = ["motion_heads", "motion_heads_reference", "motion_outputs", "motion_o
            "DEFAULT_EXTENTS", "sgru_step", "sgru_step_reference", "sgru_rollout",
            "sgru_rollout_reference", "sgru_z_terms", "sgru_forward", "window_attention_tsa",
            "window_attention_ssa", "window_attention_pca", "upsample_concat", "fsd_decode",
-           "fsd_decode_reference", "fsd_corner_weight", "occupancy_conv",
+           "fsd_decode_reference", "fsd_corner_weight", "fsd_corner_decode", "fsd_corner_decode_reference", "occupancy_conv",
            "occupancy_conv_reference", "occupancy_stem", "occupancy_stem_reference", "phase_shuffle",
            "phase_shuffle_reference",
            "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",
