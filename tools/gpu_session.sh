@@ -11,6 +11,11 @@
 #   profile   tools/gpu_profile_engines.py (an engine frame's kernels by GPU time), $PROFILE_ARGS
 #   breakdown tools/gpu_e2e_breakdown.py (an end-to-end frame's host time), both models, batch 1, 8
 #             ($BREAKDOWN_MODELS, $BREAKDOWN_BATCHES)
+#   kbench    bench_kernels.py --quick --graphs over $KBENCH_OPS ($KBENCH_DTYPES, default fp16), once
+#             per environment of $KBENCH_ENVS (';'-separated, "default" = as is), kbench.log
+#   envab     bench_e2e.py ($ENVAB_ARGS, default PriorMotion fp16 b1, 300 frames) in one process per
+#             environment of $ENVAB_ENVS (';'-separated, e.g. "default;PRIORMOTION_FSD_FUSED=0"),
+#             $ENVAB_ROUNDS (default 2) rounds; a table of the frame and graph-replay medians, envab.log
 #   ab        bench_e2e.py with $AB_ARGS in alternating processes, $AB_ROUNDS (default 2) rounds of
 #             the default environment then $AB_ENV (e.g. "PRIORMOTION_STAGING=points"); the
 #             first process also runs $AB_FIRST_IMPLS (e.g. the eager baseline); JSON to $OUT
@@ -56,6 +61,41 @@ if [[ " $MODE " == *" e2e "* ]]; then
     timeout ${E2E_TIMEOUT:-540} python bench/bench_e2e.py --device cuda $a 2>&1 | tail -${E2E_TAIL:-40}
   done 2>&1 | tee -a "$OUT/e2e.log"
   cp bench/out/e2e_*.json "$OUT/" 2>/dev/null
+fi
+if [[ " $MODE " == *" kbench "* ]]; then
+  IFS=';' read -ra kenvs <<< "${KBENCH_ENVS:-default}"
+  for e in "${kenvs[@]}"; do
+    envs=(); [ "$e" = default ] || read -ra envs <<< "$e"
+    echo "== kernels under ${e}"
+    env "${envs[@]}" timeout ${KBENCH_TIMEOUT:-90} python bench/bench_kernels.py --device cuda \
+      --ops "${KBENCH_OPS:?MODE=kbench needs KBENCH_OPS}" --dtypes "${KBENCH_DTYPES:-fp16}" --quick --graphs 2>&1 |
+      grep -E "^==|^  impl|^  [a-z_]+ " | grep -v "torch_compile"
+  done 2>&1 | tee "$OUT/kbench.log"
+fi
+if [[ " $MODE " == *" envab "* ]]; then
+  IFS=';' read -ra aenvs <<< "${ENVAB_ENVS:?MODE=envab needs ENVAB_ENVS}"
+  mkdir -p /tmp/envab
+  for ((r = 1; r <= ${ENVAB_ROUNDS:-2}; r++)); do
+    for i in "${!aenvs[@]}"; do
+      e=${aenvs[$i]}; envs=(); [ "$e" = default ] || read -ra envs <<< "$e"
+      env "${envs[@]}" timeout ${ENVAB_TIMEOUT:-60} python bench/bench_e2e.py --device cuda \
+        ${ENVAB_ARGS:---models priormotion --batches 1 --frames 300} --impls ours_fp16 --no-compile \
+        --json "/tmp/envab/$r-$i.json" > /dev/null 2>&1 || echo "round $r, ${e}: failed"
+    done
+  done
+  python - "${ENVAB_ENVS}" <<'PY' 2>&1 | tee "$OUT/envab.log"
+import glob, json, os, sys
+envs = sys.argv[1].split(";")
+print(f"{'environment':48s} {'frame':<18s} round: median ms (graph replay)")
+for i, e in enumerate(envs):
+    for f in sorted(glob.glob(f"/tmp/envab/*-{i}.json")):
+        rows = {(r["name"], r.get("stage")): r["median_ms"] for r in json.load(open(f)) if "median_ms" in r}
+        for (name, stage), ms in sorted(rows.items(), key=str):
+            if stage is None:
+                rep = rows.get((name, "frame"))
+                print(f"{e:48s} {name:<18s} {os.path.basename(f)[0]}: {ms:.4f} ({rep:.4f})" if rep else
+                      f"{e:48s} {name:<18s} {os.path.basename(f)[0]}: {ms:.4f}")
+PY
 fi
 if [[ " $MODE " == *" ab "* ]]; then
   for ((r = 1; r <= ${AB_ROUNDS:-2}; r++)); do
