@@ -43,17 +43,7 @@ inline void check_inputs(const at::Tensor& hidden, const at::Tensor& corner_weig
                 " must have base's dtype and device (", base.scalar_type(), " on ", base.device(),
                 "), got ", describe(*t));
   }
-  TORCH_CHECK(weight.dim() == 2 && weight.size(1) == C && weight.size(0) >= 1,
-              "weight must be (K, C=", C, "), got ", describe(weight));
-  TORCH_CHECK(bias.dim() == 1 && bias.size(0) == weight.size(0),
-              "bias must be (K=", weight.size(0), ",), got ", describe(bias));
-  for (auto [name, t] : {std::pair<const char*, const at::Tensor*>{"weight", &weight},
-                         {"bias", &bias}}) {
-    TORCH_CHECK((t->scalar_type() == at::kFloat || t->scalar_type() == base.scalar_type()) &&
-                    t->device() == base.device(),
-                name, " must be float32 or base's dtype, on base's device (", base.device(),
-                "), got ", describe(*t));
-  }
+  fsd_decode_detail::check_output_conv(weight, bias, base);
 }
 
 // The op's definition on any device (the CPU kernel, and the CUDA kernel's fallback for shapes its

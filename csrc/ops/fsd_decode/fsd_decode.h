@@ -9,6 +9,23 @@
 
 namespace priormotion::fsd_decode_detail {
 
+// The 1x1 output convolution: weight (K, C = base.size(1)), bias (K,), float32 or base's dtype, on
+// base's device (fsd_decode and fsd_corner_decode).
+inline void check_output_conv(const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& base) {
+  const int64_t C = base.size(1);
+  TORCH_CHECK(weight.dim() == 2 && weight.size(1) == C && weight.size(0) >= 1,
+              "weight must be (K, C=", C, "), got ", describe(weight));
+  TORCH_CHECK(bias.dim() == 1 && bias.size(0) == weight.size(0),
+              "bias must be (K=", weight.size(0), ",), got ", describe(bias));
+  for (auto [name, t] : {std::pair<const char*, const at::Tensor*>{"weight", &weight},
+                         {"bias", &bias}}) {
+    TORCH_CHECK((t->scalar_type() == at::kFloat || t->scalar_type() == base.scalar_type()) &&
+                    t->device() == base.device(),
+                name, " must be float32 or base's dtype, on base's device (", base.device(),
+                "), got ", describe(*t));
+  }
+}
+
 // corners (B, s*s*C, h+1, w+1) for one step, or (B, T, s*s*C, h+1, w+1) for T steps over the same
 // base; base (B, C, h*s, w*s); weight (K, C); bias (K,). One float dtype for corners and base;
 // weight/bias float32 or that dtype; one device.
@@ -34,17 +51,7 @@ inline void check_inputs(const at::Tensor& corners, const at::Tensor& base,
   TORCH_CHECK(corners.scalar_type() == base.scalar_type() && corners.device() == base.device(),
               "corners must have base's dtype and device (", base.scalar_type(), " on ",
               base.device(), "), got ", describe(corners));
-  TORCH_CHECK(weight.dim() == 2 && weight.size(1) == C && weight.size(0) >= 1,
-              "weight must be (K, C=", C, "), got ", describe(weight));
-  TORCH_CHECK(bias.dim() == 1 && bias.size(0) == weight.size(0),
-              "bias must be (K=", weight.size(0), ",), got ", describe(bias));
-  for (auto [name, t] : {std::pair<const char*, const at::Tensor*>{"weight", &weight},
-                         {"bias", &bias}}) {
-    TORCH_CHECK((t->scalar_type() == at::kFloat || t->scalar_type() == base.scalar_type()) &&
-                    t->device() == base.device(),
-                name, " must be float32 or base's dtype, on base's device (", base.device(),
-                "), got ", describe(*t));
-  }
+  check_output_conv(weight, bias, base);
 }
 
 // The corners as (B, T, s*s*C, h+1, w+1) whose every (b, t) map is channels-last dense (a pixel's

@@ -30,6 +30,7 @@ namespace {
 using cuda_mma::ldmatrix_x4;
 using cuda_mma::mma_16816;
 using cuda_mma::pack2;
+using cuda_mma::unpack2;
 
 constexpr int kC = kFusedHid;            // hid
 constexpr int kTile = 8;                 // output tile edge
@@ -132,15 +133,6 @@ __device__ __forceinline__ void conv_tile(const uint16_t* halo, const uint16_t* 
         mma_16816<T>(acc[2 * np + 1], a, b[2], b[3]);
       }
     }
-  }
-}
-
-template <typename T>
-__device__ __forceinline__ float2 unpack2(uint32_t bits) {
-  if constexpr (std::is_same_v<T, __half>) {
-    return __half22float2(*reinterpret_cast<const __half2*>(&bits));
-  } else {
-    return __bfloat1622float2(*reinterpret_cast<const __nv_bfloat162*>(&bits));
   }
 }
 
