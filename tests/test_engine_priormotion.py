@@ -410,8 +410,8 @@ def test_cuda_conv_epilogue_changes_no_bit(path, precision, monkeypatch):
 @pytest.mark.cuda
 @pytest.mark.parametrize("precision", ["fp16", "bf16"])
 def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, monkeypatch):
-    """The FSD as one op (fsd_corner_decode's tensor-core kernel: no corners in memory) against the
-    corner conv + fsd_decode ($PRIORMOTION_FSD_FUSED=0), in a graph-captured batch-2 frame: the
+    """The FSD as one op (fsd_corner_decode's tensor-core kernel: no corners in memory; opt-in,
+    $PRIORMOTION_FSD_FUSED=1) against the default corner conv + fsd_decode, in a graph-captured batch-2 frame: the
     logits (which the FSD does not touch) are equal bit for bit; the increments are at least as
     close to the float64 reference (within twice the split path's error: the fused corners are
     float32 sums, the split ones are rounded to the engine dtype); the report names the route."""

@@ -20,7 +20,11 @@ does in order, each phase run on its own over the same frames:
   predict     rt.predict + synchronize (bench_e2e's row)
 
 and repeats `pack` for each --threads value (the pack's fork-join over intra-op threads). Medians
-and p90 over --frames, in ms.
+and p90 over --frames, in ms. Then `in situ`: rt.predict itself, its engine call wrapped to take
+the time at its entry and exit, split into before the engine call (rt.predict's Python up to it),
+the call (host time to return), after it (to the Prediction) and the synchronize; and with
+--torch-profile the predict row's host operators and CUDA runtime calls by self CPU time
+(torch.profiler), to see what the frame's host time is made of.
 
     python tools/gpu_e2e_breakdown.py --model motionnet --batch 1 --threads 16,4,1
     python tools/gpu_e2e_breakdown.py --device cpu --frames 5      # functional check here
@@ -72,6 +76,8 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--threads", default="", help="comma list of intra-op thread counts for 'pack'")
+    ap.add_argument("--torch-profile", type=int, default=0, metavar="N",
+                    help="also profile N predict frames with torch.profiler (top host entries)")
     a = ap.parse_args(argv)
     dev = torch.device(a.device)
     prec = a.precision or ("fp16" if dev.type == "cuda" else "fp32")
@@ -128,7 +134,59 @@ def main(argv=None) -> int:
         torch.set_num_threads(n)
         print(f"  pack, {n:>2} threads {_stats(_time(pack, a.frames, sync))}")
     torch.set_num_threads(before)
+    _in_situ(rt, eng, predict, a.frames, sync)
+    if a.torch_profile:
+        _torch_profile(predict, a.torch_profile, sync, dev)
     return 0
+
+
+def _in_situ(rt, eng, predict, frames: int, sync) -> None:
+    """rt.predict as bench_e2e times it, split at its engine call's entry and exit."""
+    marks: dict[str, float] = {}
+
+    class Timed:  # the engine, its run_points timed
+        def run_points(self, *args):
+            marks["enter"] = time.perf_counter()
+            out = eng.run_points(*args)
+            marks["exit"] = time.perf_counter()
+            return out
+
+    rt._points_engine = lambda samples: Timed()  # instance attribute: this runtime only
+    parts: dict[str, list[float]] = {k: [] for k in ("before call", "call", "after call", "sync", "total")}
+    gc.disable()
+    try:
+        for i in range(frames + max(3, frames // 10)):
+            sync()
+            t0 = time.perf_counter()
+            predict()
+            t1 = time.perf_counter()
+            sync()
+            t2 = time.perf_counter()
+            if i < max(3, frames // 10):
+                continue  # warm-up
+            for k, v in (("before call", marks["enter"] - t0), ("call", marks["exit"] - marks["enter"]),
+                         ("after call", t1 - marks["exit"]), ("sync", t2 - t1), ("total", t2 - t0)):
+                parts[k].append(v * 1e3)
+    finally:
+        gc.enable()
+        del rt._points_engine
+    print("  in situ (rt.predict, its engine call timed at entry and exit):")
+    for k, ms in parts.items():
+        print(f"    {k:<12} {_stats(ms)}")
+
+
+def _torch_profile(predict, frames: int, sync, dev) -> None:
+    from torch.profiler import ProfilerActivity, profile
+    acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if dev.type == "cuda" else [])
+    for _ in range(5):
+        predict()
+        sync()
+    with profile(activities=acts) as prof:
+        for _ in range(frames):
+            predict()
+            sync()
+    print(f"  torch.profiler over {frames} predict frames (self CPU time, top 25):")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25, max_name_column_width=60))
 
 
 if __name__ == "__main__":

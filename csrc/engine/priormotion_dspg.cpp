@@ -28,11 +28,6 @@ constexpr int64_t kUp = 4;  // the latent grid is 1/4 of the BEV grid
 // session 9).
 // $PRIORMOTION_FSD_CORNER_MAPS (read once, > 0) replaces both, for measurements.
 constexpr int64_t kCornerMapsCuda = 20, kCornerMapsCpu = 1;
-// $name set to "0": a default-on path switched off (for measurements and the A/B tests).
-bool env_is_zero(const char* name) {
-  const char* v = std::getenv(name);
-  return v != nullptr && std::string(v) == "0";
-}
 int64_t corner_maps(bool cuda) {
   static const int64_t fixed = [] {
     const char* v = std::getenv("PRIORMOTION_FSD_CORNER_MAPS");
@@ -84,10 +79,13 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   const at::Tensor corner_w = corner_weight(f1w.slice(1, 0, hid), kUp);
   fsd_corner_ = conv(corner_w, std::nullopt, 1);
   // The fused FSD where its tensor-core kernel applies (fsd_corner_decode's CUDA kernel: Cin 64,
-  // C 32, scale 4, 2 outputs; fp16/bf16). Its corners are float32 sums, never rounded to the engine
-  // dtype as the conv's output is, so its frames differ from the unfused path's in the last bits.
+  // C 32, scale 4, 2 outputs; fp16/bf16), only with $PRIORMOTION_FSD_FUSED=1: on an H200 (session
+  // 17) it took 134 us over PriorMotion's 20 steps against 88 us for cuDNN's corner conv +
+  // fsd_decode (its mma.sync GEMM reads each weight fragment from shared memory for two anchor
+  // tiles only; a wgmma version would be the next step). Its corners are float32 sums, never
+  // rounded to the engine dtype as the conv's output is, so its frames differ in the last bits.
   const bool half = t.dtype == at::kHalf || t.dtype == at::kBFloat16;
-  if (t.device.is_cuda() && half && hid == 64 && fsd == 32 && kUp == 4 && !env_is_zero("PRIORMOTION_FSD_FUSED"))
+  if (t.device.is_cuda() && half && hid == 64 && fsd == 32 && kUp == 4 && env_is("PRIORMOTION_FSD_FUSED", "1"))
     fsd_corner_w_ = corner_w.to(t.device, t.dtype).contiguous(at::MemoryFormat::ChannelsLast);
   fsd_base_ = conv(f1w.slice(1, hid), f1b, 1);
   auto [f2w, f2b] = w.fold(p + "fsd.conv2", "", {2, fsd, 1, 1});
@@ -189,7 +187,7 @@ std::vector<std::string> DSpG::describe() const {
       std::string(fsd_corner_w_.defined()
                       ? "priormotion::fsd_corner_decode over all steps (the 2x2 corner conv of h_t "
                         "as one tensor-core GEMM with fsd_decode as its epilogue; no corners in "
-                        "memory; $PRIORMOTION_FSD_FUSED=0 splits it)"
+                        "memory; $PRIORMOTION_FSD_FUSED=1)"
                       : "2x2 corner conv of h_t at 1/4 resolution (CUDA: up to 20 maps per call; "
                         "CPU: per step) + priormotion::fsd_decode over those steps in one pass "
                         "(phase pick + base + ReLU + 1x1)")};

@@ -19,6 +19,10 @@
 
 namespace priormotion::engine::pm_detail {
 
+// Whether environment variable `name` is set to exactly `value` (the engine's route switches, read
+// at construction: "1" turns an opt-in path on, "0" a default one off).
+bool env_is(const char* name, const char* value);
+
 // Where and in what the engine runs (EngineOptions, minus what only the frame needs).
 struct Target {
   at::ScalarType dtype;
@@ -145,7 +149,8 @@ class DSpG {
   at::Tensor fsd_w2_, fsd_b2_;                    // FSD 1x1 output conv, float32
   // CUDA fp16/bf16 at FSD's shapes: the corner conv and the decode as one op (fsd_corner_decode,
   // no corners in memory) with this channels-last corner weight; undefined where the corner conv
-  // + fsd_decode run ($PRIORMOTION_FSD_FUSED=0, the CPU, fp32/tf32, other widths).
+  // + fsd_decode run (the default: without $PRIORMOTION_FSD_FUSED=1; the CPU, fp32/tf32, other
+  // widths).
   at::Tensor fsd_corner_w_;
 };
 

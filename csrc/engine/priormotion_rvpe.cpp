@@ -53,11 +53,6 @@ std::pair<at::Tensor, at::Tensor> time_banded(const at::Tensor& w, const at::Ten
     }
   return {out.view({to * co, steps * ci, w.size(3), w.size(4)}), b.repeat({to})};
 }
-// Whether the environment variable is set to "1" (the engine's route switches, read once).
-bool env_is_one(const char* name) {
-  const char* v = std::getenv(name);
-  return v && std::string(v) == "1";
-}
 
 }  // namespace
 
@@ -87,16 +82,14 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // device). CPU: the default (PRIORMOTION_M0_ATEN=1 keeps ATen's). CUDA: only with
   // PRIORMOTION_M0_ATEN=0: in the H200 A/B of session 16 its one-thread-per-cell kernel left
   // PriorMotion frames ~20 us slower than ATen's four passes (tests compare the two either way).
-  const char* m0_env = std::getenv("PRIORMOTION_M0_ATEN");
-  m0_fused_ = t.device.is_cpu() ? !env_is_one("PRIORMOTION_M0_ATEN")
-                                : t.device.is_cuda() && cuda_built() && m0_env != nullptr &&
-                                      std::string(m0_env) == "0";
+  m0_fused_ = t.device.is_cpu() ? !env_is("PRIORMOTION_M0_ATEN", "1")
+                                : t.device.is_cuda() && cuda_built() && env_is("PRIORMOTION_M0_ATEN", "0");
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
-  tsa_fused_ = !env_is_one("PRIORMOTION_TSA_ATEN") &&
+  tsa_fused_ = !env_is("PRIORMOTION_TSA_ATEN", "1") &&
                tsa_tokens_supported(t.device, t.dtype, cfg.pattern_channels);
   auto [w1, b1] = w.fold(p + "local_motion.conv3d_1", p + "local_motion.bn3d_1", {c1, 2, 3, 3, 3});
   auto [w2, b2] = w.fold(p + "local_motion.conv3d_2", p + "local_motion.bn3d_2", {c2, c1, 3, 3, 3});
