@@ -10,7 +10,7 @@
 #   e2e       bench/bench_e2e.py with $E2E_ARGS (its own --json under bench/out), JSON copied to $OUT
 #   profile   tools/gpu_profile_engines.py (an engine frame's kernels by GPU time), $PROFILE_ARGS
 #   breakdown tools/gpu_e2e_breakdown.py (an end-to-end frame's host time), both models, batch 1, 8
-#             ($BREAKDOWN_MODELS, $BREAKDOWN_BATCHES)
+#             ($BREAKDOWN_MODELS, $BREAKDOWN_BATCHES; more flags in $BREAKDOWN_ARGS)
 #   kbench    bench_kernels.py --quick --graphs over $KBENCH_OPS ($KBENCH_DTYPES, default fp16), once
 #             per environment of $KBENCH_ENVS (';'-separated, "default" = as is), kbench.log
 #   envab     bench_e2e.py ($ENVAB_ARGS, default PriorMotion fp16 b1, 300 frames) in one process per
@@ -123,7 +123,7 @@ fi
 if [[ " $MODE " == *" breakdown "* ]]; then
   for m in ${BREAKDOWN_MODELS:-motionnet priormotion}; do
     for b in ${BREAKDOWN_BATCHES:-1 8}; do
-      timeout ${BREAKDOWN_TIMEOUT:-120} python tools/gpu_e2e_breakdown.py --model $m --batch $b --threads 16,4,1
+      timeout ${BREAKDOWN_TIMEOUT:-120} python tools/gpu_e2e_breakdown.py --model $m --batch $b --threads 16,4,1 ${BREAKDOWN_ARGS:-}
     done
   done 2>&1 | tee "$OUT/breakdown.log" | grep -v Warning
 fi
