@@ -292,6 +292,23 @@ def test_transform_equals_pretransformed(device, backend, form):
                        cells(points, si, 3, backend=backend))
 
 
+@pytest.mark.parametrize("columns", [5, 3])
+def test_non_exact_reciprocals_at_every_boundary(native, columns):
+    """Where 1 / v is not exact (here every axis) the kernels divide: at every float32 voxel
+    boundary and its neighbours (rows of 5 and of 3 floats) they equal the reference, and a
+    reciprocal multiply would not (kept points whose p * fl(1 / v) floors to the wrong cell). A
+    multiply with a division fallback near integers was tried for the AVX2 path (session 17) and
+    was slower: the loop is bound by its instruction count, not by vdivpd (cpu-2core.md)."""
+    vs, ex = (0.7, 0.3, 0.4), (-30.1, 29.7, -20.05, 20.3, -5.2, 3.1)
+    p = awkward_rows(3, vs, ex)
+    p = np.ascontiguousarray(p[:, :columns])
+    want = voxel_cells_reference([torch.from_numpy(p)], None, 1, None, vs, ex, torch.int64, "bev")
+    x = p[:, :3].astype(np.float64)
+    guess_off = np.floor(x * (1.0 / np.array(vs))) != np.floor(x / np.array(vs))
+    assert (guess_off.any(axis=1) & (want.numpy() >= 0)).sum() >= 2  # a multiply would fail
+    assert torch.equal(cells([torch.from_numpy(p)], None, 1, None, vs, ex), want)
+
+
 SCALAR_CASES = [(form, with_tf, dtype, layout) for form in ("list", "indexed32", "indexed64")
                 for with_tf in (False, True)
                 for dtype, layout in (("int64", "bev"), ("int32", "frames"))]
