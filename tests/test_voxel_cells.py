@@ -327,17 +327,20 @@ def _scalar_case_results():
     return out
 
 
-def test_scalar_path_matches_avx_and_reference(native, tmp_path):
-    """The non-AVX2 path (ATEN_CPU_CAPABILITY=default) in a fresh process equals this process's
-    (vectorised) path and the reference."""
+@pytest.mark.parametrize("env", [{"ATEN_CPU_CAPABILITY": "default"},
+                                 {"PRIORMOTION_VB_RANGE_CHECKS": "1"}], ids=["scalar", "range_checks"])
+def test_scalar_path_matches_avx_and_reference(native, tmp_path, env):
+    """The non-AVX2 path (ATEN_CPU_CAPABILITY=default), and the AVX2 path with its index range
+    checks kept where the crop implies them (every grid here), in a fresh process equal this
+    process's (vectorised) path and the reference."""
     code = f"""
 import sys, torch; sys.path.insert(0, {str(REPO / 'tests')!r})
-assert torch.backends.cpu.get_cpu_capability() == "DEFAULT"
+assert {"ATEN_CPU_CAPABILITY" not in env!r} or torch.backends.cpu.get_cpu_capability() == "DEFAULT"
 from test_voxel_cells import _scalar_case_results
 torch.save([c for c, _ in _scalar_case_results()], {str(tmp_path / 'scalar.pt')!r})
 print("ok")
 """
-    env = dict(os.environ, ATEN_CPU_CAPABILITY="default")
+    env = dict(os.environ, **env)
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        cwd=REPO)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]

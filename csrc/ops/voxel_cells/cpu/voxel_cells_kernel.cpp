@@ -18,6 +18,7 @@ namespace {
 template <typename I>
 struct CellSink {
   static constexpr int kShift = 0;  // offsets, not addresses
+  static constexpr bool kCells32 = sizeof(I) == 4;  // voxel_binning: put4_32
   I* out;
   int64_t out_st;
 
@@ -27,6 +28,11 @@ struct CellSink {
   }
   void drop(int64_t row) { out[row] = I{-1}; }
 #ifdef PRIORMOTION_VB_AVX2
+  __attribute__((target("avx2"), always_inline)) void put4_32(int64_t row, __m128i at, __m128 ok) {
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(out + row),
+                     _mm_castps_si128(_mm_blendv_ps(_mm_castsi128_ps(_mm_set1_epi32(-1)),
+                                                    _mm_castsi128_ps(at), ok)));
+  }
   __attribute__((target("avx2"), always_inline)) void put4(int64_t row, __m256i at, __m256d ok) {
     const __m256i v = _mm256_castpd_si256(_mm256_blendv_pd(
         _mm256_castsi256_pd(_mm256_set1_epi64x(-1)), _mm256_castsi256_pd(at), ok));

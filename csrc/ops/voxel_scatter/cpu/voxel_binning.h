@@ -19,6 +19,8 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdlib>
+#include <limits>
 #include <optional>
 #include <string>
 #include <type_traits>
@@ -50,32 +52,15 @@ struct Params {
   double inv[3];
   bool exact_inv[3];
   double dim[3];           // D_i as float64, for the range check on the float64 index
+  // Every point inside the crop has its indices in [0, D) (checked at both float32 ends of the
+  // crop: p -> floor(fl(p / v)) is monotonic), so the vector path's range check is the crop's.
+  bool crop_in_range;
   int64_t out_st, out_s[3];
   int64_t num_sweeps;
   const double* tf;  // (T, 3, 4) row-major: R | t of each sweep; nullptr without transforms
   const void* sweep_index;
   int64_t si_stride;
 };
-
-// The Params of a checked grid; tf and sweep_index are set by the caller.
-inline Params params_of(const voxel_scatter_detail::Grid& g) {
-  Params P{};
-  for (int i = 0; i < 3; ++i) {
-    P.lo32[i] = g.lo32[i];
-    P.hi32[i] = g.hi32[i];
-    P.v[i] = g.v[i];
-    int e = 0;
-    const double inv = 1.0 / g.v[i];
-    P.exact_inv[i] = std::frexp(g.v[i], &e) == 0.5 && std::isfinite(inv) && std::frexp(inv, &e) == 0.5;
-    P.inv[i] = P.exact_inv[i] ? inv : 0.0;
-    P.off[i] = g.off[i];
-    P.dim[i] = static_cast<double>(g.dim[i]);
-    P.out_s[i] = g.out_stride[i];
-  }
-  P.out_st = g.out_stride_t;
-  P.num_sweeps = g.num_sweeps;
-  return P;
-}
 
 struct ListForm {};  // sweep index type tag: the sweep comes from the segment
 
@@ -131,6 +116,54 @@ inline int64_t cell_of(const Params& P, float x, float y, float z, int64_t t) {
          static_cast<int64_t>(iz) * P.out_s[2];
 }
 
+// Whether every float32 point strictly inside the crop (lo32, hi32) gets indices in [0, D) on every
+// axis: the first and last float32 inside do, and floor(fl(p / v)) - off is non-decreasing in p
+// (v > 0; a correctly rounded quotient or exact product is monotonic). False for an empty crop
+// (nothing passes it either way).
+// $PRIORMOTION_VB_RANGE_CHECKS=1 (read once) keeps the vector path's index range checks even where
+// the crop implies them: no grid we know of needs them (test_voxel_cells runs that path with it).
+inline bool force_range_checks() {
+  static const bool yes = [] {
+    const char* v = std::getenv("PRIORMOTION_VB_RANGE_CHECKS");
+    return v != nullptr && std::string(v) == "1";
+  }();
+  return yes;
+}
+
+inline bool crop_implies_range(const Params& P) {
+  if (force_range_checks()) return false;
+  for (int a = 0; a < 3; ++a) {
+    const float first = std::nextafter(P.lo32[a], std::numeric_limits<float>::infinity());
+    const float last = std::nextafter(P.hi32[a], -std::numeric_limits<float>::infinity());
+    if (!(first <= last) || !std::isfinite(first) || !std::isfinite(last)) return false;
+    const double i0 = floor_exact(quotient(P, a, first)) - P.off[a];
+    const double i1 = floor_exact(quotient(P, a, last)) - P.off[a];
+    if (!(i0 >= 0 && i1 < P.dim[a])) return false;
+  }
+  return true;
+}
+
+// The Params of a checked grid; tf and sweep_index are set by the caller.
+inline Params params_of(const voxel_scatter_detail::Grid& g) {
+  Params P{};
+  for (int i = 0; i < 3; ++i) {
+    P.lo32[i] = g.lo32[i];
+    P.hi32[i] = g.hi32[i];
+    P.v[i] = g.v[i];
+    int e = 0;
+    const double inv = 1.0 / g.v[i];
+    P.exact_inv[i] = std::frexp(g.v[i], &e) == 0.5 && std::isfinite(inv) && std::frexp(inv, &e) == 0.5;
+    P.inv[i] = P.exact_inv[i] ? inv : 0.0;
+    P.off[i] = g.off[i];
+    P.dim[i] = static_cast<double>(g.dim[i]);
+    P.out_s[i] = g.out_stride[i];
+  }
+  P.out_st = g.out_stride_t;
+  P.num_sweeps = g.num_sweeps;
+  P.crop_in_range = crop_implies_range(P);
+  return P;
+}
+
 // The sweep of row i, or -1 for an out-of-range sweep_index (defined: such points are dropped).
 template <typename SI>
 inline int64_t sweep_of(const Params& P, const Segment& s, int64_t i) {
@@ -159,6 +192,18 @@ void bin_rows(const Params& P, const Segment& s, int64_t lo, int64_t hi, Sink& s
 #if defined(__GNUC__) && defined(__x86_64__)
 #define PRIORMOTION_VB_AVX2 1
 
+// Sinks of int32 cell offsets (voxel_cells' CellSink<int32_t>) also take put4_32(row, cells, ok):
+// 4 offsets (base + cell, int32) and the float32 lane mask, where the crop is the whole test.
+template <typename Sink>
+constexpr bool cells32() {
+  if constexpr (requires { Sink::kCells32; })
+    return Sink::kCells32;
+  else
+    return false;
+}
+template <typename Sink>
+constexpr bool kCells32 = cells32<Sink>();
+
 __attribute__((target("avx2"), always_inline)) inline __m256d rounded_pd(__m256d v) {
   asm("" : "+x"(v));  // as rounded(): keeps the product out of an FMA
   return v;
@@ -166,7 +211,11 @@ __attribute__((target("avx2"), always_inline)) inline __m256d rounded_pd(__m256d
 
 // The same per-point arithmetic on 4 points per step: every operation is an IEEE-exact packed
 // twin of the scalar one (vdivpd, vroundpd floor, vcvtps2pd, vcvtpd2ps with the same rounding), so
-// the result is bit-identical. ~3 ns/point against ~10 ns scalar (3 divisions dominate).
+// the result is bit-identical. ~2.2 ns/point against ~10 ns scalar. The loop is bound by its
+// instruction count (a reciprocal guess for the division and 16-byte row loads both measured
+// slower, cpu-2core.md, session 17), so where the crop implies the index ranges (the default
+// grid; Params::crop_in_range) it skips their 11 compares and ands, and int32 offsets leave as
+// int32 without the 64-bit blend and permute.
 template <typename SI, bool kTransform, typename Sink>
 __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segment& s, int64_t lo,
                                                    int64_t hi, Sink& sink) {
@@ -193,9 +242,12 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
   const __m256d sz = _mm256_set1_pd(static_cast<double>(P.out_s[2]));
   const __m256d zero = _mm256_setzero_pd();
   __m256i sweep_at = _mm256_setzero_si256();  // per lane: Sink::base of its sweep
+  __m256d sweep_at_d = _mm256_setzero_pd();    // the same in float64 (kCells32 sinks)
+  const bool in_range = P.crop_in_range;
   __m256d m[12];                              // per lane: its sweep's pose
   if constexpr (kList) {
     sweep_at = _mm256_set1_epi64x(sink.base(s.sweep));
+    sweep_at_d = _mm256_set1_pd(static_cast<double>(sink.base(s.sweep)));
     if constexpr (kTransform)
       for (int k = 0; k < 12; ++k) m[k] = _mm256_set1_pd(P.tf[12 * s.sweep + k]);
   }
@@ -220,6 +272,9 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
       x = _mm_or_ps(x, _mm_castsi128_ps(_mm_load_si128(reinterpret_cast<const __m128i*>(bad))));
       sweep_at = _mm256_setr_epi64x(sink.base(t[0]), sink.base(t[1]), sink.base(t[2]),
                                     sink.base(t[3]));
+      if constexpr (kCells32<Sink>)
+        sweep_at_d = _mm256_setr_pd(static_cast<double>(sink.base(t[0])), static_cast<double>(sink.base(t[1])),
+                                    static_cast<double>(sink.base(t[2])), static_cast<double>(sink.base(t[3])));
       if constexpr (kTransform) {
         const double *a = P.tf + 12 * t[0], *b = P.tf + 12 * t[1], *c = P.tf + 12 * t[2],
                      *d = P.tf + 12 * t[3];
@@ -252,17 +307,24 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
         _mm256_sub_pd(_mm256_floor_pd(quot(_mm256_cvtps_pd(y), vy, my)), oy);
     const __m256d iz =
         _mm256_sub_pd(_mm256_floor_pd(quot(_mm256_cvtps_pd(z), vz, mz)), oz);
-    const __m256d ok = _mm256_and_pd(
+    // Integer-valued and exact (fused or not). Dropped lanes hold garbage here; the sink replaces
+    // them (a blend), so it is only ever integer arithmetic.
+    const __m256d cd = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(ix, sx), _mm256_mul_pd(iy, sy)),
+                                     _mm256_mul_pd(iz, sz));
+    if constexpr (kCells32<Sink>) {
+      if (in_range) {  // the crop is the whole test; base + offset < 2^31, exact in float64
+        sink.put4_32(s.first + i, _mm256_cvttpd_epi32(_mm256_add_pd(cd, sweep_at_d)), in);
+        continue;
+      }
+    }
+    const __m256d in64 = _mm256_castsi256_pd(_mm256_cvtepi32_epi64(_mm_castps_si128(in)));
+    const __m256d ok = in_range ? in64 : _mm256_and_pd(
         _mm256_and_pd(
             _mm256_and_pd(_mm256_cmp_pd(ix, zero, _CMP_GE_OQ), _mm256_cmp_pd(ix, dx, _CMP_LT_OQ)),
             _mm256_and_pd(_mm256_cmp_pd(iy, zero, _CMP_GE_OQ), _mm256_cmp_pd(iy, dy, _CMP_LT_OQ))),
         _mm256_and_pd(
             _mm256_and_pd(_mm256_cmp_pd(iz, zero, _CMP_GE_OQ), _mm256_cmp_pd(iz, dz, _CMP_LT_OQ)),
-            _mm256_castsi256_pd(_mm256_cvtepi32_epi64(_mm_castps_si128(in)))));
-    // Integer-valued and exact (fused or not). Dropped lanes hold garbage here; the sink replaces
-    // them (a blend), so it is only ever integer arithmetic.
-    const __m256d cd = _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(ix, sx), _mm256_mul_pd(iy, sy)),
-                                     _mm256_mul_pd(iz, sz));
+            in64));
     const __m256i at = _mm256_add_epi64(
         sweep_at, _mm256_slli_epi64(_mm256_cvtepi32_epi64(_mm256_cvttpd_epi32(cd)), Sink::kShift));
     sink.put4(s.first + i, at, ok);
