@@ -180,8 +180,12 @@ def test_run_frame_matches_the_reference(net, device, precision, cuda_graph):
     if device == "cpu" and not supports_packing(torch.device("cpu"), torch.bfloat16) \
             and precision == "bf16":
         pytest.skip("oneDNN lacks bf16 here")
+    _check_run_frame(net, _engine(net.state_dict(), precision, device, cuda_graph=cuda_graph),
+                     precision, device)
+
+
+def _check_run_frame(net, eng, precision, device):
     bev = _bev(2, 32, 48, seed=11)
-    eng = _engine(net.state_dict(), precision, device, cuda_graph=cuda_graph)
     ref = _reference_frame(net, bev, torch.float64, "cpu")
     for src in (bev, bev.to(device)):  # host input (pinned staging on CUDA) and device input
         with torch.inference_mode():
@@ -204,6 +208,42 @@ def test_run_frame_matches_the_reference(net, device, precision, cuda_graph):
             assert not d.any()
         both = ~d[:, None, None]
         assert (disp.double().cpu() - ref[0])[both.expand_as(ref[0])].abs().max() <= 20 * tol
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "bf16"])
+def test_cuda_phase_decoder_matches_the_reference(net, precision):
+    """The phase decoder on CUDA (2x2 corner convs at low resolution + phase_shuffle, the skip half
+    fused with the residual add; off by default there): frames within the same table."""
+    eng = _engine(net.state_dict(), precision, "cuda", phase_decoder=True)
+    _check_run_frame(net, eng, precision, "cuda")
+    assert "phase_shuffle" in "\n".join(eng.report())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_phase_decoder_environment_sets_only_the_default(net, device, monkeypatch):
+    """$PRIORMOTION_PHASE_DECODER=1/0 picks the decoder where the options leave it open (the
+    engine then equals the Python plan of that route, bit for bit, on the CPU); an explicit
+    phase_decoder wins; other values keep the built-in default (the phase decoder for CPU fp32)."""
+    def route(env, **kw):
+        if env is None:
+            monkeypatch.delenv("PRIORMOTION_PHASE_DECODER", raising=False)
+        else:
+            monkeypatch.setenv("PRIORMOTION_PHASE_DECODER", env)
+        eng = _engine(net.state_dict(), "fp32", device, **kw)
+        rep = "\n".join(eng.report())
+        return eng, "phase_shuffle" in rep
+    assert route(None)[1] == (device == "cpu")
+    assert route("1")[1] and not route("0")[1] and route("yes")[1] == (device == "cpu")
+    assert not route("1", phase_decoder=False)[1] and route("0", phase_decoder=True)[1]
+    if device == "cpu":
+        bev = _bev(2)
+        eng, _ = route("0")
+        with torch.inference_mode():
+            _, inc, cls, st = FrozenMotionNet(net, torch.float32, "cpu", phase_decoder=False)(bev)
+            e_inc, e_cls, e_st = eng.run(bev)
+        assert torch.equal(e_inc, inc) and torch.equal(e_cls, cls) and torch.equal(e_st, st)
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])

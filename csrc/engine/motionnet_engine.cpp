@@ -63,12 +63,19 @@ at::Tensor corner_weight_x2(const at::Tensor& w) {
   return c.reshape({4 * w.size(0), w.size(1), 2, 2});
 }
 
+// The decoder route where EngineOptions leaves it open: $PRIORMOTION_PHASE_DECODER "1" or "0"
+// (read at construction, for measurements), else the phase decoder for float32 on the CPU only.
+bool default_phase_decoder(const EngineOptions& o) {
+  const char* v = std::getenv("PRIORMOTION_PHASE_DECODER");
+  if (v != nullptr && (std::string(v) == "1" || std::string(v) == "0")) return std::string(v) == "1";
+  return o.dtype == at::kFloat && o.device.is_cpu();
+}
+
 }  // namespace
 
 MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
     : opt_(std::move(options)),
-      phase_decoder_(opt_.phase_decoder.value_or(opt_.dtype == at::kFloat &&
-                                                 opt_.device.is_cpu())) {
+      phase_decoder_(opt_.phase_decoder.value_or(default_phase_decoder(opt_))) {
   if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
   skip_overlap_ = opt_.device.is_cuda() && !phase_decoder_ && side_streams_requested();
   const at::ScalarType dtype = opt_.dtype;

@@ -49,6 +49,7 @@ struct EngineOptions {
   c10::Device device = c10::Device(c10::kCPU);
   bool tf32 = false;                     // CUDA float32 convolutions on TF32 tensor cores
   std::optional<bool> phase_decoder;     // the fp32 decoder trick; default: fp32 on the CPU only
+                                         // ($PRIORMOTION_PHASE_DECODER=1/0 overrides the default)
   bool cuda_graph = true;                // run_frame on CUDA: one graph per input shape and dtype
   double threshold = 0.2;                // motion_postprocess's |d_20| threshold (metres)
   bool cudnn_benchmark = true;           // CUDA: cuDNN benchmark mode during the engine's calls
