@@ -246,6 +246,30 @@ def test_phase_decoder_environment_sets_only_the_default(net, device, monkeypatc
         assert torch.equal(e_inc, inc) and torch.equal(e_cls, cls) and torch.equal(e_st, st)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "bf16"])
+def test_split_skips_match_the_reference(net, device, precision, monkeypatch):
+    """$PRIORMOTION_SPLIT_SKIPS=1: each decoder conv as conv(up(low)) + conv(skip) (the skip halves
+    on side streams on CUDA, in place on the CPU): frames within the same table as the default
+    route, equal from the host and the device grid, graph replays equal eager frames; the report
+    names the route. Split sums round differently, so the logits move, but by little."""
+    if device == "cpu" and precision == "fp16":
+        pytest.skip("fp16 has no fast CPU path")
+    if device == "cpu" and precision == "bf16" and not supports_packing(torch.device("cpu"),
+                                                                        torch.bfloat16):
+        pytest.skip("oneDNN lacks bf16 here")
+    monkeypatch.setenv("PRIORMOTION_SPLIT_SKIPS", "1")
+    eng = _engine(net.state_dict(), precision, device, phase_decoder=False)
+    _check_run_frame(net, eng, precision, device)
+    assert "split ($PRIORMOTION_SPLIT_SKIPS=1)" in "\n".join(eng.report())
+    if device == "cuda":
+        eager = _engine(net.state_dict(), precision, device, phase_decoder=False, cuda_graph=False)
+        bev = _bev(2, 32, 48, seed=12).cuda()
+        with torch.inference_mode():
+            for a, b in zip(eng.run_frame(bev), eager.run_frame(bev)):
+                assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_cpu_frame_outputs_are_the_heads_widened(net, precision):
     """The CPU frame's float32 outputs have the same bits as run()'s engine-dtype logits widened,

@@ -77,7 +77,9 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
     : opt_(std::move(options)),
       phase_decoder_(opt_.phase_decoder.value_or(default_phase_decoder(opt_))) {
   if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
-  skip_overlap_ = opt_.device.is_cuda() && !phase_decoder_ && side_streams_requested();
+  const char* split = std::getenv("PRIORMOTION_SPLIT_SKIPS");
+  split_skips_ = !phase_decoder_ && split != nullptr && std::string(split) == "1";
+  skip_overlap_ = opt_.device.is_cuda() && !phase_decoder_ && !split_skips_ && side_streams_requested();
   const at::ScalarType dtype = opt_.dtype;
   const c10::Device dev = opt_.device;
   TORCH_CHECK(dtype == at::kFloat || dtype == at::kBFloat16 || dtype == at::kHalf,
@@ -105,6 +107,11 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
     auto skip = kSkip.find(n);
     if (skip != kSkip.end()) {
       const int64_t up = s.cin - skip->second;
+      if (split_skips_)
+        split_.emplace(n, std::make_pair(
+                              PackedConv(w.slice(1, 0, up), b, {1, 1}, {1, 1}, dtype, dev, tf32),
+                              PackedConv(w.slice(1, up), std::nullopt, {1, 1}, {1, 1}, dtype, dev,
+                                         tf32)));
       decoder_.emplace(n, std::make_pair(
                               PackedConv(corner_weight_x2(w.slice(1, 0, up)), std::nullopt, {1, 1},
                                          {1, 1}, dtype, dev, tf32),
@@ -251,6 +258,7 @@ at::Tensor MotionNetEngine::features_locked(const at::Tensor& bev_in) {
   }
   at::Tensor x1 = temporal(temporal1_, c.at("1_2")(c.at("1_1")(x, true), true), b);
   at::Tensor x2 = temporal(temporal2_, c.at("2_2")(c.at("2_1")(x1, true), true), b);
+  if (split_skips_) return decoders_split(x, x1, x2, b);
   // The last two decoders' skip halves are maxima over frames of x and x1 (exact, so taking them
   // early changes no bit): on a side stream they overlap the small layers below.
   std::optional<SideStream> side;
@@ -267,6 +275,41 @@ at::Tensor MotionNetEngine::features_locked(const at::Tensor& bev_in) {
   if (side) side->join();
   at::Tensor x7 = c.at("7_2")(decode("7_1", x6, skip7, b), true);
   return c.at("8_2")(decode("8_1", x7, skip8, b), true);
+}
+
+at::Tensor MotionNetEngine::decode_split(const std::string& name, const at::Tensor& low,
+                                         const at::Tensor& part) {
+  const at::Tensor none = at::empty({low.size(0), 0, 2 * low.size(2), 2 * low.size(3)},
+                                    low.options(), at::MemoryFormat::ChannelsLast);
+  return split_.at(name).first(ops::upsample_concat(low, none, 2, 1), true, part);
+}
+
+at::Tensor MotionNetEngine::decoders_split(const at::Tensor& x, const at::Tensor& x1,
+                                           const at::Tensor& x2, int64_t b) {
+  auto& c = convs_;
+  const auto skip_half = [this](const char* name, const at::Tensor& skip) {
+    return split_.at(name).second(skip, false);
+  };
+  // Side stream A: decoder 6_1's skip half (x2, ready now), then 5_1's (x3, below); B: the frame
+  // maxima and skip halves of 8_1 and 7_1, needed last. Both overlap conv3_1 .. conv4_2, whose
+  // 16 x 16 to 32 x 32 maps leave most SMs idle. On the CPU (or $PRIORMOTION_SIDE_STREAMS=0)
+  // they run in place, in this order.
+  const bool side = opt_.device.is_cuda() && side_streams_requested();
+  SideStream sa(opt_.device, side), sb(opt_.device, side);
+  const at::Tensor p6 = sa.run([&] { return skip_half("6_1", x2); });
+  const std::vector<at::Tensor> p87 = sb.run([&] {
+    return std::vector<at::Tensor>{skip_half("8_1", frame_max(x, b)),
+                                   skip_half("7_1", frame_max(x1, b))};
+  });
+  at::Tensor x3 = c.at("3_2")(c.at("3_1")(x2, true), true);
+  const at::Tensor p5 = sa.run([&] { return skip_half("5_1", x3); });
+  at::Tensor x4 = c.at("4_2")(c.at("4_1")(x3, true), true);
+  sa.join();
+  at::Tensor x5 = c.at("5_2")(decode_split("5_1", x4, p5), true);
+  at::Tensor x6 = c.at("6_2")(decode_split("6_1", x5, p6), true);
+  sb.join();
+  at::Tensor x7 = c.at("7_2")(decode_split("7_1", x6, p87[1]), true);
+  return c.at("8_2")(decode_split("8_1", x7, p87[0]), true);
 }
 
 at::Tensor MotionNetEngine::features(const at::Tensor& bev) {
@@ -368,7 +411,12 @@ std::vector<std::string> MotionNetEngine::report() {
                                       "priormotion::occupancy_conv (sparse)") +
                         "; dense cuDNN conv on other grids cast to the engine dtype (no host sync "
                         "to tell 0/1 uint8 from counts)");
-  r.push_back(phase_decoder_
+  if (split_skips_)
+    r.push_back("decoder: split ($PRIORMOTION_SPLIT_SKIPS=1): the skip halves (frame maxima by "
+                "priormotion::upsample_concat) as their own convs on two side streams beside "
+                "conv3_1 .. conv4_2, then per decoder priormotion::upsample_concat of the low map "
+                "and its conv with the skip partial, bias and ReLU fused");
+  else r.push_back(phase_decoder_
                   ? "decoder: 2x2 corner conv at low resolution + priormotion::phase_shuffle, skip "
                     "half fused with the residual add"
                   : std::string("decoder up/max/cat: priormotion::upsample_concat, then the conv") +

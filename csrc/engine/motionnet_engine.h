@@ -168,6 +168,11 @@ class MotionNetEngine {
   at::Tensor frame_max(const at::Tensor& frames, int64_t batch);
   at::Tensor decode(const std::string& name, const at::Tensor& low, const at::Tensor& skip,
                     int64_t batch);
+  // relu(conv_low(up2(low)) + bias + part): the split decoder (split_skips_).
+  at::Tensor decode_split(const std::string& name, const at::Tensor& low, const at::Tensor& part);
+  // features_locked's decoders for split_skips_, from the encoder outputs.
+  at::Tensor decoders_split(const at::Tensor& x, const at::Tensor& x1, const at::Tensor& x2,
+                            int64_t batch);
   void check_bev(const at::Tensor& bev, bool any_device) const;
 
   EngineOptions opt_;
@@ -176,6 +181,13 @@ class MotionNetEngine {
   // and 7_1) computed on a side stream while conv3_1 .. conv6_2 leave SMs idle
   // (on unless $PRIORMOTION_SIDE_STREAMS=0 at construction).
   bool skip_overlap_ = false;
+  // $PRIORMOTION_SPLIT_SKIPS=1 at construction (not with the phase decoder): each decoder conv over
+  // cat(up2(low), skip) as conv_low(up2(low)) + conv_skip(skip), a sum by linearity. The skip
+  // halves (their inputs are ready long before the decoder) run on two side streams beside the
+  // small encoder layers, and the critical path keeps only the low halves, each one cuDNN conv
+  // with the add, bias and ReLU fused. The partial sums are rounded to the engine dtype once.
+  bool split_skips_ = false;
+  std::map<std::string, std::pair<PackedConv, PackedConv>> split_;  // low half + bias, skip half
   std::map<std::string, PackedConv> convs_;
   std::map<std::string, std::pair<PackedConv, PackedConv>> decoder_;  // corner, skip half
   PackedConv temporal1_, temporal2_, head1_, head2_;

@@ -95,6 +95,7 @@ at::Tensor PackedConv::run_cuda(const at::Tensor& x_in, bool relu,
 
 void conv_epilogue(at::Tensor& y, const std::optional<at::Tensor>& bias,
                    const std::optional<at::Tensor>& add, bool relu) {
+  if (!bias && !add && !relu) return;  // a plain conv (the split decoder's skip halves)
   const char* env = std::getenv("PRIORMOTION_CONV_EPILOGUE");
   const bool aten = env != nullptr && std::strcmp(env, "aten") == 0;
 #if PRIORMOTION_WITH_CUDA
