@@ -17,14 +17,7 @@ namespace priormotion::fsd_corner_decode_detail {
 inline void check_inputs(const at::Tensor& hidden, const at::Tensor& corner_weight,
                          const at::Tensor& base, const at::Tensor& weight, const at::Tensor& bias,
                          int64_t scale) {
-  TORCH_CHECK(scale >= 2, "scale must be >= 2, got ", scale);
-  TORCH_CHECK(base.dim() == 4 && base.size(1) >= 1 && base.size(2) % scale == 0 &&
-                  base.size(3) % scale == 0,
-              "base must be (B, C, h*scale, w*scale) with scale=", scale, ", got ", describe(base));
-  TORCH_CHECK(is_float_type(base.scalar_type()),
-              "base must be float32, bfloat16 or float16, got ", describe(base));
-  const int64_t B = base.size(0), C = base.size(1);
-  const int64_t h = base.size(2) / scale, w = base.size(3) / scale;
+  const auto [B, C, h, w] = fsd_decode_detail::check_base(base, scale);
   const bool steps = hidden.dim() == 5;
   const int64_t o = steps ? 1 : 0;
   TORCH_CHECK((hidden.dim() == 4 || steps) && hidden.size(0) == B && hidden.size(1 + o) >= 1 &&

@@ -11,6 +11,22 @@ namespace priormotion::fsd_decode_detail {
 
 // The 1x1 output convolution: weight (K, C = base.size(1)), bias (K,), float32 or base's dtype, on
 // base's device (fsd_decode and fsd_corner_decode).
+// The scale and the (B, C, h*s, w*s) base of FSD's decode (fsd_decode, fsd_corner_decode):
+// returns {B, C, h, w}. scale 1 would need 3 taps per axis: a 2x2 corner covers the 2 low rows
+// only for s >= 2.
+struct BaseDims {
+  int64_t B, C, h, w;
+};
+inline BaseDims check_base(const at::Tensor& base, int64_t scale) {
+  TORCH_CHECK(scale >= 2, "scale must be >= 2, got ", scale);
+  TORCH_CHECK(base.dim() == 4 && base.size(1) >= 1 && base.size(2) % scale == 0 &&
+                  base.size(3) % scale == 0,
+              "base must be (B, C, h*scale, w*scale) with scale=", scale, ", got ", describe(base));
+  TORCH_CHECK(is_float_type(base.scalar_type()),
+              "base must be float32, bfloat16 or float16, got ", describe(base));
+  return {base.size(0), base.size(1), base.size(2) / scale, base.size(3) / scale};
+}
+
 inline void check_output_conv(const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& base) {
   const int64_t C = base.size(1);
   TORCH_CHECK(weight.dim() == 2 && weight.size(1) == C && weight.size(0) >= 1,
@@ -31,15 +47,7 @@ inline void check_output_conv(const at::Tensor& weight, const at::Tensor& bias, 
 // weight/bias float32 or that dtype; one device.
 inline void check_inputs(const at::Tensor& corners, const at::Tensor& base,
                          const at::Tensor& weight, const at::Tensor& bias, int64_t scale) {
-  // scale 1 would need 3 taps per axis: a 2x2 corner covers the 2 low rows only for s >= 2.
-  TORCH_CHECK(scale >= 2, "scale must be >= 2, got ", scale);
-  TORCH_CHECK(base.dim() == 4 && base.size(1) >= 1 && base.size(2) % scale == 0 &&
-                  base.size(3) % scale == 0,
-              "base must be (B, C, h*scale, w*scale) with scale=", scale, ", got ", describe(base));
-  TORCH_CHECK(is_float_type(base.scalar_type()),
-              "base must be float32, bfloat16 or float16, got ", describe(base));
-  const int64_t B = base.size(0), C = base.size(1);
-  const int64_t h = base.size(2) / scale, w = base.size(3) / scale;
+  const auto [B, C, h, w] = check_base(base, scale);
   const bool steps = corners.dim() == 5;
   const int64_t o = steps ? 1 : 0;  // the map dims start after (B) or (B, T)
   TORCH_CHECK((corners.dim() == 4 || steps) && corners.size(0) == B &&
