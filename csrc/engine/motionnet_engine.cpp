@@ -112,10 +112,11 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
                               PackedConv(w.slice(1, 0, up), b, {1, 1}, {1, 1}, dtype, dev, tf32),
                               PackedConv(w.slice(1, up), std::nullopt, {1, 1}, {1, 1}, dtype, dev,
                                          tf32)));
-      decoder_.emplace(n, std::make_pair(
-                              PackedConv(corner_weight_x2(w.slice(1, 0, up)), std::nullopt, {1, 1},
-                                         {1, 1}, dtype, dev, tf32),
-                              PackedConv(w.slice(1, up), b, {1, 1}, {1, 1}, dtype, dev, tf32)));
+      if (phase_decoder_)  // only this route reads them (the corner weights are 4 x the low half)
+        decoder_.emplace(n, std::make_pair(
+                                PackedConv(corner_weight_x2(w.slice(1, 0, up)), std::nullopt,
+                                           {1, 1}, {1, 1}, dtype, dev, tf32),
+                                PackedConv(w.slice(1, up), b, {1, 1}, {1, 1}, dtype, dev, tf32)));
     }
   }
   const std::array<std::pair<const char*, int64_t>, 2> temporal{{{"stpn.conv3d_1", 64},
