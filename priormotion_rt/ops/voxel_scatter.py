@@ -23,6 +23,7 @@ LAYOUTS = ("bev", "frames")
 OUTPUT_DTYPES = (torch.uint8, torch.bool, torch.float32, torch.float16, torch.bfloat16)
 MAX_CELLS_PER_SWEEP = 2 ** 31
 _INPUT_FLOATS = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
+_NP_F32 = np.dtype(np.float32)  # native byte order
 
 
 def grid_dims(voxel_size: Sequence[float] = DEFAULT_VOXEL_SIZE,
@@ -224,6 +225,11 @@ def _to_tensor(a, name: str, device) -> torch.Tensor:
 
 
 def _points_f32(a, name: str, device) -> torch.Tensor:
+    # The usual frame: a writeable, C-contiguous, native float32 (N, >=3) numpy array, viewed as is
+    # (what the checks below would conclude, in ~1 us a sweep less of Python).
+    if (device is None and type(a) is np.ndarray and a.dtype == _NP_F32 and a.ndim == 2
+            and a.shape[1] >= 3 and a.flags.c_contiguous and a.flags.writeable):
+        return torch.from_numpy(a)
     t = _to_tensor(a, name, device)
     if t.dtype not in _INPUT_FLOATS:
         raise TypeError(f"{name} must be float32, float64, float16 or bfloat16, got {t.dtype}")
