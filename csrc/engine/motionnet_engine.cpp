@@ -16,6 +16,7 @@
 #include <sstream>
 
 #include "engine/cuda_graph.h"
+#include "engine/env.h"
 #include "ops/ops.h"
 
 namespace priormotion::engine {
@@ -66,8 +67,8 @@ at::Tensor corner_weight_x2(const at::Tensor& w) {
 // The decoder route where EngineOptions leaves it open: $PRIORMOTION_PHASE_DECODER "1" or "0"
 // (read at construction, for measurements), else the phase decoder for float32 on the CPU only.
 bool default_phase_decoder(const EngineOptions& o) {
-  const char* v = std::getenv("PRIORMOTION_PHASE_DECODER");
-  if (v != nullptr && (std::string(v) == "1" || std::string(v) == "0")) return std::string(v) == "1";
+  if (env_is("PRIORMOTION_PHASE_DECODER", "1")) return true;
+  if (env_is("PRIORMOTION_PHASE_DECODER", "0")) return false;
   return o.dtype == at::kFloat && o.device.is_cpu();
 }
 
@@ -77,8 +78,7 @@ MotionNetEngine::MotionNetEngine(const StateDict& sd, EngineOptions options)
     : opt_(std::move(options)),
       phase_decoder_(opt_.phase_decoder.value_or(default_phase_decoder(opt_))) {
   if (opt_.device.is_cuda() && cuda_built()) opt_.device = resolve_device(opt_.device);
-  const char* split = std::getenv("PRIORMOTION_SPLIT_SKIPS");
-  split_skips_ = !phase_decoder_ && split != nullptr && std::string(split) == "1";
+  split_skips_ = !phase_decoder_ && env_is("PRIORMOTION_SPLIT_SKIPS", "1");
   skip_overlap_ = opt_.device.is_cuda() && !phase_decoder_ && !split_skips_ && side_streams_requested();
   const at::ScalarType dtype = opt_.dtype;
   const c10::Device dev = opt_.device;
@@ -295,8 +295,7 @@ at::Tensor MotionNetEngine::decoders_split(const at::Tensor& x, const at::Tensor
   // maxima and skip halves of 8_1 and 7_1, needed last. Both overlap conv3_1 .. conv4_2, whose
   // 16 x 16 to 32 x 32 maps leave most SMs idle. On the CPU (or $PRIORMOTION_SIDE_STREAMS=0)
   // they run in place, in this order.
-  const bool side = opt_.device.is_cuda() && side_streams_requested();
-  SideStream sa(opt_.device, side), sb(opt_.device, side);
+  SideStream sa(opt_.device, side_streams_requested()), sb(opt_.device, side_streams_requested());
   const at::Tensor p6 = sa.run([&] { return skip_half("6_1", x2); });
   const std::vector<at::Tensor> p87 = sb.run([&] {
     return std::vector<at::Tensor>{skip_half("8_1", frame_max(x, b)),

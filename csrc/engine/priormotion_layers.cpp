@@ -11,19 +11,11 @@
 #include <ATen/ops/zeros.h>
 #include <c10/util/Exception.h>
 
-#include <cstdlib>
-#include <string>
-
 #include "common/onednn.h"
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
 
 namespace priormotion::engine::pm_detail {
-
-bool env_is(const char* name, const char* value) {
-  const char* v = std::getenv(name);
-  return v != nullptr && std::string(v) == value;
-}
 
 const at::Tensor& Weights::at(const std::string& key, at::IntArrayRef shape) {
   used_.insert(key);

@@ -13,15 +13,12 @@
 #include <utility>
 #include <vector>
 
+#include "engine/env.h"
 #include "engine/packed_conv.h"
 #include "engine/priormotion_engine.h"
 #include "engine/state_dict.h"
 
 namespace priormotion::engine::pm_detail {
-
-// Whether environment variable `name` is set to exactly `value` (the engine's route switches, read
-// at construction: "1" turns an opt-in path on, "0" a default one off).
-bool env_is(const char* name, const char* value);
 
 // Where and in what the engine runs (EngineOptions, minus what only the frame needs).
 struct Target {
