@@ -16,6 +16,8 @@
 #   envab     bench_e2e.py ($ENVAB_ARGS, default PriorMotion fp16 b1, 300 frames) in one process per
 #             environment of $ENVAB_ENVS (';'-separated, e.g. "default;PRIORMOTION_FSD_FUSED=0"),
 #             $ENVAB_ROUNDS (default 2) rounds; a table of the frame and graph-replay medians, envab.log
+#   ncu       Nsight Compute over one launch of $NCU_KERNEL (regex, default the stem) in
+#             $NCU_SCRIPT (default tools/gpu_ncu_fused.py): details + hottest SASS, ncu.txt
 #   ab        bench_e2e.py with $AB_ARGS in alternating processes, $AB_ROUNDS (default 2) rounds of
 #             the default environment then $AB_ENV (e.g. "PRIORMOTION_STAGING=points"); the
 #             first process also runs $AB_FIRST_IMPLS (e.g. the eager baseline); JSON to $OUT
@@ -126,6 +128,18 @@ if [[ " $MODE " == *" breakdown "* ]]; then
       timeout ${BREAKDOWN_TIMEOUT:-120} python tools/gpu_e2e_breakdown.py --model $m --batch $b --threads 16,4,1 ${BREAKDOWN_ARGS:-}
     done
   done 2>&1 | tee "$OUT/breakdown.log" | grep -v Warning
+fi
+if [[ " $MODE " == *" ncu "* ]]; then
+  # One launch of $NCU_KERNEL (a regex; default the stem) under Nsight Compute: the scheduler and
+  # warp-state sections, then its hottest SASS by stall samples (tools/ncu_sass_top.py); one file.
+  timeout ${NCU_TIMEOUT:-150} ncu --kernel-name "regex:${NCU_KERNEL:-occupancy_stem_kernel}" --launch-skip 3 \
+    --launch-count 1 --section SpeedOfLight --section Occupancy --section SchedulerStats \
+    --section WarpStateStats --section InstructionStats --section SourceCounters -f -o /tmp/ncu_one \
+    python ${NCU_SCRIPT:-tools/gpu_ncu_fused.py} > /tmp/ncu_run.log 2>&1 || tail -20 /tmp/ncu_run.log
+  { ncu -i /tmp/ncu_one.ncu-rep --page details
+    ncu -i /tmp/ncu_one.ncu-rep --page source --print-source sass --csv > /tmp/ncu_sass.csv
+    python tools/ncu_sass_top.py /tmp/ncu_sass.csv ${NCU_TOP:-60}; } > "$OUT/ncu.txt" 2>&1
+  grep -E "Duration|Issued Ipc|Warp Cycles Per Issued|Achieved Occupancy|Executed Instructions  " "$OUT/ncu.txt" | head -12
 fi
 # The sanitizer runs last: it is the slowest, and a call that runs out of time keeps the rest.
 if [[ " $MODE " == *" sanitize "* ]]; then
