@@ -56,6 +56,33 @@ def test_fused_equals_the_two_layers(dtype):
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("b, t, h, w, density, bias", [
+    (1, 5, 64, 96, 0.02, True),   # sparse, as a LiDAR frame: most pixels take relu(b1)
+    (2, 3, 21, 45, 0.3, True),    # partial tiles, most pixels listed
+    (1, 2, 40, 40, 1.0, False),   # every voxel set: every inside pixel listed; no biases
+    (1, 1, 33, 17, 0.0, True),    # nothing set: no pixel listed
+])
+def test_listed_x1_equals_the_dense_pass(monkeypatch, dtype, b, t, h, w, density, bias):
+    """$PRIORMOTION_STEM_X1=listed sums only the pixels with a set voxel around them and copies
+    relu(b1) to the rest: the same sums in the same order, so the same bits as the dense pass."""
+    bev, w1, b1, w2, b2 = (x.cuda() for x in _case(b, t, h, w, 13, 32, 32, density, seed=7))
+    if not bias:
+        b1 = b2 = None
+    else:
+        b1[3] = -1.0  # a negative bias: relu(b1) is 0 in that channel
+    run = lambda: occupancy_stem(bev, w1, b1, w2, b2, dtype, backend="native")  # noqa: E731
+    monkeypatch.setenv("PRIORMOTION_STEM_X1", "dense")
+    dense = run()
+    monkeypatch.setenv("PRIORMOTION_STEM_X1", "listed")
+    listed = run()
+    assert torch.equal(listed.view(torch.int16), dense.view(torch.int16))
+    assert _err(listed, occupancy_stem_reference(bev.cpu(), w1.cpu(), None if b1 is None else b1.cpu(),
+                                                 w2.cpu(), None if b2 is None else b2.cpu(),
+                                                 torch.float64)) <= 2 * TOL[dtype]
+
+
+@pytest.mark.cuda
 def test_fused_no_bias_nan_and_uint8():
     """No biases; a NaN weight gives NaN exactly where it is read (the ReLU keeps NaN); uint8
     values > 1 count as occupied."""

@@ -8,7 +8,12 @@
 //   2. x1 = conv_pre_1 on the (16+2)^2 halo pixels, exactly as occupancy_conv (bias, then the set
 //      voxels' weights tap-major and bin-ascending, fp32, ReLU, one rounding to T), zero outside
 //      the image (conv_pre_2's padding), into shared memory [pixel][32 + 8] (the +8: the 8 rows an
-//      ldmatrix reads fall in distinct banks);
+//      ldmatrix reads fall in distinct banks). With kListed ($PRIORMOTION_STEM_X1=listed) a first pass ORs each
+//      pixel's 9 cell masks: a pixel with no set voxel around it (~75% of a LiDAR frame's) is
+//      relu(b1) rounded, copied from a row staged once, and only the others are listed and
+//      summed, so a warp's 8 pixels of a sum are all occupied ones (without the list, every pixel
+//      took 4 items of 9 mask loads and a warp ran as long as its densest pixel). The same sums
+//      in the same order either way: the same bits;
 //   3. conv_pre_2 as an implicit GEMM on tensor cores: each warp owns 2 tile rows (M = 32 pixels)
 //      x 32 channels, K = 9 taps x 32 channels in 18 steps of mma.m16n8k16 (fp32 accumulators);
 //      the A rows of a tap are the halo pixels shifted by it (ldmatrix), B is w2 as [n][k] rows;
@@ -24,6 +29,9 @@
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 #include <torch/library.h>
+
+#include <cstdlib>
+#include <cstring>
 
 
 #include "common/cuda_launch.cuh"
@@ -55,15 +63,18 @@ struct Geometry {
 
 // Shared memory, in bytes from the start (all offsets 16-byte aligned).
 struct Layout {
-  int table, b1, b2, w2, x1, mask, total;
+  int table, b1, b2, empty, w2, x1, mask, list, count, total;
   __host__ __device__ explicit Layout(int Z) {
     table = 0;                                   // float [9][Z][kC]
     b1 = table + 9 * Z * kC * 4;                 // float [kC]
     b2 = b1 + kC * 4;                            // float [kC]
-    w2 = b2 + kC * 4;                            // T [kC][kKS]
+    empty = b2 + kC * 4;                         // T [kC]: x1 of a pixel with no voxel around it
+    w2 = empty + kC * 2;                         // T [kC][kKS]
     x1 = w2 + kC * kKS * 2;                      // T [kHalo * kHalo][kXS]; reused for the output
     mask = x1 + kHalo * kHalo * kXS * 2;         // uint16 [kCells * kCells]
-    total = (mask + kCells * kCells * 2 + 15) / 16 * 16;
+    list = mask + kCells * kCells * 2;           // uint16 [kHalo * kHalo]: pixels to sum
+    count = list + kHalo * kHalo * 2;            // int: listed pixels
+    total = (count + 4 + 15) / 16 * 16;
   }
 };
 
@@ -73,8 +84,35 @@ struct Layout {
 // (32, 32, 3, 3) weight channels-last), 16-byte aligned; b1, b2: (32,) float32 or nullptr. Each
 // CTA lays them out in shared memory (b2 rounded to T) once, so a call launches nothing but this
 // kernel (the engines replay it in a CUDA graph).
-template <typename T>  // __half or __nv_bfloat16
-__global__ void __launch_bounds__(kThreads)
+// x1 at halo pixel p = (r, c) of the tile, channels c0 .. c0 + 7, inside the image: bias, then the
+// set voxels' weights tap-major and bin-ascending (occupancy_conv's order), ReLU, rounded to T.
+template <typename T>
+__device__ __forceinline__ uint4 x1_sum(const float* s_table, const float* s_b1,
+                                        const uint16_t* s_mask, int Z, int r, int c, int c0) {
+  float acc[8];
+#pragma unroll
+  for (int k = 0; k < 8; ++k) acc[k] = s_b1[c0 + k];
+#pragma unroll
+  for (int tap = 0; tap < 9; ++tap) {
+    uint32_t m = s_mask[(r + tap / 3) * kCells + c + tap % 3];
+    while (m) {  // ascending bins, as occupancy_conv
+      const int z = __ffs(m) - 1;
+      m &= m - 1;
+      const float4* w = reinterpret_cast<const float4*>(s_table + (tap * Z + z) * kC + c0);
+      const float4 a = w[0], b = w[1];
+      acc[0] += a.x; acc[1] += a.y; acc[2] += a.z; acc[3] += a.w;
+      acc[4] += b.x; acc[5] += b.y; acc[6] += b.z; acc[7] += b.w;
+    }
+  }
+  return make_uint4(pack2<T>(relu_keep_nan(acc[0]), relu_keep_nan(acc[1])),
+                    pack2<T>(relu_keep_nan(acc[2]), relu_keep_nan(acc[3])),
+                    pack2<T>(relu_keep_nan(acc[4]), relu_keep_nan(acc[5])),
+                    pack2<T>(relu_keep_nan(acc[6]), relu_keep_nan(acc[7])));
+}
+
+// 3 CTAs an SM (shared memory allows 3): at most 85 registers a thread (the listed pass took 86).
+template <typename T, bool kListed>  // T: __half or __nv_bfloat16
+__global__ void __launch_bounds__(kThreads, 3)
     occupancy_stem_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ w1,
                           const float* __restrict__ b1, const T* __restrict__ w2,
                           const float* __restrict__ b2, T* __restrict__ out, Geometry g) {
@@ -84,8 +122,11 @@ __global__ void __launch_bounds__(kThreads)
   float* s_b1 = reinterpret_cast<float*>(smem + L.b1);
   float* s_b2 = reinterpret_cast<float*>(smem + L.b2);
   T* s_w2 = reinterpret_cast<T*>(smem + L.w2);
+  T* s_empty = reinterpret_cast<T*>(smem + L.empty);
   T* s_x1 = reinterpret_cast<T*>(smem + L.x1);
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(smem + L.mask);
+  uint16_t* s_list = reinterpret_cast<uint16_t*>(smem + L.list);
+  int* s_count = reinterpret_cast<int*>(smem + L.count);
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
 
   // w1[c][z][tap] -> [(tap*Z + z)*C + c], in the table's order: consecutive threads store
@@ -98,8 +139,12 @@ __global__ void __launch_bounds__(kThreads)
     s_table[j] = w1[(c * g.Z + z) * 9 + tap];
   }
   if (tid < kC) {
-    s_b1[tid] = b1 ? b1[tid] : 0.0f;
+    const float bias1 = b1 ? b1[tid] : 0.0f;
+    s_b1[tid] = bias1;
     s_b2[tid] = b2 ? rounded(b2[tid], T{}) : 0.0f;
+    // What x1_sum gives with no set voxel: relu(bias) rounded once (pack2's rounding).
+    const uint32_t two = pack2<T>(relu_keep_nan(bias1), 0.0f);
+    s_empty[tid] = *reinterpret_cast<const T*>(&two);
   }
   #pragma unroll 4  // several loads in flight: each iteration waits on its global load
   for (int i = tid; i < kC * kK / 8; i += kThreads) {  // rows of 288 -> stride kKS
@@ -115,6 +160,7 @@ __global__ void __launch_bounds__(kThreads)
     const uint8_t* frame = bev + static_cast<int64_t>(f) * g.H * g.W * g.Z;
     __syncthreads();  // the weights are staged; the previous tile's x1 and output are consumed
     // 1. masks of cells (y0 - 2 + r, x0 - 2 + c)
+    if (kListed && tid == 0) *s_count = 0;  // read after 2a's barrier below
     #pragma unroll 4  // several loads in flight: each iteration waits on its global load
     for (int i = tid; i < kCells * kCells; i += kThreads) {
       const int y = y0 - 2 + i / kCells, x = x0 - 2 + i % kCells;
@@ -129,32 +175,56 @@ __global__ void __launch_bounds__(kThreads)
     }
     __syncthreads();
     // 2. x1 at halo pixels (y0 - 1 + r, x0 - 1 + c), 8 channels per item
-    #pragma unroll 4  // several loads in flight: each iteration waits on its global load
-    for (int i = tid; i < kHalo * kHalo * (kC / 8); i += kThreads) {
-      const int p = i / (kC / 8), c0 = (i % (kC / 8)) * 8;
-      const int r = p / kHalo, c = p % kHalo;
-      const int y = y0 - 1 + r, x = x0 - 1 + c;
-      uint4 packed = make_uint4(0, 0, 0, 0);  // outside the image: conv_pre_2's zero padding
-      if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
-        float acc[8];
+    if constexpr (kListed) {
+      // 2a. a pixel per thread: padding (zero) and voxel-free pixels (relu(b1)) are written here;
+      // the others are listed (one shared atomic a warp). Every lane runs both rounds, so the
+      // ballots see the full warp.
+      for (int base = 0; base < kHalo * kHalo; base += kThreads) {
+        const int p = base + tid, r = p / kHalo, c = p % kHalo;
+        const int y = y0 - 1 + r, x = x0 - 1 + c;
+        bool listed = false;
+        if (p < kHalo * kHalo) {
+          const bool inside = y >= 0 && y < g.H && x >= 0 && x < g.W;
+          uint32_t any = 0;
 #pragma unroll
-        for (int k = 0; k < 8; ++k) acc[k] = s_b1[c0 + k];
+          for (int tap = 0; tap < 9; ++tap) any |= s_mask[(r + tap / 3) * kCells + c + tap % 3];
+          listed = inside && any != 0;
+          if (!listed) {
+            const uint4 zero = make_uint4(0, 0, 0, 0);
+            const uint4* e = reinterpret_cast<const uint4*>(s_empty);
 #pragma unroll
-        for (int tap = 0; tap < 9; ++tap) {
-          uint32_t m = s_mask[(r + tap / 3) * kCells + c + tap % 3];
-          while (m) {  // ascending bins, as occupancy_conv
-            const int z = __ffs(m) - 1;
-            m &= m - 1;
-            const float4* w = reinterpret_cast<const float4*>(s_table + (tap * g.Z + z) * kC + c0);
-            const float4 a = w[0], b = w[1];
-            acc[0] += a.x; acc[1] += a.y; acc[2] += a.z; acc[3] += a.w;
-            acc[4] += b.x; acc[5] += b.y; acc[6] += b.z; acc[7] += b.w;
+            for (int j = 0; j < kC / 8; ++j)
+              *reinterpret_cast<uint4*>(s_x1 + p * kXS + 8 * j) = inside ? e[j] : zero;
           }
         }
-        packed = make_uint4(pack2<T>(relu_keep_nan(acc[0]), relu_keep_nan(acc[1])), pack2<T>(relu_keep_nan(acc[2]), relu_keep_nan(acc[3])),
-                            pack2<T>(relu_keep_nan(acc[4]), relu_keep_nan(acc[5])), pack2<T>(relu_keep_nan(acc[6]), relu_keep_nan(acc[7])));
+        const uint32_t ballot = __ballot_sync(0xffffffffu, listed);
+        if (ballot != 0) {
+          const int leader = __ffs(ballot) - 1;
+          int at = 0;
+          if (lane == leader) at = atomicAdd(s_count, __popc(ballot));
+          at = __shfl_sync(0xffffffffu, at, leader);
+          if (listed) s_list[at + __popc(ballot & ((1u << lane) - 1))] = static_cast<uint16_t>(p);
+        }
       }
-      *reinterpret_cast<uint4*>(s_x1 + p * kXS + c0) = packed;
+      __syncthreads();
+      // 2b. the listed pixels' sums, 4 items (channel groups) a pixel
+      const int items = *s_count * (kC / 8);
+      for (int i = tid; i < items; i += kThreads) {
+        const int p = s_list[i / (kC / 8)], c0 = (i % (kC / 8)) * 8;
+        *reinterpret_cast<uint4*>(s_x1 + p * kXS + c0) =
+            x1_sum<T>(s_table, s_b1, s_mask, g.Z, p / kHalo, p % kHalo, c0);
+      }
+    } else {
+      #pragma unroll 4  // several loads in flight: each iteration waits on its global load
+      for (int i = tid; i < kHalo * kHalo * (kC / 8); i += kThreads) {
+        const int p = i / (kC / 8), c0 = (i % (kC / 8)) * 8;
+        const int r = p / kHalo, c = p % kHalo;
+        const int y = y0 - 1 + r, x = x0 - 1 + c;
+        uint4 packed = make_uint4(0, 0, 0, 0);  // outside the image: conv_pre_2's zero padding
+        if (y >= 0 && y < g.H && x >= 0 && x < g.W)
+          packed = x1_sum<T>(s_table, s_b1, s_mask, g.Z, r, c, c0);
+        *reinterpret_cast<uint4*>(s_x1 + p * kXS + c0) = packed;
+      }
     }
     __syncthreads();
     // 3. this warp's tile rows 2w and 2w + 1: acc[m][n] = rows of 16 pixels x 8 channels
@@ -219,23 +289,39 @@ bool fused_applies(const at::Tensor& bev, const at::Tensor& w1, const at::Tensor
 }
 
 
-template <typename T, typename Out>
-void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
+// $PRIORMOTION_STEM_X1 (read at each launch, so a graph keeps the pass it captured): "listed" sums
+// only the pixels with a set voxel around them (kListed); anything else, the dense pass.
+bool listed_x1() {
+  const char* v = std::getenv("PRIORMOTION_STEM_X1");
+  return v != nullptr && std::strcmp(v, "listed") == 0;
+}
+
+template <typename T, bool kListed, typename Out>
+void launch_pass(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
             const at::Tensor& w2, const std::optional<at::Tensor>& b2, at::Tensor& out) {
   const int H = static_cast<int>(bev.size(2)), W = static_cast<int>(bev.size(3));
   Geometry g{static_cast<int>(bev.size(0) * bev.size(1)), H, W, static_cast<int>(bev.size(4)),
              (W + kTile - 1) / kTile, (H + kTile - 1) / kTile};
   const Layout L(g.Z);
-  const void* kernel = reinterpret_cast<const void*>(occupancy_stem_kernel<T>);
+  const void* kernel = reinterpret_cast<const void*>(occupancy_stem_kernel<T, kListed>);
   const int dev = bev.device().index();
   cuda_launch::allow_dynamic_shared_memory(kernel, Layout(kMaxBins).total, dev);
   const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, L.total, dev,
                                                     int64_t(g.frames) * g.tiles_x * g.tiles_y);
-  occupancy_stem_kernel<T><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
+  occupancy_stem_kernel<T, kListed><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
       reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
       cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), cuda_launch::ptr_or_null(b2),
       reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename T, typename Out>
+void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
+            const at::Tensor& w2, const std::optional<at::Tensor>& b2, at::Tensor& out) {
+  if (listed_x1())
+    launch_pass<T, true, Out>(bev, w1, b1, w2, b2, out);
+  else
+    launch_pass<T, false, Out>(bev, w1, b1, w2, b2, out);
 }
 
 at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1_in,
