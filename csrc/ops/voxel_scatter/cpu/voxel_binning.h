@@ -194,15 +194,14 @@ void bin_rows(const Params& P, const Segment& s, int64_t lo, int64_t hi, Sink& s
 
 // Sinks of int32 cell offsets (voxel_cells' CellSink<int32_t>) also take put4_32(row, cells, ok):
 // 4 offsets (base + cell, int32) and the float32 lane mask, where the crop is the whole test.
+// (C++17: the device machine's build has no requires-expressions.)
+template <typename Sink, typename = void>
+struct Cells32 : std::false_type {};
 template <typename Sink>
-constexpr bool cells32() {
-  if constexpr (requires { Sink::kCells32; })
-    return Sink::kCells32;
-  else
-    return false;
-}
+struct Cells32<Sink, std::void_t<decltype(Sink::kCells32)>>
+    : std::integral_constant<bool, Sink::kCells32> {};
 template <typename Sink>
-constexpr bool kCells32 = cells32<Sink>();
+constexpr bool kCells32 = Cells32<Sink>::value;
 
 __attribute__((target("avx2"), always_inline)) inline __m256d rounded_pd(__m256d v) {
   asm("" : "+x"(v));  // as rounded(): keeps the product out of an FMA
