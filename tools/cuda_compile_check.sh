@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Compile-checks CUDA sources on a machine with nvcc but a CPU build of torch (no cuBLAS/cuSPARSE
+# Compile-checks CUDA sources (as C++17, as the GPU machine builds them) on a machine with nvcc but a CPU build of torch (no cuBLAS/cuSPARSE
 # headers, no generated c10 CUDA macros): shims those headers, compiles each .cu to an object for
 # sm_90, and syntax-checks each .cpp given (e.g. csrc/engine/cuda_graph.cpp) with
 # PRIORMOTION_WITH_CUDA=1 against the CUDA toolkit's headers; links nothing. The real build and
@@ -28,12 +28,12 @@ files=("$@")
 for f in "${files[@]}"; do
   echo "== $f"
   if [[ "$f" == *.cpp ]]; then
-    g++ -std=c++20 -fsyntax-only -Wall -Wno-interference-size -DPRIORMOTION_WITH_CUDA=1 -Icsrc \
+    g++ -std=c++17 -fsyntax-only -Wall -Wno-interference-size -DPRIORMOTION_WITH_CUDA=1 -Icsrc \
       -I"$shim" -I"$CUDA_INC" -I"$T/include" -I"$T/include/torch/csrc/api/include" -I"$PY" "$f" 2>&1 \
       | grep -E "error|warning" || true
     continue
   fi
-  nvcc -c -std=c++20 -O3 -gencode=arch=compute_90,code=sm_90 "${TORCH_NVCC[@]}" --resource-usage -Icsrc -I"$shim" \
+  nvcc -c -std=c++17 -O3 -gencode=arch=compute_90,code=sm_90 "${TORCH_NVCC[@]}" --resource-usage -Icsrc -I"$shim" \
     -I"$T/include" -I"$T/include/torch/csrc/api/include" -I"$PY" -o /dev/null "$f" 2>&1 \
     | grep -v "^$" | grep -E "error|ptxas info|Used|spill|warning" || true
 done
