@@ -29,6 +29,10 @@ cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/pmrt-out}; mkdir -p "$OUT"
 MODE=${MODE:-test}
 export PYTHONUNBUFFERED=1 MAX_JOBS=16 PRIORMOTION_SHARED=$PWD/.fixtures
+# Inductor's caches (compiled graphs, max-autotune's timings) in an ignored folder of the tree, which
+# a warm machine keeps between calls: a cold PriorMotion max-autotune compile (> 480 s) can then be
+# finished by a second call instead of starting over.
+export TORCHINDUCTOR_CACHE_DIR=${TORCHINDUCTOR_CACHE_DIR:-$PWD/build/inductor_cache}
 { nvidia-smi; python -c "import torch; print(torch.__version__, torch.version.cuda)"; nvcc --version | tail -1; git log --oneline -1; lscpu | head -24; } > "$OUT/env.txt" 2>&1
 # The wheels only where pytest is missing: over an installed pytest they break its plugins.
 python -c "import pytest" 2>/dev/null || { python -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && export PYTHONPATH=/tmp/site; }
