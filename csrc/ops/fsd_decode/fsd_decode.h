@@ -9,8 +9,6 @@
 
 namespace priormotion::fsd_decode_detail {
 
-// The 1x1 output convolution: weight (K, C = base.size(1)), bias (K,), float32 or base's dtype, on
-// base's device (fsd_decode and fsd_corner_decode).
 // The scale and the (B, C, h*s, w*s) base of FSD's decode (fsd_decode, fsd_corner_decode):
 // returns {B, C, h, w}. scale 1 would need 3 taps per axis: a 2x2 corner covers the 2 low rows
 // only for s >= 2.
@@ -27,6 +25,8 @@ inline BaseDims check_base(const at::Tensor& base, int64_t scale) {
   return {base.size(0), base.size(1), base.size(2) / scale, base.size(3) / scale};
 }
 
+// The 1x1 output convolution: weight (K, C = base.size(1)), bias (K,), float32 or base's dtype, on
+// base's device (fsd_decode and fsd_corner_decode).
 inline void check_output_conv(const at::Tensor& weight, const at::Tensor& bias, const at::Tensor& base) {
   const int64_t C = base.size(1);
   TORCH_CHECK(weight.dim() == 2 && weight.size(1) == C && weight.size(0) >= 1,

@@ -8,8 +8,8 @@
 //   2. x1 = conv_pre_1 on the (16+2)^2 halo pixels, exactly as occupancy_conv (bias, then the set
 //      voxels' weights tap-major and bin-ascending, fp32, ReLU, one rounding to T), zero outside
 //      the image (conv_pre_2's padding), into shared memory [pixel][32 + 8] (the +8: the 8 rows an
-//      ldmatrix reads fall in distinct banks). With kListed ($PRIORMOTION_STEM_X1=listed) a first pass ORs each
-//      pixel's 9 cell masks: a pixel with no set voxel around it (~75% of a LiDAR frame's) is
+//      ldmatrix reads fall in distinct banks). With kListed ($PRIORMOTION_STEM_X1=listed) a first
+//      pass ORs each pixel's 9 cell masks: a pixel with no set voxel around it (~75% of a LiDAR frame's) is
 //      relu(b1) rounded, copied from a row staged once, and only the others are listed and
 //      summed, so a warp's 8 pixels of a sum are all occupied ones (without the list, every pixel
 //      took 4 items of 9 mask loads and a warp ran as long as its densest pixel). The same sums
@@ -32,7 +32,6 @@
 
 #include <cstdlib>
 #include <cstring>
-
 
 #include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
@@ -80,10 +79,6 @@ struct Layout {
 
 
 
-// w1 (32, Z, 3, 3) float32 contiguous; w2 (32, 3, 3, 32) = GEMM rows [n][tap*32 + cin] in T (the
-// (32, 32, 3, 3) weight channels-last), 16-byte aligned; b1, b2: (32,) float32 or nullptr. Each
-// CTA lays them out in shared memory (b2 rounded to T) once, so a call launches nothing but this
-// kernel (the engines replay it in a CUDA graph).
 // x1 at halo pixel p = (r, c) of the tile, channels c0 .. c0 + 7, inside the image: bias, then the
 // set voxels' weights tap-major and bin-ascending (occupancy_conv's order), ReLU, rounded to T.
 template <typename T>
@@ -110,6 +105,10 @@ __device__ __forceinline__ uint4 x1_sum(const float* s_table, const float* s_b1,
                     pack2<T>(relu_keep_nan(acc[6]), relu_keep_nan(acc[7])));
 }
 
+// w1 (32, Z, 3, 3) float32 contiguous; w2 (32, 3, 3, 32) = GEMM rows [n][tap*32 + cin] in T (the
+// (32, 32, 3, 3) weight channels-last), 16-byte aligned; b1, b2: (32,) float32 or nullptr. Each
+// CTA lays them out in shared memory (b2 rounded to T) once, so a call launches nothing but this
+// kernel (the engines replay it in a CUDA graph).
 // 3 CTAs an SM (shared memory allows 3): at most 85 registers a thread (the listed pass took 86).
 template <typename T, bool kListed>  // T: __half or __nv_bfloat16
 __global__ void __launch_bounds__(kThreads, 3)
@@ -298,7 +297,7 @@ bool listed_x1() {
 
 template <typename T, bool kListed, typename Out>
 void launch_pass(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
-            const at::Tensor& w2, const std::optional<at::Tensor>& b2, at::Tensor& out) {
+                 const at::Tensor& w2, const std::optional<at::Tensor>& b2, at::Tensor& out) {
   const int H = static_cast<int>(bev.size(2)), W = static_cast<int>(bev.size(3));
   Geometry g{static_cast<int>(bev.size(0) * bev.size(1)), H, W, static_cast<int>(bev.size(4)),
              (W + kTile - 1) / kTile, (H + kTile - 1) / kTile};
