@@ -64,8 +64,9 @@ def test_fused_equals_the_two_layers(dtype):
     (1, 1, 33, 17, 0.0, True),    # nothing set: no pixel listed
 ])
 def test_listed_x1_equals_the_dense_pass(monkeypatch, dtype, b, t, h, w, density, bias):
-    """$PRIORMOTION_STEM_X1=listed sums only the pixels with a set voxel around them and copies
-    relu(b1) to the rest: the same sums in the same order, so the same bits as the dense pass."""
+    """The listed pass (the default; $PRIORMOTION_STEM_X1=dense turns it off) sums only the pixels
+    with a set voxel around them and copies relu(b1) to the rest: the same sums in the same order,
+    so the same bits as the dense pass."""
     bev, w1, b1, w2, b2 = (x.cuda() for x in _case(b, t, h, w, 13, 32, 32, density, seed=7))
     if not bias:
         b1 = b2 = None

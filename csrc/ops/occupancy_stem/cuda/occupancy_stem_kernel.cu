@@ -8,12 +8,12 @@
 //   2. x1 = conv_pre_1 on the (16+2)^2 halo pixels, exactly as occupancy_conv (bias, then the set
 //      voxels' weights tap-major and bin-ascending, fp32, ReLU, one rounding to T), zero outside
 //      the image (conv_pre_2's padding), into shared memory [pixel][32 + 8] (the +8: the 8 rows an
-//      ldmatrix reads fall in distinct banks). With kListed ($PRIORMOTION_STEM_X1=listed) a first
-//      pass ORs each pixel's 9 cell masks: a pixel with no set voxel around it (~75% of a LiDAR frame's) is
-//      relu(b1) rounded, copied from a row staged once, and only the others are listed and
-//      summed, so a warp's 8 pixels of a sum are all occupied ones (without the list, every pixel
-//      took 4 items of 9 mask loads and a warp ran as long as its densest pixel). The same sums
-//      in the same order either way: the same bits;
+//      ldmatrix reads fall in distinct banks). With kListed (the default; $PRIORMOTION_STEM_X1=dense
+//      turns it off) a first pass ORs each pixel's 9 cell masks: a pixel with no set voxel around
+//      it (~75% of a LiDAR frame's) is relu(b1) rounded, copied from a row staged once, and only
+//      the others are listed and summed, so a warp's 8 pixels of a sum are all occupied ones
+//      (without the list, every pixel took 4 items of 9 mask loads and a warp ran as long as its
+//      densest pixel). The same sums in the same order either way: the same bits;
 //   3. conv_pre_2 as an implicit GEMM on tensor cores: each warp owns 2 tile rows (M = 32 pixels)
 //      x 32 channels, K = 9 taps x 32 channels in 18 steps of mma.m16n8k16 (fp32 accumulators);
 //      the A rows of a tap are the halo pixels shifted by it (ldmatrix), B is w2 as [n][k] rows;
@@ -288,11 +288,12 @@ bool fused_applies(const at::Tensor& bev, const at::Tensor& w1, const at::Tensor
 }
 
 
-// $PRIORMOTION_STEM_X1 (read at each launch, so a graph keeps the pass it captured): "listed" sums
-// only the pixels with a set voxel around them (kListed); anything else, the dense pass.
+// $PRIORMOTION_STEM_X1 (read at each launch, so a graph keeps the pass it captured): the listed pass
+// (kListed: sums only the pixels with a set voxel around them) unless it is "dense". Listed is the
+// default since session 19: the same bits, ~5% faster on an H100, memcheck and racecheck clean.
 bool listed_x1() {
   const char* v = std::getenv("PRIORMOTION_STEM_X1");
-  return v != nullptr && std::strcmp(v, "listed") == 0;
+  return v == nullptr || std::strcmp(v, "dense") != 0;
 }
 
 template <typename T, bool kListed, typename Out>
