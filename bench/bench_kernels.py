@@ -24,6 +24,9 @@ Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attent
                       + the library conv)
   fsd_decode          PriorMotion's 20 FSD steps over one base, (1, 20, 512, 65, 65) corners ->
                       (1, 20, 2, 256, 256) ("per_step": 20 one-step calls + a stack)
+  attention_mlp_tsa,  the tail of a TSA / Swin block (proj, residual, LayerNorm, fc1, GELU, fc2,
+  attention_mlp_swin  residual; record name attention_mlp): 81920 x 64 rows, hidden 128 / 4096 x
+                      64, hidden 256
 Implementations: ours (the native op; "unavailable" where this build has no kernel for the
 device), torch_eager (the plain PyTorch reference), torch_compile (of the reference: max-autotune
 on CUDA, Inductor freezing on CPU; compile time excluded, in the note), sdpa_<backend> (attention,

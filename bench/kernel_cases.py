@@ -25,7 +25,8 @@ from priormotion_rt import kernel_report as KR  # noqa: E402
 from priormotion_rt.benchmark import summarize  # noqa: E402
 from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
-from priormotion_rt.ops import (fsd_corner_decode, fsd_corner_decode_reference, fsd_corner_weight,  # noqa: E402
+from priormotion_rt.ops import (attention_mlp, attention_mlp_reference,  # noqa: E402
+                                fsd_corner_decode, fsd_corner_decode_reference, fsd_corner_weight,
                                 fsd_decode, fsd_decode_reference, layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
                                 lstm_final_state, lstm_final_state_reference, occupancy_conv,
                                 occupancy_stem,
@@ -45,7 +46,8 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "pca": "window_attention.pca", "sgru_step": "sgru_step", "sgru_rollout": "sgru_rollout",
          "upsample_concat": "upsample_concat", "motion_postprocess": "motion_postprocess",
          "motion_outputs": "motion_outputs",
-         "layer_norm_rows": "layer_norm_rows", "lstm_final_state": "lstm_final_state",
+         "layer_norm_rows": "layer_norm_rows", "attention_mlp_tsa": "attention_mlp",
+         "attention_mlp_swin": "attention_mlp", "lstm_final_state": "lstm_final_state",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
          "motion_heads": "motion_heads", "fsd_decode": "fsd_decode",
          "fsd_corner_decode": "fsd_corner_decode"}
@@ -412,6 +414,44 @@ def build_layer_norm_rows(dtype: str, dev: torch.device) -> Case:
                 tol=1e-5 if dtype == "fp32" else 1e-2)
 
 
+# (N rows, C, hidden H) of PriorMotion's block tails at batch 1: TSA over 64 x 64 positions x 20
+# steps, each Swin (SSA) block over the 64 x 64 positions
+ATTENTION_MLP_SHAPES = {"attention_mlp_tsa": ("TSA", 4096 * 20, 64, 128),
+                        "attention_mlp_swin": ("Swin (SSA) block", 4096, 64, 256)}
+
+
+def attention_mlp_cost(n: int, c: int, h: int, elem: int) -> tuple[int, int]:
+    """Reads x and attn and writes out once ((N, C) each), reads the weights and biases once (all in
+    the dtype); 2 flops a multiply-add of the three GEMMs (proj C x C, fc1 C x H, fc2 H x C)."""
+    weights = c * c + c + 2 * c + h * c + h + c * h + c
+    return (3 * n * c + weights) * elem, 2 * n * (c * c + 2 * c * h)
+
+
+def build_attention_mlp(key: str, dtype: str, dev: torch.device) -> Case:
+    """The tail of PriorMotion's TSA / Swin blocks after the attention core: proj + residual +
+    LayerNorm + fc1 + GELU + fc2 + residual over (N, C = 64) rows, the weights in the dtype."""
+    block, n, c, h = ATTENTION_MLP_SHAPES[key]
+    dt = DTYPES[dtype]
+    g = torch.Generator().manual_seed(12)
+
+    def r(*shape, scale=1.0, shift=0.0):
+        return (torch.randn(*shape, generator=g) * scale + shift).to(dev, dt)
+
+    x, attn = r(n, c), r(n, c)
+    weights = (r(c, c, scale=c ** -0.5), r(c, scale=0.1), r(c, scale=0.1, shift=1.0),
+               r(c, scale=0.1), r(h, c, scale=c ** -0.5), r(h, scale=0.1), r(c, h, scale=h ** -0.5),
+               r(c, scale=0.1))
+
+    def ours():
+        _need_kernel("attention_mlp", dev)
+        return lambda: attention_mlp(x, attn, *weights, 1e-5, backend="native")
+
+    nbytes, flops = attention_mlp_cost(n, c, h, _elem(dtype))
+    return Case(key, f"{block} tokens {n} x {c}, hidden {h}", nbytes, flops,
+                (attention_mlp_reference, (x, attn, *weights, 1e-5)), {"ours": ours},
+                tol={"fp32": 1e-4, "fp16": 2e-2, "bf16": 1e-1}[dtype])
+
+
 def build_lstm_final_state(dtype: str, dev: torch.device) -> Case:
     """PriorMotion's instance LSTM at batch 1: 64 instances x 20 steps, 15 inputs, 64 hidden;
     against the reference's step loop and torch's own nn.LSTM (cuDNN on CUDA, oneDNN on the CPU)."""
@@ -555,4 +595,6 @@ def build_motion_heads(dtype: str, dev: torch.device) -> Case:
 def build(key: str, dtype: str, dev: torch.device) -> Case:
     if key in ("tsa", "ssa_shift0", "ssa_shift4", "pca"):
         return build_attention(key, dtype, dev)
+    if key in ATTENTION_MLP_SHAPES:
+        return build_attention_mlp(key, dtype, dev)
     return globals()[f"build_{key}"](dtype, dev)

@@ -432,6 +432,31 @@ def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, mon
     assert err <= 2 * err_split + 1e-6, (err, err_split)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "bf16"])
+def test_cuda_attention_mlp_is_as_exact_as_atens_ops(model, path, precision, monkeypatch):
+    """Each attention block's tail as one attention_mlp launch (the default on CUDA fp16/bf16)
+    against the ATen ops it replaces ($PRIORMOTION_ATTENTION_MLP=0), in a graph-captured batch-2
+    frame: every output within the tolerance table, and within twice the ATen route's error of
+    the float64 reference (plus a floor of half the table's); the report names the route."""
+    bev = _bev(2, seed=35)
+    ref = _reference(model, bev)
+    tols = _tolerances(model, bev, ref, precision, "cuda")
+
+    def frame(mode):
+        monkeypatch.setenv("PRIORMOTION_ATTENTION_MLP", mode)
+        eng = _engine(path, precision, "cuda")
+        with torch.inference_mode():
+            return [t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())
+
+    (aten, rep_aten), (fused, rep) = frame("0"), frame("1")
+    assert "attention_mlp" in rep and "attention_mlp" not in rep_aten
+    _check_frame(fused, ref, tols, exact_mask=False)
+    for i, tol in zip((2, 3, 4), tols):
+        err_aten, err = ((f[i].double() - ref[i]).abs().max().item() for f in (aten, fused))
+        assert err <= 2 * err_aten + tol / 2, (i, err, err_aten)
+
+
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
     """The local motion encoder's two forms (CUDA's time-folded 2-D convs with time-banded
     weights, the CPU's Conv3d) compute the same function; forced here on the CPU. The local branch

@@ -75,6 +75,25 @@ def test_case_dtypes():
     assert "voxel_cells" in K.CASES and K.NAMES["voxel_cells"] == "voxel_cells"
 
 
+def test_attention_mlp_cases():
+    """attention_mlp's benchmark: one record name (the op's) over PriorMotion's TSA and Swin
+    shapes, both selected by `--ops attention_mlp`; x + attn read, out written, the weights read
+    once; 2 flops a multiply-add of the three GEMMs."""
+    from priormotion_rt.benchmark import load_bench
+    K = load_bench("kernel_cases")
+    B = load_bench("bench_kernels")
+    keys = ("attention_mlp_tsa", "attention_mlp_swin")
+    assert all(K.NAMES[k] == "attention_mlp" for k in keys)
+    assert B.select("attention_mlp") == list(keys)
+    assert K.impl_names("attention_mlp_tsa") == ("ours", "torch_eager", "torch_compile")
+    assert K.ATTENTION_MLP_SHAPES["attention_mlp_tsa"][1:] == (81920, 64, 128)
+    assert K.ATTENTION_MLP_SHAPES["attention_mlp_swin"][1:] == (4096, 64, 256)
+    weights = 64 * 64 + 64 + 2 * 64 + 2 * 128 * 64 + 128 + 64
+    assert K.attention_mlp_cost(81920, 64, 128, 2) == ((3 * 81920 * 64 + weights) * 2,
+                                                       2 * 81920 * (64 * 64 + 2 * 64 * 128))
+    assert K.attention_mlp_cost(4096, 64, 256, 4)[1] == 2 * 4096 * (64 * 64 + 2 * 64 * 256)
+
+
 def test_floor():
     assert KR.floor_ms(3_350_000, 0, "fp16", H100) == (pytest.approx(1e-3), "memory")
     assert KR.floor_ms(1000, 989 * 10 ** 9, "bf16", H100) == (pytest.approx(1.0), "compute")

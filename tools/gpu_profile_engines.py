@@ -46,6 +46,9 @@ def main() -> None:
     ap.add_argument("--top", type=int, default=25)
     ap.add_argument("--models", default="priormotion,motionnet")
     ap.add_argument("--ops", type=int, default=0, help="also list the top N operators by shape")
+    ap.add_argument("--graph-sequence", action="store_true",
+                    help="also trace one graph replay: every kernel with its stream, start and the "
+                         "time no stream had a kernel running (the graph's own gaps)")
     ap.add_argument("--sequence", action="store_true",
                     help="also list every GPU activity of the frame in launch order (which layer is which)")
     a = ap.parse_args()
@@ -83,6 +86,50 @@ def main() -> None:
                     print(f"{s0 - t0:9.1f} {d:7.1f}  {k[:120]}")
             if a.ops:
                 print_ops(eager, bev, a.ops)
+            if a.graph_sequence:
+                print_graph_sequence(graphed, bev)
+
+
+def print_graph_sequence(graphed, bev) -> None:
+    """One graph replay under CUPTI, which records the kernels inside a graph one by one: start,
+    duration and stream of each, and where the GPU had no kernel running. The replay's span minus
+    its busy time is what the dependencies and the graph's launch latency cost; the per-stream
+    busy times say which branch is the long one."""
+    import json
+    import tempfile
+    for _ in range(3):
+        graphed.run_frame(bev, False)
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        graphed.run_frame(bev, False)
+        torch.cuda.synchronize()
+    with tempfile.NamedTemporaryFile(suffix=".json") as f:
+        prof.export_chrome_trace(f.name)
+        trace = json.load(open(f.name))
+    ev = sorted((e["ts"], e.get("dur", 0.0), e.get("args", {}).get("stream", -1), e["name"])
+                for e in trace.get("traceEvents", [])
+                if e.get("ph") == "X" and e.get("cat") in ("kernel", "gpu_memset", "gpu_memcpy"))
+    if not ev:
+        print("\ngraph sequence: CUPTI recorded no kernels inside the replay")
+        return
+    t0, t1 = ev[0][0], max(s + d for s, d, _, _ in ev)
+    busy, end = 0.0, t0
+    for s0, d, _, _ in ev:  # the union of the kernels' intervals
+        busy += max(0.0, s0 + d - max(s0, end))
+        end = max(end, s0 + d)
+    per = collections.defaultdict(lambda: [0, 0.0])
+    for _, d, st, _ in ev:
+        per[st][0] += 1
+        per[st][1] += d
+    print(f"\n== graph replay: {len(ev)} activities over {t1 - t0:.1f} us, some kernel running "
+          f"{busy:.1f} us, none {t1 - t0 - busy:.1f} us")
+    print("  per stream: " + ", ".join(f"stream {k}: {c} kernels {d:.1f} us" for k, (c, d) in sorted(per.items())))
+    print(f"{'start us':>9} {'us':>7} {'idle':>6} {'stream':>6}  kernel (replay order)")
+    end = t0
+    for s0, d, st, k in ev:
+        idle = max(0.0, s0 - end)
+        end = max(end, s0 + d)
+        print(f"{s0 - t0:9.1f} {d:7.1f} {idle:6.1f} {st:6}  {k[:110]}")
 
 
 def print_ops(eager, bev, top: int) -> None:

@@ -55,6 +55,8 @@ class Linear {
   at::Tensor operator()(const at::Tensor& x, bool gelu = false,
                         const std::optional<at::Tensor>& add = {});
   bool onednn() const { return onednn_; }
+  const at::Tensor& weight() const { return weight_; }
+  const std::optional<at::Tensor>& bias() const { return bias_; }
 
  private:
   at::Tensor weight_;
@@ -106,6 +108,10 @@ class RVpE {
   bool m0_fused_ = false;  // M0 by cumulative_motion_cpu / _cuda, else ATen's cumsum + cast
   bool tsa_fused_ = false;  // motion tokens / time mean by engine/tsa_tokens.h (CPU)
   bool side_streams_ = false;  // CUDA: the vector and local branches beside the global one
+  // CUDA: each attention block's tail (proj, residual, LN2, MLP, residual) as one
+  // ops::attention_mlp launch where its kernel applies; $PRIORMOTION_ATTENTION_MLP=0 (read at
+  // construction) keeps the ATen ops, for measurements.
+  bool fused_mlp_ = false;
   at::Tensor tok_weight_, tok_bias_;  // motion tokens: Linear(2 -> D) and bias + time embedding
   AttentionBlock tsa_;
   Linear ssa_proj_;

@@ -30,6 +30,7 @@
 #include "engine/cumulative_motion.h"
 #include "engine/priormotion_parts.h"
 #include "engine/tsa_tokens.h"
+#include "ops/attention_mlp/attention_mlp.h"
 #include "ops/ops.h"
 
 namespace priormotion::engine::pm_detail {
@@ -87,6 +88,7 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
+  fused_mlp_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_ATTENTION_MLP", "0");
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
   tsa_fused_ = !env_is("PRIORMOTION_TSA_ATEN", "1") &&
@@ -211,8 +213,15 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
   return h.view({b, n_ins, h.size(1)});
 }
 
-// x + proj(attn) then + fc2(GELU(fc1(LN2(.)))): both residual adds fused into the linears.
+// x + proj(attn) then + fc2(GELU(fc1(LN2(.)))). CUDA fp16/bf16 at the kernel's shapes: one
+// attention_mlp launch (the rows stay in registers from attn to the output); otherwise the linears
+// with both residual adds fused into them (oneDNN post-ops on the CPU).
 at::Tensor RVpE::attention_mlp(AttentionBlock& blk, const at::Tensor& x2, const at::Tensor& attn) {
+  if (fused_mlp_ && blk.proj.bias() && blk.fc1.bias() && blk.fc2.bias() &&
+      attention_mlp_detail::kernel_applies(t_.dtype, x2.size(1), blk.fc1.weight().size(0)))
+    return ops::attention_mlp(x2, attn, blk.proj.weight(), *blk.proj.bias(), blk.norm2.weight,
+                              blk.norm2.bias, blk.fc1.weight(), *blk.fc1.bias(), blk.fc2.weight(),
+                              *blk.fc2.bias(), 1e-5);
   at::Tensor y = blk.proj(attn, false, x2);
   return blk.fc2(blk.fc1(blk.norm2(y), true), false, y);
 }
@@ -337,6 +346,11 @@ std::vector<std::string> RVpE::describe() const {
                           : "at::linear + add, at::mean"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
+  if (fused_mlp_ && attention_mlp_detail::kernel_applies(t_.dtype, cfg_.pattern_channels,
+                                                         cfg_.tsa_mlp_hidden))
+    r.push_back("RVpE attention block tails (proj + residual + LN2 + MLP + residual): one "
+                "priormotion::attention_mlp launch each (TSA; the Swin blocks where their hidden "
+                "width fits the kernel too)");
   if (side_streams_)
     r.push_back("RVpE branches: the vector prior (instances, LSTM, PCA) and the local branch each "
                 "on a side stream beside the global one (TSA, SSA), joined before the integration");

@@ -144,6 +144,16 @@ at::Tensor phase_shuffle(const at::Tensor& corners, int64_t scale);
 at::Tensor layer_norm_rows(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias,
                            double eps);
 
+// The tail of a pre-norm transformer block: y = x + linear(attn, proj), out = y +
+// linear(GELU(linear(LayerNorm(y), fc1)), fc2), each step rounded to x's dtype (the LayerNorm in
+// float32, rounded once; exact GELU). x, attn (N, C); proj_weight (C, C), fc1_weight (H, C),
+// fc2_weight (C, H), biases and the LayerNorm's weight and bias 1-D; all in x's dtype -> (N, C).
+at::Tensor attention_mlp(const at::Tensor& x, const at::Tensor& attn, const at::Tensor& proj_weight,
+                         const at::Tensor& proj_bias, const at::Tensor& norm_weight,
+                         const at::Tensor& norm_bias, const at::Tensor& fc1_weight,
+                         const at::Tensor& fc1_bias, const at::Tensor& fc2_weight,
+                         const at::Tensor& fc2_bias, double eps);
+
 // One nn.LSTM layer (gates i, f, g, o; zero initial state) over T steps, float32: x (N, T, I),
 // w_ih (4H, I), w_hh (4H, H), b_ih and b_hh (4H,) -> the last (h, c), each (N, H).
 std::tuple<at::Tensor, at::Tensor> lstm_final_state(const at::Tensor& x, const at::Tensor& w_ih,
