@@ -27,6 +27,9 @@ Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attent
   attention_mlp_tsa,  the tail of a TSA / Swin block (proj, residual, LayerNorm, fc1, GELU, fc2,
   attention_mlp_swin  residual; record name attention_mlp): 81920 x 64 rows, hidden 128 / 4096 x
                       64, hidden 256
+  stable_topk_b1,     PriorMotion's instance selection (record name stable_topk; fp32 only): the
+  stable_topk_b8      64 largest of 4096 peak keys a row, ties by the lower index, B = 1 / 8
+                      (eager: the engine's stable sort of -x, slice and gather on the device)
 Implementations: ours (the native op; "unavailable" where this build has no kernel for the
 device), torch_eager (the plain PyTorch reference), torch_compile (of the reference: max-autotune
 on CUDA, Inductor freezing on CPU; compile time excluded, in the note), sdpa_<backend> (attention,

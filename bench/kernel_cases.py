@@ -32,7 +32,7 @@ from priormotion_rt.ops import (attention_mlp, attention_mlp_reference,  # noqa:
                                 occupancy_stem,
                                 motion_outputs, motion_outputs_reference,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
-                                sgru_forward, sgru_step, sgru_z_terms, upsample_concat,
+                                sgru_forward, sgru_step, sgru_z_terms, stable_topk, upsample_concat,
                                 upsample_concat_reference, voxel_cells, voxel_cells_reference,
                                 voxel_scatter, voxel_scatter_reference)
 from priormotion_rt.ops.voxel_scatter import output_shape  # noqa: E402
@@ -50,9 +50,11 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "attention_mlp_swin": "attention_mlp", "lstm_final_state": "lstm_final_state",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
          "motion_heads": "motion_heads", "fsd_decode": "fsd_decode",
-         "fsd_corner_decode": "fsd_corner_decode"}
+         "fsd_corner_decode": "fsd_corner_decode", "stable_topk_b1": "stable_topk",
+         "stable_topk_b8": "stable_topk"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",),  # ops with fewer dtypes than the suite's
+               "stable_topk_b1": ("fp32",), "stable_topk_b8": ("fp32",),
                "voxel_cells": tuple(INDEX_DTYPES)}  # ops whose dtype is an index dtype
 SDPA = ("sdpa_flash", "sdpa_efficient", "sdpa_cudnn", "sdpa_math")  # the backends issue 5 names
 
@@ -452,6 +454,47 @@ def build_attention_mlp(key: str, dtype: str, dev: torch.device) -> Case:
                 tol={"fp32": 1e-4, "fp16": 2e-2, "bf16": 1e-1}[dtype])
 
 
+# (B rows, N values, k) of PriorMotion's instance selection: the 64 best peak keys of the 64 x 64
+# pattern cells a sample, at batch 1 and 8
+STABLE_TOPK_SHAPES = {"stable_topk_b1": (1, 4096, 64), "stable_topk_b8": (8, 4096, 64)}
+
+
+def stable_topk_cost(b: int, n: int, k: int) -> tuple[int, int]:
+    """Reads x (B, N) float32 once, writes values (B, k) float32 and indices (B, k) int64; no
+    FLOPs (comparisons only)."""
+    return b * n * 4 + b * k * (4 + 8), 0
+
+
+def stable_topk_eager(x: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The composite as the engine ran it (models/rvpe.py select_instances), on x's device: a
+    stable sort of all of -x, the first k indices, a gather."""
+    idx = torch.sort(-x, dim=1, stable=True).indices[:, :k]
+    return x.gather(1, idx), idx
+
+
+def build_stable_topk(key: str, dtype: str, dev: torch.device) -> Case:
+    """PriorMotion's instance selection: the k = 64 largest of each row's 4,096 keys (the peak
+    scores of a random 64 x 64 score map in [0, 1), every other cell -1, as select_instances keys
+    them), descending, ties by the lower index. float32 only."""
+    import torch.nn.functional as F
+    if dtype != "fp32":
+        raise Unavailable("stable_topk is float32 only")
+    b, n, k = STABLE_TOPK_SHAPES[key]
+    side = math.isqrt(n)
+    g = torch.Generator().manual_seed(13)
+    score = torch.rand(b, side, side, generator=g)
+    peak = score == F.max_pool2d(score[:, None], 3, stride=1, padding=1)[:, 0]
+    x = torch.where(peak, score, torch.full_like(score, -1.0)).reshape(b, n).to(dev)
+
+    def ours():
+        _need_kernel("stable_topk", dev)
+        return lambda: stable_topk(x, k, backend="native")
+
+    nbytes, flops = stable_topk_cost(b, n, k)
+    return Case(key, f"B={b}: top {k} of {n} peak keys ({int(peak.sum())} peaks)", nbytes, flops,
+                (stable_topk_eager, (x, k)), {"ours": ours})
+
+
 def build_lstm_final_state(dtype: str, dev: torch.device) -> Case:
     """PriorMotion's instance LSTM at batch 1: 64 instances x 20 steps, 15 inputs, 64 hidden;
     against the reference's step loop and torch's own nn.LSTM (cuDNN on CUDA, oneDNN on the CPU)."""
@@ -597,4 +640,6 @@ def build(key: str, dtype: str, dev: torch.device) -> Case:
         return build_attention(key, dtype, dev)
     if key in ATTENTION_MLP_SHAPES:
         return build_attention_mlp(key, dtype, dev)
+    if key in STABLE_TOPK_SHAPES:
+        return build_stable_topk(key, dtype, dev)
     return globals()[f"build_{key}"](dtype, dev)

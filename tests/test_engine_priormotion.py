@@ -339,6 +339,26 @@ def test_side_streams_change_no_bit(path, device, precision, cuda_graph, monkeyp
         assert_frames_repeat(side, bev, serial.run_frame(bev), device)
 
 
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+def test_instance_topk_changes_no_bit(path, device, precision, monkeypatch):
+    """The instances' top-k by priormotion::stable_topk ($PRIORMOTION_TOPK_ATEN=0) against ATen's
+    stable sort of every cell (the default): the same cells, so the same frames bit for bit, on a
+    LiDAR-like grid and on an empty one (every cell a tied zero-score peak: the first 64 cells by
+    index); the report names the route."""
+    if device == "cpu" and precision == "fp16":
+        pytest.skip("fp16 engines are CUDA-only here")
+    for bev in (_bev(2, seed=36), torch.zeros(1, 5, 64, 64, 13, dtype=torch.bool)):
+        monkeypatch.delenv("PRIORMOTION_TOPK_ATEN", raising=False)
+        aten = _engine(path, precision, device)
+        monkeypatch.setenv("PRIORMOTION_TOPK_ATEN", "0")
+        ours = _engine(path, precision, device)
+        assert "stable_topk" in "\n".join(ours.report())
+        assert "stable_topk" not in "\n".join(aten.report())
+        with torch.inference_mode():
+            assert_frames_repeat(ours, bev, aten.run_frame(bev), device, runs=2)
+
+
 @pytest.mark.cuda
 def test_cuda_frame_runs_on_the_callers_stream(path):
     eng = _engine(path, "fp16", "cuda")

@@ -94,6 +94,37 @@ def test_attention_mlp_cases():
     assert K.attention_mlp_cost(4096, 64, 256, 4)[1] == 2 * 4096 * (64 * 64 + 2 * 64 * 256)
 
 
+def test_stable_topk_cases():
+    """stable_topk's benchmark: one record name (the op's) over PriorMotion's instance selection at
+    batch 1 and 8, both selected by `--ops stable_topk`, float32 only; x read, values (float32) and
+    indices (int64) written, no FLOPs. The eager baseline (the engine's stable sort of -x on the
+    device) is the reference's order on the case's own keys."""
+    from priormotion_rt.benchmark import load_bench
+    from priormotion_rt.ops import stable_topk_reference
+    K = load_bench("kernel_cases")
+    B = load_bench("bench_kernels")
+    keys = ("stable_topk_b1", "stable_topk_b8")
+    assert all(K.NAMES[k] == "stable_topk" for k in keys)
+    assert B.select("stable_topk") == list(keys)
+    assert K.impl_names("stable_topk_b1") == ("ours", "torch_eager", "torch_compile")
+    assert K.STABLE_TOPK_SHAPES == {"stable_topk_b1": (1, 4096, 64),
+                                    "stable_topk_b8": (8, 4096, 64)}
+    assert K.case_dtypes("stable_topk_b8", ("fp16", "bf16", "fp32")) == ("fp32",)
+    assert K.case_dtypes("stable_topk_b1", ("fp16", "bf16")) == ()
+    assert K.stable_topk_cost(8, 4096, 64) == (8 * 4096 * 4 + 8 * 64 * (4 + 8), 0)
+    case = K.build("stable_topk_b8", "fp32", torch.device("cpu"))
+    assert case.name == "stable_topk" and case.tol == 0.0
+    assert (case.nbytes, case.flops) == K.stable_topk_cost(8, 4096, 64)
+    fn, (x, k) = case.ref
+    assert x.shape == (8, 4096) and x.dtype == torch.float32 and k == 64
+    assert (x == -1).sum() > 8 * 4096 // 2  # mostly non-peak cells: ties at -1
+    values, indices = fn(x, k)
+    want = stable_topk_reference(x, k)
+    assert torch.equal(indices, want[1]) and torch.equal(values, want[0])
+    with pytest.raises(K.Unavailable, match="float32 only"):
+        K.build("stable_topk_b1", "fp16", torch.device("cpu"))
+
+
 def test_floor():
     assert KR.floor_ms(3_350_000, 0, "fp16", H100) == (pytest.approx(1e-3), "memory")
     assert KR.floor_ms(1000, 989 * 10 ** 9, "bf16", H100) == (pytest.approx(1.0), "compute")

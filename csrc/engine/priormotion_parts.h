@@ -112,6 +112,7 @@ class RVpE {
   // ops::attention_mlp launch where its kernel applies; $PRIORMOTION_ATTENTION_MLP=0 (read at
   // construction) keeps the ATen ops, for measurements.
   bool fused_mlp_ = false;
+  bool topk_aten_ = true;  // the instances' top-k by ATen's stable sort (unless $PRIORMOTION_TOPK_ATEN=0)
   at::Tensor tok_weight_, tok_bias_;  // motion tokens: Linear(2 -> D) and bias + time embedding
   AttentionBlock tsa_;
   Linear ssa_proj_;

@@ -88,6 +88,11 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
+  // The instances' top-k: ATen's stable sort of every cell, or with $PRIORMOTION_TOPK_ATEN=0 (read
+  // at construction) priormotion::stable_topk (CUDA: one bitonic-sort launch a sample; the same
+  // cells, so the same bits). Opt-in until racecheck has finished over its kernel and its gain in
+  // the frame is measured (session 19: CUDA tests and memcheck pass on an H100).
+  topk_aten_ = !env_is("PRIORMOTION_TOPK_ATEN", "0");
   fused_mlp_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_ATTENTION_MLP", "0");
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
@@ -167,10 +172,15 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
   // select_instances: a peak equals the max of its 3x3 neighbourhood (plateaus keep all cells).
   at::Tensor peak = score == at::max_pool2d(score.unsqueeze(1), {3, 3}, {1, 1}, {1, 1}).squeeze(1);
   at::Tensor key = at::where(peak, score, -1.0).reshape({b, cells});
-  at::Tensor order = std::get<1>(at::sort(-key, /*stable=*/true, 1, false));
   const int64_t n = std::min(n_ins, cells);
-  at::Tensor index = order.slice(1, 0, n);
-  valid = key.gather(1, index) >= cfg_.instance_threshold;
+  at::Tensor index, top;  // (B, n) the best keys' cells and the keys
+  if (topk_aten_) {
+    index = std::get<1>(at::sort(-key, /*stable=*/true, 1, false)).slice(1, 0, n);
+    top = key.gather(1, index);
+  } else {  // the same cells (the keys hold no -0.0): one launch on CUDA, not a sort of every cell
+    std::tie(top, index) = ops::stable_topk(key, n);
+  }
+  valid = top >= cfg_.instance_threshold;
   if (n < n_ins) {  // tiny grids: invalid entries pointing at cell 0
     index = at::cat({index, at::zeros({b, n_ins - n}, index.options())}, 1);
     valid = at::cat({valid, at::zeros({b, n_ins - n}, valid.options())}, 1);
@@ -354,9 +364,10 @@ std::vector<std::string> RVpE::describe() const {
   if (side_streams_)
     r.push_back("RVpE branches: the vector prior (instances, LSTM, PCA) and the local branch each "
                 "on a side stream beside the global one (TSA, SSA), joined before the integration");
-  r.push_back("RVpE instances: float32 peak score + stable at::sort top-k (fixed size, no host "
-              "sync) + gathers; LSTM in float32: priormotion::lstm_final_state (CUDA: all steps in "
-              "one kernel; CPU: ATen's LSTM layer)");
+  r.push_back(std::string("RVpE instances: float32 peak score + ") +
+              (topk_aten_ ? "stable at::sort top-k" : "priormotion::stable_topk") +
+              " (fixed size, no host sync) + gathers; LSTM in float32: "
+              "priormotion::lstm_final_state (CUDA: all steps in one kernel; CPU: ATen's LSTM layer)");
   return r;
 }
 

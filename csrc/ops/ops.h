@@ -144,6 +144,11 @@ at::Tensor phase_shuffle(const at::Tensor& corners, int64_t scale);
 at::Tensor layer_norm_rows(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias,
                            double eps);
 
+// The k largest values of each row of x (B, N) float32 in descending order, ties by the lower
+// index first (the first k of a stable sort of -x; NaN last, -0.0 == +0.0) -> (values (B, k)
+// float32, indices (B, k) int64).
+std::tuple<at::Tensor, at::Tensor> stable_topk(const at::Tensor& x, int64_t k);
+
 // The tail of a pre-norm transformer block: y = x + linear(attn, proj), out = y +
 // linear(GELU(linear(LayerNorm(y), fc1)), fc2), each step rounded to x's dtype (the LayerNorm in
 // float32, rounded once; exact GELU). x, attn (N, C); proj_weight (C, C), fc1_weight (H, C),

@@ -15,6 +15,7 @@ from .occupancy_stem import occupancy_stem, occupancy_stem_reference
 from .phase_shuffle import phase_shuffle, phase_shuffle_reference
 from .sgru_step import (sgru_forward, sgru_rollout, sgru_rollout_reference, sgru_step,
                         sgru_step_reference, sgru_z_terms)
+from .stable_topk import stable_topk, stable_topk_reference
 from .upsample_concat import upsample_concat, upsample_concat_reference
 from .window_attention import window_attention_pca, window_attention_ssa, window_attention_tsa
 from .voxel_cells import voxel_cells, voxel_cells_reference
@@ -32,4 +33,5 @@ __all__ = ["motion_heads", "motion_heads_reference", "motion_outputs", "motion_o
            "phase_shuffle_reference",
            "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",
            "lstm_final_state", "lstm_final_state_reference", "voxel_cells",
-           "voxel_cells_reference", "attention_mlp", "attention_mlp_reference"]
+           "voxel_cells_reference", "attention_mlp", "attention_mlp_reference", "stable_topk",
+           "stable_topk_reference"]

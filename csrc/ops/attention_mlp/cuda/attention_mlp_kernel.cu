@@ -85,6 +85,20 @@ __device__ __forceinline__ void stage_rows(T* dst, int stride, const T* src, int
   }
 }
 
+// acc (16 x 8, fp32) += A (16 rows x 64 k, four k-steps of fragments) x B, whose 8 columns are the
+// rows `b` .. b + 7 (64 k-values each, `stride` elements apart) of a [n][k] weight in shared memory.
+template <typename T>
+__device__ __forceinline__ void mma_k64(float (&acc)[4], const uint32_t (&a)[4][4], const T* b, int stride) {
+  const int lane = threadIdx.x & 31;
+#pragma unroll
+  for (int kp = 0; kp < 2; ++kp) {  // one ldmatrix.x4: B of k-steps 2kp and 2kp + 1
+    uint32_t f[4];
+    ldmatrix_x4(f, b + (lane & 7) * stride + 32 * kp + 8 * (lane >> 3));
+    mma_16816<T>(acc, a[2 * kp], f[0], f[1]);
+    mma_16816<T>(acc, a[2 * kp + 1], f[2], f[3]);
+  }
+}
+
 template <typename T>
 __global__ void __launch_bounds__(kThreads, 2)
     attention_mlp_kernel(const T* __restrict__ x, const T* __restrict__ attn, const T* __restrict__ pw,
@@ -117,9 +131,8 @@ __global__ void __launch_bounds__(kThreads, 2)
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, q = lane & 3;
   T* s_a = reinterpret_cast<T*>(smem + L.tiles) + warp * 2 * kRows * kS;
   T* s_x = s_a + kRows * kS;
-  // ldmatrix addresses: lane l names row (l & 7) of matrix (l >> 3).
-  const int a_row = (lane & 7) + 8 * ((lane >> 3) & 1), a_col = 8 * (lane >> 4);  // A: 16 x 16
-  const int b_row = lane & 7, b_col = 8 * (lane >> 3);                             // B: 8 n x 32 k
+  // A's ldmatrix address: lane l names row (l & 7) of matrix (l >> 3) of a 16 x 16 k-step.
+  const int a_row = (lane & 7) + 8 * ((lane >> 3) & 1), a_col = 8 * (lane >> 4);
   const float inv_c = 1.0f / kC;
   const int64_t tiles = (rows + kRows - 1) / kRows;
   for (int64_t tile = int64_t(blockIdx.x) * kWarps + warp; tile < tiles; tile += int64_t(gridDim.x) * kWarps) {
@@ -146,13 +159,7 @@ __global__ void __launch_bounds__(kThreads, 2)
 #pragma unroll
     for (int n = 0; n < 8; ++n) {
       float acc[4] = {0.0f, 0.0f, 0.0f, 0.0f};
-#pragma unroll
-      for (int kp = 0; kp < 2; ++kp) {
-        uint32_t b[4];
-        ldmatrix_x4(b, s_wp + (8 * n + b_row) * kS + 32 * kp + b_col);
-        mma_16816<T>(acc, a[2 * kp], b[0], b[1]);
-        mma_16816<T>(acc, a[2 * kp + 1], b[2], b[3]);
-      }
+      mma_k64<T>(acc, a, s_wp + 8 * n * kS, kS);
       const int col = 8 * n + 2 * q;
       const float2 x0 = unpack2<T>(*reinterpret_cast<const uint32_t*>(s_x + g * kS + col));
       const float2 x1 = unpack2<T>(*reinterpret_cast<const uint32_t*>(s_x + (g + 8) * kS + col));
@@ -211,13 +218,7 @@ __global__ void __launch_bounds__(kThreads, 2)
 #pragma unroll
       for (int n = 0; n < 8; ++n) {
         float acc[4] = {0.0f, 0.0f, 0.0f, 0.0f};
-#pragma unroll
-        for (int kp = 0; kp < 2; ++kp) {
-          uint32_t b[4];
-          ldmatrix_x4(b, s_w1 + (hc + 8 * n + b_row) * kS + 32 * kp + b_col);
-          mma_16816<T>(acc, an[2 * kp], b[0], b[1]);
-          mma_16816<T>(acc, an[2 * kp + 1], b[2], b[3]);
-        }
+        mma_k64<T>(acc, an, s_w1 + (hc + 8 * n) * kS, kS);
         const int col = hc + 8 * n + 2 * q;
         const int kk = n >> 1, h = n & 1;
         ag[kk][2 * h] = pack2<T>(gelu_erf(rounded(acc[0] + s_b1[col], T{})),
@@ -226,15 +227,7 @@ __global__ void __launch_bounds__(kThreads, 2)
                                      gelu_erf(rounded(acc[3] + s_b1[col + 1], T{})));
       }
 #pragma unroll
-      for (int n = 0; n < 8; ++n) {
-#pragma unroll
-        for (int kp = 0; kp < 2; ++kp) {
-          uint32_t b[4];
-          ldmatrix_x4(b, s_w2 + (8 * n + b_row) * H8 + hc + 32 * kp + b_col);
-          mma_16816<T>(o[n], ag[2 * kp], b[0], b[1]);
-          mma_16816<T>(o[n], ag[2 * kp + 1], b[2], b[3]);
-        }
-      }
+      for (int n = 0; n < 8; ++n) mma_k64<T>(o[n], ag, s_w2 + 8 * n * H8 + hc, H8);
     }
 
     // 5. out = y + round(fc2 + b), rounded; staged in s_x (this lane's x values are all read), then
