@@ -527,6 +527,36 @@ def test_m0_pass_equals_atens_cumsum(model, path, monkeypatch, device, precision
         assert torch.equal(a, b)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "bf16"])
+def test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops(model, path, precision, monkeypatch):
+    """The CUDA engine's token embedding + TSA's first LayerNorm in one pass
+    (engine/tsa_tokens_cuda.cu, PRIORMOTION_TSA_ATEN=0; opt-in until this test has run on a GPU)
+    against ATen's linear + add + layer_norm_rows (PRIORMOTION_TSA_ATEN=1, the CUDA default): fp32 frames agree to round-off; fp16/bf16 frames within the table and
+    within twice the ATen route's error of float64 (plus half the table's floor); the report
+    names the route."""
+    bev = _bev(2, seed=37)
+    ref = _reference(model, bev)
+
+    def frame(aten):
+        monkeypatch.setenv("PRIORMOTION_TSA_ATEN", aten)
+        eng = _engine(path, precision, "cuda")
+        with torch.inference_mode():
+            return [t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())
+
+    (aten, rep_aten), (ours, rep) = frame("1"), frame("0")
+    assert "one CUDA pass" in rep and "one CUDA pass" not in rep_aten
+    if precision == "fp32":
+        for a, b in zip(aten[2:], ours[2:]):
+            assert (a - b).abs().max() <= 1e-5 * a.abs().max(), (a - b).abs().max()
+        return
+    tols = _tolerances(model, bev, ref, precision, "cuda")
+    _check_frame(ours, ref, tols, exact_mask=False)
+    for i, tol in zip((2, 3, 4), tols):
+        err_aten, err = ((f[i].double() - ref[i]).abs().max().item() for f in (aten, ours))
+        assert err <= 2 * err_aten + tol / 2, (i, err, err_aten)
+
+
 def test_cpu_tsa_passes_agree_with_atens_ops(model, path, monkeypatch):
     """The CPU engine's token embedding and mean over time (engine/tsa_tokens.h: one pass each,
     float32 math rounded once) against ATen's linear + add and mean (PRIORMOTION_TSA_ATEN=1): fp32

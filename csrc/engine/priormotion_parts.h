@@ -107,6 +107,11 @@ class RVpE {
   bool lm_2d_ = false;  // the local motion convs in their time-folded 2-D form (CUDA)
   bool m0_fused_ = false;  // M0 by cumulative_motion_cpu / _cuda, else ATen's cumsum + cast
   bool tsa_fused_ = false;  // motion tokens / time mean by engine/tsa_tokens.h (CPU)
+  // CUDA, with $PRIORMOTION_TSA_ATEN=0: the motion tokens and TSA's first LayerNorm in one pass
+  // (engine/tsa_tokens.h: motion_tokens_ln_cuda) with these float32 copies of the parameters;
+  // otherwise ATen's linear + add and layer_norm_rows.
+  bool tsa_cuda_ = false;
+  at::Tensor tok_weight_t_f_, tok_bias_f_, tsa_ln1_w_f_, tsa_ln1_b_f_;
   bool side_streams_ = false;  // CUDA: the vector and local branches beside the global one
   // CUDA: each attention block's tail (proj, residual, LN2, MLP, residual) as one
   // ops::attention_mlp launch where its kernel applies; $PRIORMOTION_ATTENTION_MLP=0 (read at

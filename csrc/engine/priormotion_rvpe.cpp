@@ -126,6 +126,18 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
                w.f64(p + "motion_tokens.time_embedding", {tf, d}))
                   .to(t.device, t.dtype);
   tsa_ = AttentionBlock(w, p + "tsa", d, cfg.tsa_mlp_hidden, t);
+  // Opt-in ($PRIORMOTION_TSA_ATEN=0) until its CUDA test and compute-sanitizer have run on a GPU
+  // (written in session 19, compile-checked only).
+#if PRIORMOTION_WITH_CUDA
+  tsa_cuda_ = env_is("PRIORMOTION_TSA_ATEN", "0") && cuda_built() &&
+              tsa_tokens_cuda_supported(t.device, t.dtype, d);
+#endif
+  if (tsa_cuda_) {  // the dtype-rounded parameters, as the CPU pass reads them
+    tok_weight_t_f_ = tok_weight_.to(at::kFloat).t().contiguous();
+    tok_bias_f_ = tok_bias_.to(at::kFloat).contiguous();
+    tsa_ln1_w_f_ = tsa_.norm1.weight.to(at::kFloat).contiguous();
+    tsa_ln1_b_f_ = tsa_.norm1.bias.to(at::kFloat).contiguous();
+  }
   ssa_proj_ = Linear(w.at(p + "ssa_proj.weight", {d, d + ncs, 1, 1}).reshape({d, d + ncs}),
                      w.at(p + "ssa_proj.bias", {d}), t);
   const int64_t win = cfg.ssa_window;
@@ -298,12 +310,22 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   // One 2-D product: at B = 1 `seq` is a permuted view, on which a 3-D at::linear runs one small
   // bmm per cell (4096 of them).
   // CPU: one pass (engine/tsa_tokens.h), float32 math rounded once.
-  at::Tensor x2 = tsa_fused_ ? motion_tokens_cpu(seq, tok_weight_, tok_bias_)
-                             : at::linear(seq.reshape({n * tf, 2}), tok_weight_)
-                                   .view({n, tf, d})
-                                   .add_(tok_bias_)
-                                   .view({n * tf, d});
-  at::Tensor qkv = tsa_.qkv(tsa_.norm1(x2)).view({n, tf, 3 * d});
+  // CUDA: the tokens and TSA's first LayerNorm in one pass (engine/tsa_tokens.h).
+  at::Tensor x2, x2_norm;
+#if PRIORMOTION_WITH_CUDA
+  if (tsa_cuda_)
+    std::tie(x2, x2_norm) = motion_tokens_ln_cuda(seq, tok_weight_t_f_, tok_bias_f_, tsa_ln1_w_f_,
+                                                  tsa_ln1_b_f_, 1e-5, dt);
+#endif
+  if (!x2.defined()) {
+    x2 = tsa_fused_ ? motion_tokens_cpu(seq, tok_weight_, tok_bias_)
+                    : at::linear(seq.reshape({n * tf, 2}), tok_weight_)
+                          .view({n, tf, d})
+                          .add_(tok_bias_)
+                          .view({n * tf, d});
+    x2_norm = tsa_.norm1(x2);
+  }
+  at::Tensor qkv = tsa_.qkv(x2_norm).view({n, tf, 3 * d});
   at::Tensor attn = ops::window_attention_tsa(qkv, cfg_.tsa_heads).reshape({n * tf, d});
   at::Tensor tokens = attention_mlp(tsa_, x2, attn).view({n, tf, d});
   // The mean over time (B*h*w, D). On the CPU one pass (engine/tsa_tokens.h): ATen's bf16 mean
@@ -353,7 +375,9 @@ std::vector<std::string> RVpE::describe() const {
                          : "at::cumsum (float64 accumulation on the CPU) + cast") +
               "; motion tokens and TSA mean over time: " +
               (tsa_fused_ ? "one AVX-512 pass each (engine/tsa_tokens.h)"
-                          : "at::linear + add, at::mean"));
+               : tsa_cuda_ ? "tokens + TSA's first LayerNorm in one CUDA pass "
+                             "(engine/tsa_tokens_cuda.cu), at::mean"
+                           : "at::linear + add, at::mean"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
   if (fused_mlp_ && attention_mlp_detail::kernel_applies(t_.dtype, cfg_.pattern_channels,

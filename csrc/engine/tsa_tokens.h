@@ -8,6 +8,8 @@
 #include <ATen/core/Tensor.h>
 #include <c10/core/Device.h>
 
+#include <utility>
+
 namespace priormotion::engine {
 
 // Whether the two passes below run (a CPU with AVX-512 F/BW/VL, D a multiple of 16 up to 256,
@@ -21,5 +23,17 @@ at::Tensor motion_tokens_cpu(const at::Tensor& seq, const at::Tensor& weight, co
 
 // (N, T, D) contiguous -> (N, D): the float32 sum over t in order, divided by T, rounded once.
 at::Tensor time_mean_cpu(const at::Tensor& tokens);
+
+// CUDA (tsa_tokens_cuda.cu, CUDA builds only), D = 64, float32/bfloat16/float16: the token
+// embedding of motion_tokens_cpu (the same float32 expression, rounded once: the same bits) and
+// TSA's first LayerNorm of its rows in the same pass (float32 two-pass over the rounded tokens,
+// rounded once, as layer_norm_rows). weight_t (2, D) (the Linear's weight transposed: its two
+// columns), bias (T, D), norm_weight / norm_bias (D,), all float32 contiguous on seq's device ->
+// (x (N*T, D), LN(x) (N*T, D)), contiguous in `dtype`.
+bool tsa_tokens_cuda_supported(c10::Device device, at::ScalarType dtype, int64_t d);
+std::pair<at::Tensor, at::Tensor> motion_tokens_ln_cuda(const at::Tensor& seq, const at::Tensor& weight_t,
+                                                        const at::Tensor& bias, const at::Tensor& norm_weight,
+                                                        const at::Tensor& norm_bias, double eps,
+                                                        at::ScalarType dtype);
 
 }  // namespace priormotion::engine
