@@ -49,6 +49,20 @@ def assert_frames_repeat(engine, bev, want, device: str, runs: int = 3) -> None:
             assert torch.equal(a, b)
 
 
+def capture_cuda_graph(fn):
+    """fn() captured in a CUDA graph after one warm-up call, both on a side stream (as capture
+    needs): (the graph, the output tensors the replays overwrite)."""
+    g = torch.cuda.CUDAGraph()
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        fn()
+        with torch.cuda.graph(g, stream=s):
+            out = fn()
+    torch.cuda.current_stream().wait_stream(s)
+    return g, out
+
+
 def shared_file(rel: str) -> Path:
     """Path of a file under shared/, or skip the test naming where it was looked for."""
     p = SHARED / rel

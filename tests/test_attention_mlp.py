@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from priormotion_rt import _native
 from priormotion_rt.ops import attention_mlp, attention_mlp_reference
 
-from conftest import DEVICES
+from conftest import DEVICES, capture_cuda_graph
 
 needs_op = pytest.mark.skipif(not _native.available()
                               or not hasattr(torch.ops.priormotion, "attention_mlp"),
@@ -221,14 +221,7 @@ def test_cuda_graph_replay_equals_eager(n, c, h):
     """Captured once, replayed on new inputs: the eager call's bits (kernel and composite)."""
     args = _to(_case(n, c, h, seed=7), "cuda", torch.float16)
     run = lambda: attention_mlp(*args, backend="native")  # noqa: E731
-    g = torch.cuda.CUDAGraph()
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        run()  # warm-up off the default stream
-        with torch.cuda.graph(g, stream=s):
-            out = run()
-    torch.cuda.current_stream().wait_stream(s)
+    g, out = capture_cuda_graph(run)
     for seed in (8, 9):
         new = _to(_case(n, c, h, seed=seed), "cuda", torch.float16)
         args[0].copy_(new[0])

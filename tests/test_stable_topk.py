@@ -10,7 +10,7 @@ import torch
 from priormotion_rt import _native
 from priormotion_rt.ops import stable_topk, stable_topk_reference
 
-from conftest import DEVICES
+from conftest import DEVICES, capture_cuda_graph
 
 needs_op = pytest.mark.skipif(not _native.available()
                               or not hasattr(torch.ops.priormotion, "stable_topk"),
@@ -178,14 +178,7 @@ def test_cuda_graph_replay_equals_eager(b, n, k):
     """Captured once, replayed on new inputs: the eager call's bits (kernel and composite)."""
     x = _rows("peaks", b, n, k, seed=5).cuda()
     run = lambda: stable_topk(x, k, backend="native")  # noqa: E731
-    g = torch.cuda.CUDAGraph()
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        run()  # warm-up off the default stream
-        with torch.cuda.graph(g, stream=s):
-            out = run()
-    torch.cuda.current_stream().wait_stream(s)
+    g, out = capture_cuda_graph(run)
     for seed, kind in ((6, "peaks"), (7, "nonfinite"), (8, "ties")):
         x.copy_(_rows(kind, b, n, k, seed=seed))
         g.replay()

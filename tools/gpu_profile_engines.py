@@ -8,7 +8,12 @@ launch gaps). The sum of kernel times against the graph replay says how far the 
 kernel-bound: a replay close to the sum means fewer or faster kernels are the lever, not launches.
 
     python tools/gpu_profile_engines.py [--precision fp16] [--top 25] [--models priormotion,motionnet]
-                                        [--ops 30]
+                                        [--ops 30] [--sequence] [--graph-sequence]
+
+--graph-sequence traces one replay of the graphed frame instead (CUPTI records the kernels inside
+a graph one by one): each kernel's stream and start, which shows the branches of the side streams
+and which one is the critical path. The profiler stretches the gaps, so the starts are an order,
+not a timing.
 
 --ops N adds the N operators (ATen's and ours, as the engine's C++ calls them through the
 dispatcher) with the most GPU time of their own kernels, grouped by input shapes: which call an
