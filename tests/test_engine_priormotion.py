@@ -427,6 +427,24 @@ def test_cuda_conv_epilogue_changes_no_bit(path, precision, monkeypatch):
         assert torch.equal(a, b)
 
 
+def _cuda_frame_under(monkeypatch, path, precision, bev, var, value):
+    """A fresh CUDA engine's graph-captured frame (outputs on the CPU) and report with $var=value
+    at its construction: one side of a route A/B."""
+    monkeypatch.setenv(var, value)
+    eng = _engine(path, precision, "cuda")
+    with torch.inference_mode():
+        return [t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())
+
+
+def _assert_as_exact_as(ours, theirs, ref, tols):
+    """ours within the tolerance table and, per output, within twice theirs' error of the float64
+    reference plus half the table's floor."""
+    _check_frame(ours, ref, tols, exact_mask=False)
+    for i, tol in zip((2, 3, 4), tols):
+        err_theirs, err = ((f[i].double() - ref[i]).abs().max().item() for f in (theirs, ours))
+        assert err <= 2 * err_theirs + tol / 2, (i, err, err_theirs)
+
+
 @pytest.mark.cuda
 @pytest.mark.parametrize("precision", ["fp16", "bf16"])
 def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, monkeypatch):
@@ -438,13 +456,8 @@ def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, mon
     bev = _bev(2, seed=34)
     ref = _reference(model, bev)
 
-    def frame(fused):
-        monkeypatch.setenv("PRIORMOTION_FSD_FUSED", fused)
-        eng = _engine(path, precision, "cuda")
-        with torch.inference_mode():
-            return [t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())
-
-    (split, rep_split), (fused, rep) = frame("0"), frame("1")
+    (split, rep_split), (fused, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                          "PRIORMOTION_FSD_FUSED", v) for v in "01")
     assert "fsd_corner_decode" in rep and "fsd_corner_decode" not in rep_split
     for a, b in zip(split[3:], fused[3:]):
         assert torch.equal(a, b)
@@ -463,18 +476,10 @@ def test_cuda_attention_mlp_is_as_exact_as_atens_ops(model, path, precision, mon
     ref = _reference(model, bev)
     tols = _tolerances(model, bev, ref, precision, "cuda")
 
-    def frame(mode):
-        monkeypatch.setenv("PRIORMOTION_ATTENTION_MLP", mode)
-        eng = _engine(path, precision, "cuda")
-        with torch.inference_mode():
-            return [t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())
-
-    (aten, rep_aten), (fused, rep) = frame("0"), frame("1")
+    (aten, rep_aten), (fused, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                         "PRIORMOTION_ATTENTION_MLP", v) for v in "01")
     assert "attention_mlp" in rep and "attention_mlp" not in rep_aten
-    _check_frame(fused, ref, tols, exact_mask=False)
-    for i, tol in zip((2, 3, 4), tols):
-        err_aten, err = ((f[i].double() - ref[i]).abs().max().item() for f in (aten, fused))
-        assert err <= 2 * err_aten + tol / 2, (i, err, err_aten)
+    _assert_as_exact_as(fused, aten, ref, tols)
 
 
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
@@ -532,29 +537,20 @@ def test_m0_pass_equals_atens_cumsum(model, path, monkeypatch, device, precision
 def test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops(model, path, precision, monkeypatch):
     """The CUDA engine's token embedding + TSA's first LayerNorm in one pass
     (engine/tsa_tokens_cuda.cu, PRIORMOTION_TSA_ATEN=0; opt-in until this test has run on a GPU)
-    against ATen's linear + add + layer_norm_rows (PRIORMOTION_TSA_ATEN=1, the CUDA default): fp32 frames agree to round-off; fp16/bf16 frames within the table and
-    within twice the ATen route's error of float64 (plus half the table's floor); the report
-    names the route."""
+    against ATen's linear + add + layer_norm_rows (PRIORMOTION_TSA_ATEN=1, the CUDA default):
+    fp32 frames agree to round-off; fp16/bf16 frames within the table and within twice the ATen
+    route's error of float64 (plus half the table's floor); the report names the route."""
     bev = _bev(2, seed=37)
     ref = _reference(model, bev)
 
-    def frame(aten):
-        monkeypatch.setenv("PRIORMOTION_TSA_ATEN", aten)
-        eng = _engine(path, precision, "cuda")
-        with torch.inference_mode():
-            return [t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())
-
-    (aten, rep_aten), (ours, rep) = frame("1"), frame("0")
+    (aten, rep_aten), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                        "PRIORMOTION_TSA_ATEN", v) for v in "10")
     assert "one CUDA pass" in rep and "one CUDA pass" not in rep_aten
     if precision == "fp32":
         for a, b in zip(aten[2:], ours[2:]):
             assert (a - b).abs().max() <= 1e-5 * a.abs().max(), (a - b).abs().max()
         return
-    tols = _tolerances(model, bev, ref, precision, "cuda")
-    _check_frame(ours, ref, tols, exact_mask=False)
-    for i, tol in zip((2, 3, 4), tols):
-        err_aten, err = ((f[i].double() - ref[i]).abs().max().item() for f in (aten, ours))
-        assert err <= 2 * err_aten + tol / 2, (i, err, err_aten)
+    _assert_as_exact_as(ours, aten, ref, _tolerances(model, bev, ref, precision, "cuda"))
 
 
 def test_cpu_tsa_passes_agree_with_atens_ops(model, path, monkeypatch):
