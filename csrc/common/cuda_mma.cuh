@@ -1,6 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
 // Tensor-core building blocks (sm_80+ mma.sync and ldmatrix) and the element helpers of the fused
-// kernels, T is __half or __nv_bfloat16. Fragment layouts of mma.m16n8k16 (lane = threadIdx.x % 32, g = lane / 4,
+// kernels, T is __half or __nv_bfloat16 (the element casts also take float). Fragment layouts of mma.m16n8k16 (lane = threadIdx.x % 32, g = lane / 4,
 // q = lane % 4): A (16x16, row-major) a0 = (g, 2q..2q+1), a1 = (g+8, 2q..), a2 = (g, 8+2q..),
 // a3 = (g+8, 8+2q..); B (16x8, col-major) b0 = (k 2q..2q+1, n g), b1 = (k 8+2q.., n g);
 // C (16x8 fp32) c0,c1 = (g, 2q..2q+1), c2,c3 = (g+8, 2q..).
@@ -80,13 +80,27 @@ __device__ __forceinline__ uint32_t pack2(float lo, float hi) {
   return bits;
 }
 
-// A float rounded to nearest even into T.
+// A float rounded to nearest even into T (float, __half or __nv_bfloat16), like the CPU casts.
 template <typename T>
 __device__ __forceinline__ T from_float(float v) {
-  if constexpr (std::is_same_v<T, __half>) {
+  if constexpr (std::is_same_v<T, float>) {
+    return v;
+  } else if constexpr (std::is_same_v<T, __half>) {
     return __float2half_rn(v);
   } else {
     return __float2bfloat16_rn(v);
+  }
+}
+
+// T (float, __half or __nv_bfloat16) widened to float.
+template <typename T>
+__device__ __forceinline__ float to_float(T v) {
+  if constexpr (std::is_same_v<T, float>) {
+    return v;
+  } else if constexpr (std::is_same_v<T, __half>) {
+    return __half2float(v);
+  } else {
+    return __bfloat162float(v);
   }
 }
 

@@ -21,6 +21,7 @@
 #include <cstdint>
 
 #include "common/check.h"
+#include "common/cuda_mma.cuh"
 #include "engine/tsa_tokens.h"
 
 namespace priormotion::engine {
@@ -28,17 +29,8 @@ namespace {
 
 constexpr int kD = 64, kLanes = 8, kPer = kD / kLanes, kThreads = 256;
 
-__device__ __forceinline__ float to_float(float v) { return v; }
-__device__ __forceinline__ float to_float(__half v) { return __half2float(v); }
-__device__ __forceinline__ float to_float(__nv_bfloat16 v) { return __bfloat162float(v); }
-template <typename T>
-__device__ __forceinline__ T from_float(float v);
-template <>
-__device__ __forceinline__ float from_float<float>(float v) { return v; }
-template <>
-__device__ __forceinline__ __half from_float<__half>(float v) { return __float2half_rn(v); }
-template <>
-__device__ __forceinline__ __nv_bfloat16 from_float<__nv_bfloat16>(float v) { return __float2bfloat16_rn(v); }
+using cuda_mma::from_float;
+using cuda_mma::to_float;
 
 template <typename T>
 struct alignas(16) Chunk {  // one lane's kPer channels

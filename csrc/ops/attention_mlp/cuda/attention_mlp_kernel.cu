@@ -46,6 +46,7 @@ using cuda_mma::ldmatrix_x4;
 using cuda_mma::mma_16816;
 using cuda_mma::pack2;
 using cuda_mma::rounded;
+using cuda_mma::to_float;
 using cuda_mma::unpack2;
 
 constexpr int kC = static_cast<int>(attention_mlp_detail::kC);  // 64
@@ -66,9 +67,6 @@ struct Layout {
     total = tiles + kWarps * 2 * kRows * kS * 2;
   }
 };
-
-__device__ __forceinline__ float to_float(__half v) { return __half2float(v); }
-__device__ __forceinline__ float to_float(__nv_bfloat16 v) { return __bfloat162float(v); }
 
 __device__ __forceinline__ float gelu_erf(float v) {  // F.gelu's default (erf) form, in float32
   return v * 0.5f * (1.0f + erff(v * 0.70710678118654752440f));

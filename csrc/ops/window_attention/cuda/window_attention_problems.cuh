@@ -17,24 +17,15 @@
 #include <cstdint>
 #include <type_traits>
 
+#include "common/cuda_mma.cuh"
+
 namespace priormotion::window_attention_cuda {
 
 // ---------------------------------------------------------------------------------------------
 // Element helpers: T is float, __half or __nv_bfloat16.
 // ---------------------------------------------------------------------------------------------
-template <typename T>
-__device__ __forceinline__ float to_float(T x) {
-  if constexpr (std::is_same_v<T, float>) return x;
-  else if constexpr (std::is_same_v<T, __half>) return __half2float(x);
-  else return __bfloat162float(x);
-}
-
-template <typename T>
-__device__ __forceinline__ T from_float(float x) {  // round to nearest even, like the CPU casts
-  if constexpr (std::is_same_v<T, float>) return x;
-  else if constexpr (std::is_same_v<T, __half>) return __float2half_rn(x);
-  else return __float2bfloat16_rn(x);
-}
+using cuda_mma::from_float;  // round to nearest even, like the CPU casts
+using cuda_mma::to_float;
 
 // Elements per 16-byte vector access.
 template <typename T>
