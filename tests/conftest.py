@@ -34,6 +34,19 @@ def randomise_bn(model: torch.nn.Module, seed: int = 0, bias: bool = True) -> to
 DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)]
 
 
+def cpu_flags() -> set:
+    """This CPU's feature flags (/proc/cpuinfo; empty where it cannot be read): for skips that must
+    match a kernel's own dispatch condition, e.g. {"avx512f", "avx512bw", "avx512vl"}."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return set(f.read().split())
+    except OSError:
+        return set()
+
+
+CPU_AVX512 = {"avx512f", "avx512bw", "avx512vl"} <= cpu_flags()  # common/avx512_load.h: supported()
+
+
 def assert_frames_repeat(engine, bev, want, device: str, runs: int = 3) -> None:
     """engine.run_frame(bev) equals `want` bit for bit `runs` times over; on CUDA on a stream of
     the caller's (the first call captures the graph, the later ones replay it)."""

@@ -54,6 +54,23 @@ def test_equals_the_python_plan(net, precision, dtype, phase_decoder):
     assert torch.equal(e_inc, inc) and torch.equal(e_cls, cls) and torch.equal(e_st, st)
 
 
+def test_widened_bf16_equals_the_python_plan_and_the_reference(net, monkeypatch):
+    """PRIORMOTION_ONEDNN_WIDEN=1 (the default where oneDNN lacks bf16: common/onednn.h): every
+    convolution on the float32 primitive, rounded to bf16 once. The engine still equals the
+    Python plan (widened the same way) bit for bit, its frames are within the bf16 table, and the
+    report says which route ran."""
+    monkeypatch.setenv("PRIORMOTION_ONEDNN_WIDEN", "1")
+    bev = _bev(2)
+    eng = _engine(net.state_dict(), "bf16")
+    assert "on widened BFloat16 operands" in "\n".join(eng.report())
+    with torch.inference_mode():
+        _, inc, cls, st = FrozenMotionNet(net, torch.bfloat16, "cpu")(bev)
+        got = eng.run(bev)
+    assert got[0].dtype == torch.bfloat16
+    assert all(torch.equal(a, b) for a, b in zip(got, (inc, cls, st)))
+    _check_run_frame(net, eng, "bf16", "cpu")
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_fp32_matches_the_reference_and_float_bev(net, device):
     """bool grids take occupancy_conv (CPU and CUDA; 0/1 uint8 too on the CPU), float grids and

@@ -14,10 +14,11 @@ import priormotion_rt as pm
 from priormotion_rt import _native
 from priormotion_rt import checkpoint as ckpt
 from priormotion_rt.frozen import supports_packing
+from priormotion_rt.frozen.conv import widens
 from priormotion_rt.models import MotionNet
 from priormotion_rt.models.priormotion import build_priormotion
 
-from conftest import DEVICES, assert_frames_repeat, randomise_bn
+from conftest import CPU_AVX512, DEVICES, assert_frames_repeat, randomise_bn
 
 pytestmark = pytest.mark.skipif(
     not _native.available() or not hasattr(_native._C, "PriorMotionEngine")
@@ -190,6 +191,24 @@ def test_bf16_error_is_bounded_by_the_reference_models(model, path):
     assert inc.dtype == torch.bfloat16 and frame[2].dtype == torch.float32
     assert torch.equal(frame[2], inc.float())
     _check_frame(frame, ref, tols, exact_mask=False)
+
+
+def test_bf16_widened_is_bounded_by_the_reference_models(model, path, monkeypatch):
+    """The same bounds with every convolution and linear on oneDNN's float32 primitives, rounded
+    to bf16 once (PRIORMOTION_ONEDNN_WIDEN=1; common/onednn.h): what a CPU without native bf16
+    runs, here forced on one that has it. The report says which route ran."""
+    monkeypatch.delenv("PRIORMOTION_ONEDNN_WIDEN", raising=False)
+    if widens(torch.device("cpu"), torch.bfloat16):
+        pytest.skip("widening is this CPU's default route: "
+                    "test_bf16_error_is_bounded_by_the_reference_models runs it")
+    monkeypatch.setenv("PRIORMOTION_ONEDNN_WIDEN", "1")
+    bev = _bev(2, seed=4)
+    ref = _reference(model, bev)
+    eng = _engine(path, "bf16")
+    assert "on widened BFloat16 operands" in "\n".join(eng.report())
+    with torch.inference_mode():
+        frame = eng.run_frame(bev)
+    _check_frame(frame, ref, _tolerances(model, bev, ref, "bf16", "cpu"), exact_mask=False)
 
 
 def test_state_dict_constructor_and_threads(model, path):
@@ -515,8 +534,8 @@ def test_m0_pass_equals_atens_cumsum(model, path, monkeypatch, device, precision
     motion branch and the TSA tokens, so a wrong M0 moves every output."""
     if device == "cpu" and precision == "fp16":
         pytest.skip("fp16 has no fast CPU path")
-    if device == "cpu" and precision == "bf16" and not supports_packing(torch.device("cpu"), torch.bfloat16):
-        pytest.skip("oneDNN lacks bf16 here")
+    if device == "cpu" and not CPU_AVX512:
+        pytest.skip("the CPU pass needs AVX512-F/BW/VL; without them both settings run ATen's")
     bev = _bev(2, h=64, w=96, seed=8)
 
     def frame(aten):

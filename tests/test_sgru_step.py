@@ -9,7 +9,7 @@ import textwrap
 import pytest
 import torch
 
-from conftest import DEVICES, REPO
+from conftest import DEVICES, REPO, cpu_flags
 from priormotion_rt.models.dspg import SGRU
 from priormotion_rt.ops.sgru_step import (sgru_forward, sgru_rollout, sgru_rollout_reference,
                                           sgru_step, sgru_step_reference)
@@ -241,19 +241,11 @@ def test_weight_cache_follows_in_place_updates_and_new_tensors():
 #   with 2x the init weights (make_sgru's):   F(4x4) 2.4e-6 / 2.5e-6 (20-step rollout: 2.4e-6 / 2.5e-6)
 #   with make()'s larger test weights and |h| up to 4: F(4x4) 9.5e-6 / 1.7e-5, F(2x2) 1.3e-6 / 1.8e-6,
 # so the design-shape test uses the model-like inputs and step_atol stays 2e-5 for every path.
-def _cpu_flags() -> set:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return set(f.read().split())
-    except OSError:
-        return set()
-
-
 # The kernel's own condition (sgru_step_kernel.cpp: use_avx512): ATen's AVX-512 capability and
 # these extensions. A CPU without AVX512-BF16 (seen on a CI machine) runs the direct path only.
 WINOGRAD = pytest.mark.skipif(
     torch.backends.cpu.get_cpu_capability() != "AVX512" or
-    not {"avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512_bf16"} <= _cpu_flags(),
+    not {"avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512_bf16"} <= cpu_flags(),
     reason="the Winograd path needs ATen's AVX-512 capability and AVX512-F/BW/VL/DQ/BF16")
 
 

@@ -4,7 +4,19 @@
 //   mkldnn::_convolution_pointwise(.binary)  conv + fused unary / binary post-op
 //   mkldnn::_reorder_convolution_weight       the weight in oneDNN's blocked layout for an input
 // Absent (a torch without oneDNN) or unsupported dtypes: supports() is false and callers use ATen.
+//
+// Widening. oneDNN runs bf16 (fp16) natively only with AVX512-BF16 or AMX (AVX512-FP16); on other
+// x86 CPUs (AVX2-only ones: AMD Zen 3, most laptops) it refuses them, and ATen's fallback is a
+// scalar low-precision im2col: a MotionNet bf16 frame took 6.7 s on 2 Zen 3 cores against 0.32 s
+// in fp32. There widens(t) is true and callers run the float32 primitive on the operands converted
+// to float32 (exact), then round the result to t once. That is the arithmetic of oneDNN's native
+// bf16 kernels too (products of bf16 values summed in float32, bias and post-ops in float32, one
+// rounding), so the function stays the bf16 model's up to the summation order.
+// PRIORMOTION_ONEDNN_WIDEN=1 widens where native support exists too (tests, measurements).
 #pragma once
+
+#include <cstdlib>
+#include <cstring>
 
 #include <ATen/core/List.h>
 #include <ATen/core/Tensor.h>
@@ -38,6 +50,20 @@ struct Ops {
     if (!conv_add || !conv || !reorder) return false;
     return t == at::kFloat || (t == at::kBFloat16 && bf16) || (t == at::kHalf && fp16);
   }
+  // Read on every call (cheap), so that a test can switch it before building an engine.
+  static bool widen_forced() {
+    const char* v = std::getenv("PRIORMOTION_ONEDNN_WIDEN");
+    return v != nullptr && std::strcmp(v, "1") == 0;
+  }
+  // The float32 primitive on widened operands serves t (see the header comment).
+  bool widens(at::ScalarType t) const {
+    return (t == at::kBFloat16 || t == at::kHalf) && supports(at::kFloat) &&
+           (!supports(t) || widen_forced());
+  }
+  // oneDNN runs t natively, or widened: the callers' test for taking oneDNN at all.
+  bool serves(at::ScalarType t) const { return supports(t) || widens(t); }
+  // The dtype the primitive computes in for activations of dtype t.
+  at::ScalarType compute_type(at::ScalarType t) const { return widens(t) ? at::kFloat : t; }
 };
 
 inline bool boxed_flag(const char* name) {

@@ -23,7 +23,8 @@
 namespace priormotion::engine {
 using onednn::ops;
 
-bool onednn_supports(at::ScalarType t) { return ops().supports(t); }
+bool onednn_supports(at::ScalarType t) { return ops().serves(t); }
+bool onednn_widens(at::ScalarType t) { return ops().widens(t); }
 
 CudnnBenchmarkScope::CudnnBenchmarkScope(bool on) : active_(on) {
   if (!active_) return;
@@ -52,11 +53,20 @@ PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>
   weight_ = weight.to(device, dtype).contiguous(format_);
   if (bias) bias_ = bias->to(device, dtype).contiguous();
   onednn_ = device.is_cpu() && onednn_supports(dtype);
+  widen_ = onednn_ && onednn_widens(dtype);
+  if (widen_) {  // the dtype's values (rounded above) in float32: exact
+    wide_weight_ = weight_.to(at::kFloat);
+    if (bias_) wide_bias_ = bias_->to(at::kFloat);
+  }
   cuda_ = device.is_cuda();
   tf32_ = tf32;
 }
 
 std::string PackedConv::describe() const {
+  if (widen_)
+    return "oneDNN prepacked in float32 on widened " + std::string(c10::toString(weight_.scalar_type())) +
+           " operands, rounded once (no native " + c10::toString(weight_.scalar_type()) +
+           " oneDNN on this CPU; mkldnn::_convolution_pointwise, ReLU/add post-ops)";
   if (onednn_) return "oneDNN prepacked (mkldnn::_convolution_pointwise, ReLU/add post-ops)";
   if (!cuda_) return "at::conv2d/conv3d (no oneDNN for this dtype)";
   const std::string prec = tf32_ ? "TF32" : c10::toString(weight_.scalar_type());
@@ -116,7 +126,9 @@ const at::Tensor& PackedConv::pack(const at::Tensor& x) {
   const std::vector<int64_t> key = x.sizes().vec();
   auto it = packs_.find(key);
   if (it != packs_.end()) return it->second;
-  return packs_.emplace(key, onednn::reorder_weight(weight_, padding_, stride_, dilation_, key))
+  return packs_
+      .emplace(key, onednn::reorder_weight(widen_ ? wide_weight_ : weight_, padding_, stride_,
+                                           dilation_, key))
       .first->second;
 }
 
@@ -132,17 +144,21 @@ at::Tensor PackedConv::operator()(const at::Tensor& x_in, bool relu,
     if (add) y = y + *add;
     return relu ? at::relu(y) : y;
   }
-  const at::Tensor x = x_in.contiguous(format_);
+  // Widened: the operands in float32 (exact), the float32 primitive, one rounding at the end.
+  const at::Tensor x = (widen_ ? x_in.to(at::kFloat) : x_in).contiguous(format_);
+  const std::optional<at::Tensor>& bias = widen_ ? wide_bias_ : bias_;
   const at::Tensor& w = pack(x);
+  at::Tensor y;
   if (!add) {
-    return ops().conv->call(x, w, bias_, padding_, stride_, dilation_, 1,
-                               relu ? "relu" : "none", c10::List<std::optional<at::Scalar>>(),
-                               "");
+    y = ops().conv->call(x, w, bias, padding_, stride_, dilation_, 1, relu ? "relu" : "none",
+                         c10::List<std::optional<at::Scalar>>(), "");
+  } else {
+    const at::Tensor a = (widen_ ? add->to(at::kFloat) : *add).contiguous(format_);
+    y = ops().conv_add->call(x, a, w, bias, padding_, stride_, dilation_, 1, "add", std::nullopt,
+                             relu ? std::optional<c10::string_view>("relu") : std::nullopt,
+                             c10::List<std::optional<at::Scalar>>(), "");
   }
-  return ops().conv_add->call(x, add->contiguous(format_), w, bias_, padding_, stride_,
-                                 dilation_, 1, "add", std::nullopt,
-                                 relu ? std::optional<c10::string_view>("relu") : std::nullopt,
-                                 c10::List<std::optional<at::Scalar>>(), "");
+  return widen_ ? y.to(weight_.scalar_type()) : y;
 }
 
 }  // namespace priormotion::engine

@@ -2,7 +2,9 @@
 // One frozen convolution for the C++ engine (the C++ twin of priormotion_rt/frozen/conv.py):
 // BatchNorm folded in float64 and rounded once, the weight reordered once per input shape into
 // oneDNN's layout (mkldnn::_reorder_convolution_weight) and run as mkldnn::_convolution_pointwise
-// with ReLU and/or a residual add as post-ops; at::conv2d/conv3d where oneDNN lacks the dtype.
+// with ReLU and/or a residual add as post-ops; a bf16/fp16 engine on a CPU where oneDNN has only
+// float32 runs the float32 primitive on widened operands and rounds once (common/onednn.h:
+// widening); at::conv2d/conv3d where oneDNN is absent.
 // On CUDA: channels-last weights for cuDNN; fp16/bf16 with ReLU run as cuDNN's fused
 // convolution + bias (+ residual) + ReLU (at::cudnn_convolution_relu / _add_relu); fp32 runs
 // at::cudnn_convolution with TF32 explicitly on or off (the engine's precision, not the process's
@@ -45,6 +47,9 @@ class PackedConv {
   std::vector<int64_t> stride_, padding_, dilation_;
   at::MemoryFormat format_ = at::MemoryFormat::ChannelsLast;
   bool onednn_ = false;
+  bool widen_ = false;        // oneDNN in float32 for a bf16/fp16 engine (common/onednn.h)
+  at::Tensor wide_weight_;    // widen_: weight_ and bias_ as float32 (exact)
+  std::optional<at::Tensor> wide_bias_;
   bool cuda_ = false, tf32_ = false;
   bool cuda_fused_ = true;    // fp16/bf16 + ReLU: cuDNN's fused form until it refuses a shape
   std::string unfused_why_;  // cuDNN's message when it did
@@ -66,8 +71,11 @@ class CudnnBenchmarkScope {
   bool active_, old_ = false;
 };
 
-// Whether oneDNN prepacked convolutions serve this dtype on this build and CPU.
+// Whether oneDNN prepacked convolutions serve this dtype on this build and CPU: natively or
+// widened to float32 (common/onednn.h).
 bool onednn_supports(at::ScalarType dtype);
+// Whether they serve it widened: float32 primitives, the result rounded to the dtype once.
+bool onednn_widens(at::ScalarType dtype);
 
 
 }  // namespace priormotion::engine

@@ -38,8 +38,10 @@ std::pair<at::Tensor, at::Tensor> Weights::fold(const std::string& conv, const s
 
 Linear::Linear(const at::Tensor& weight, const std::optional<at::Tensor>& bias, const Target& t)
     : weight_(weight.to(t.device, t.dtype).contiguous()),
-      onednn_(t.device.is_cpu() && onednn_supports(t.dtype) && onednn::linear_ops().ok()) {
+      onednn_(t.device.is_cpu() && onednn_supports(t.dtype) && onednn::linear_ops().ok()),
+      widen_(onednn_ && onednn_widens(t.dtype)) {
   if (bias) bias_ = bias->to(t.device, t.dtype).contiguous();
+  if (widen_ && bias_) wide_bias_ = bias_->to(at::kFloat);
 }
 
 at::Tensor Linear::operator()(const at::Tensor& x, bool gelu, const std::optional<at::Tensor>& add) {
@@ -51,13 +53,20 @@ at::Tensor Linear::operator()(const at::Tensor& x, bool gelu, const std::optiona
     if (add) y.add_(*add);
     return y;
   }
-  const at::Tensor xc = x.contiguous();
+  // Widened: float32 operands (exact), the float32 primitive, one rounding at the end.
+  const at::Tensor xc = (widen_ ? x.to(at::kFloat) : x).contiguous();
   auto it = packs_.find(xc.size(0));
   if (it == packs_.end())
-    it = packs_.emplace(xc.size(0), onednn::linear_ops().reorder->call(weight_, xc.size(0))).first;
-  if (add) return onednn::linear_ops().binary->call(xc, add->contiguous(), it->second, bias_, "add");
-  return onednn::linear_ops().unary->call(xc, it->second, bias_, gelu ? "gelu" : "none",
-                                  c10::List<std::optional<at::Scalar>>(), "none");
+    it = packs_.emplace(xc.size(0), onednn::linear_ops().reorder->call(
+                                        widen_ ? weight_.to(at::kFloat) : weight_, xc.size(0)))
+             .first;
+  const std::optional<at::Tensor>& bias = widen_ ? wide_bias_ : bias_;
+  at::Tensor y =
+      add ? onednn::linear_ops().binary->call(
+                xc, (widen_ ? add->to(at::kFloat) : *add).contiguous(), it->second, bias, "add")
+          : onednn::linear_ops().unary->call(xc, it->second, bias, gelu ? "gelu" : "none",
+                                             c10::List<std::optional<at::Scalar>>(), "none");
+  return widen_ ? y.to(weight_.scalar_type()) : y;
 }
 
 LayerNorm::LayerNorm(Weights& w, const std::string& prefix, int64_t channels, const Target& t)

@@ -55,6 +55,7 @@ class Linear {
   at::Tensor operator()(const at::Tensor& x, bool gelu = false,
                         const std::optional<at::Tensor>& add = {});
   bool onednn() const { return onednn_; }
+  bool widened() const { return widen_; }  // oneDNN's float32 linears, rounded once
   const at::Tensor& weight() const { return weight_; }
   const std::optional<at::Tensor>& bias() const { return bias_; }
 
@@ -62,6 +63,8 @@ class Linear {
   at::Tensor weight_;
   std::optional<at::Tensor> bias_;
   bool onednn_ = false;
+  bool widen_ = false;  // a bf16/fp16 engine on oneDNN's float32 linears (common/onednn.h)
+  std::optional<at::Tensor> wide_bias_;
   std::map<int64_t, at::Tensor> packs_;
 };
 

@@ -26,6 +26,9 @@
 #include <tuple>
 #include <utility>
 
+#if defined(__x86_64__)
+#include "common/avx512_load.h"
+#endif
 #include "engine/cuda_graph.h"
 #include "engine/cumulative_motion.h"
 #include "engine/priormotion_parts.h"
@@ -37,6 +40,16 @@ namespace priormotion::engine::pm_detail {
 namespace {
 constexpr int64_t kDown = 4;  // rvpe.DOWNSAMPLE: the pattern grid is 1/4 of the BEV grid
 int64_t strided_len(int64_t n) { return (n - 1) / 2 + 1; }  // after a k3 s2 p1 convolution
+
+// Whether cumulative_motion_cpu takes its one-pass kernel here (it needs AVX-512 F/BW/VL and runs
+// ATen's cumsum + cast without them): what the route flag and the report go by.
+bool cpu_m0_pass_runs() {
+#if defined(__x86_64__)
+  return avx512::supported();
+#else
+  return false;
+#endif
+}
 
 // A Conv3d (k3 over time, stride 2, padding 1) weight (Cout, Cin, 3, kh, kw) and bias over `steps`
 // input steps as the equivalent 2-D conv over time-folded channels, (t, c) order on both sides:
@@ -83,7 +96,9 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // device). CPU: the default (PRIORMOTION_M0_ATEN=1 keeps ATen's). CUDA: only with
   // PRIORMOTION_M0_ATEN=0: in the H200 A/B of session 16 its one-thread-per-cell kernel left
   // PriorMotion frames ~20 us slower than ATen's four passes (tests compare the two either way).
-  m0_fused_ = t.device.is_cpu() ? !env_is("PRIORMOTION_M0_ATEN", "1")
+  // (The CPU pass needs AVX-512; cumulative_motion_cpu runs ATen's path without it, and the
+  // report says so.)
+  m0_fused_ = t.device.is_cpu() ? !env_is("PRIORMOTION_M0_ATEN", "1") && cpu_m0_pass_runs()
                                 : t.device.is_cuda() && cuda_built() && env_is("PRIORMOTION_M0_ATEN", "0");
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
@@ -365,8 +380,10 @@ std::vector<std::string> RVpE::describe() const {
                       : "local motion: Conv3d x2 + fold as a (t,1,1) Conv3d") +
               "; class/state: 2-D convs x2), bf_down, integrate: " + lm_conv1_.describe());
   r.push_back(std::string("RVpE linears (motion tokens, TSA, SSA, PCA): ") +
-              (tsa_.qkv.onednn() ? "oneDNN prepacked (mkldnn::_linear_pointwise, GELU/residual "
-                                   "post-ops)"
+              (tsa_.qkv.widened() ? "oneDNN prepacked in float32 on widened operands, rounded "
+                                    "once (mkldnn::_linear_pointwise, GELU/residual post-ops)"
+               : tsa_.qkv.onednn() ? "oneDNN prepacked (mkldnn::_linear_pointwise, GELU/residual "
+                                     "post-ops)"
                                  : (cpu ? "at::linear" : "at::linear (cuBLAS)")) +
               "; LayerNorm priormotion::layer_norm_rows");
   r.push_back(std::string("RVpE M0: ") +

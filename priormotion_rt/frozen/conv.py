@@ -6,10 +6,13 @@ On the CPU with oneDNN the weight is reordered once per input shape into oneDNN'
 ``mkldnn._convolution_pointwise`` with the ReLU as a post-op, so the activation never makes a second
 pass. The input shape matters: oneDNN picks its kernel for the batch and spatial size it is packed
 for, and a weight packed for batch 1 runs up to 4x slower on a batch of 5 frames, so packs are
-cached per input shape. Elsewhere (CUDA, no oneDNN, fp16 without oneDNN support) the same folded
-weights run through ``F.conv2d``.
+cached per input shape. bf16/fp16 on a CPU whose oneDNN has only float32 run the float32 primitive on
+widened operands, rounded once (``widens``). Elsewhere (CUDA, no oneDNN) the same folded weights run
+through ``F.conv2d``.
 """
 from __future__ import annotations
+
+import os
 
 import torch
 import torch.nn.functional as F
@@ -18,10 +21,8 @@ from torch import nn
 CL = torch.channels_last
 
 
-def supports_packing(device: torch.device, dtype: torch.dtype) -> bool:
-    """Whether oneDNN prepacked convolutions serve this device and dtype."""
-    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
-        return False
+def _native_packing(dtype: torch.dtype) -> bool:
+    """Whether this CPU's oneDNN runs dtype natively (bf16: AVX512-BF16 or AMX; fp16: AVX512-FP16)."""
     if dtype == torch.float32:
         return True
     if dtype == torch.bfloat16:
@@ -29,6 +30,29 @@ def supports_packing(device: torch.device, dtype: torch.dtype) -> bool:
     if dtype == torch.float16:
         return bool(torch.ops.mkldnn._is_mkldnn_fp16_supported())
     return False
+
+
+def widens(device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether the plans run dtype's convolutions and linears as oneDNN float32 primitives on
+    widened operands, rounding each result to dtype once (csrc/common/onednn.h, "Widening").
+
+    That is the case for bf16/fp16 on a CPU whose oneDNN lacks them natively (AVX2-only x86: ATen's
+    fallback there is a scalar low-precision im2col, ~20x slower than float32), and everywhere
+    under PRIORMOTION_ONEDNN_WIDEN=1 (tests, measurements). oneDNN's native bf16 kernels do the
+    same arithmetic (float32 sums, bias and post-ops, one rounding), so the function is the same up
+    to the summation order."""
+    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return False
+    if dtype not in (torch.bfloat16, torch.float16):
+        return False
+    return not _native_packing(dtype) or os.environ.get("PRIORMOTION_ONEDNN_WIDEN") == "1"
+
+
+def supports_packing(device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether oneDNN prepacked convolutions serve this device and dtype (natively or widened)."""
+    if device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return False
+    return dtype in (torch.float32, torch.bfloat16, torch.float16)
 
 
 @torch.no_grad()
@@ -69,6 +93,9 @@ class PackedConv:
         self.weight = weight.detach().to(self.device, dtype).contiguous(memory_format=self.format)
         self.bias = None if bias is None else bias.detach().to(self.device, dtype)
         self.packed = supports_packing(self.device, dtype)
+        # widened: the packs and the bias in float32 (the dtype's values, exact), one rounding out
+        self.wide = self.packed and widens(self.device, dtype)
+        self._wide_bias = None if self.bias is None or not self.wide else self.bias.float()
         self._packs: dict[tuple[int, ...], torch.Tensor] = {}
 
     @property
@@ -80,7 +107,8 @@ class PackedConv:
         w = self._packs.get(key)
         if w is None:
             w = torch.ops.mkldnn._reorder_convolution_weight(
-                self.weight, self.padding, self.stride, self.dilation, 1, list(key))
+                self.weight.float() if self.wide else self.weight, self.padding, self.stride,
+                self.dilation, 1, list(key))
             self._packs[key] = w
         return w
 
@@ -94,12 +122,15 @@ class PackedConv:
             if add is not None:
                 y = y + add
             return F.relu(y) if relu else y
-        x = x.contiguous(memory_format=self.format)
-        w = self._pack(x)
+        x = (x.float() if self.wide else x).contiguous(memory_format=self.format)
+        w, bias = self._pack(x), self._wide_bias if self.wide else self.bias
         if add is None:
-            return torch.ops.mkldnn._convolution_pointwise(
-                x, w, self.bias, self.padding, self.stride, self.dilation, 1,
+            y = torch.ops.mkldnn._convolution_pointwise(
+                x, w, bias, self.padding, self.stride, self.dilation, 1,
                 "relu" if relu else "none", [], "")
-        return torch.ops.mkldnn._convolution_pointwise.binary(
-            x, add.contiguous(memory_format=self.format), w, self.bias, self.padding, self.stride,
-            self.dilation, 1, "add", None, "relu" if relu else None, [], "")
+        else:
+            add = (add.float() if self.wide else add).contiguous(memory_format=self.format)
+            y = torch.ops.mkldnn._convolution_pointwise.binary(
+                x, add, w, bias, self.padding, self.stride, self.dilation, 1, "add", None,
+                "relu" if relu else None, [], "")
+        return y.to(self.dtype) if self.wide else y

@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from priormotion_rt.ops.window_attention import window_attention_tsa
 
-from .conv import PackedConv, fold_batchnorm
+from .conv import PackedConv, fold_batchnorm, widens
 
 
 class FrozenLocalMotion:
@@ -48,23 +48,32 @@ class PackedLinear:
     """y = act(x @ W^T + b) [+ add], oneDNN with the weight prepacked per row count (cached)."""
 
     def __init__(self, linear: torch.nn.Linear, dtype: torch.dtype, device: torch.device):
+        self.dtype = dtype
         self.weight = linear.weight.detach().to(device, dtype).contiguous()
         self.bias = None if linear.bias is None else linear.bias.detach().to(device, dtype)
+        # widened (conv.widens): float32 packs and bias (the dtype's values), one rounding out
+        self.wide = widens(torch.device(device), dtype)
+        if self.wide and self.bias is not None:
+            self.bias = self.bias.float()
         self._packs: dict[int, torch.Tensor] = {}
 
     def _pack(self, rows: int) -> torch.Tensor:
         w = self._packs.get(rows)
         if w is None:
-            w = self._packs[rows] = torch.ops.mkldnn._reorder_linear_weight(self.weight, rows)
+            w = self._packs[rows] = torch.ops.mkldnn._reorder_linear_weight(
+                self.weight.float() if self.wide else self.weight, rows)
         return w
 
     def __call__(self, x: torch.Tensor, act: str = "none", add: torch.Tensor | None = None
                  ) -> torch.Tensor:
         w = self._pack(x.shape[0])
+        if self.wide:
+            x, add = x.float(), None if add is None else add.float()
         if add is not None:
-            return torch.ops.mkldnn._linear_pointwise.binary(x, add, w, self.bias, "add")
-        # algorithm "none": the exact (erf) GELU of F.gelu's default
-        return torch.ops.mkldnn._linear_pointwise(x, w, self.bias, act, [], "none")
+            y = torch.ops.mkldnn._linear_pointwise.binary(x, add, w, self.bias, "add")
+        else:  # algorithm "none": the exact (erf) GELU of F.gelu's default
+            y = torch.ops.mkldnn._linear_pointwise(x, w, self.bias, act, [], "none")
+        return y.to(self.dtype) if self.wide else y
 
 
 class FrozenTSA:

@@ -288,12 +288,13 @@ at::Tensor reorder_weight(const at::Tensor& w, int64_t c0, int64_t c1, at::IntAr
 class PackCache {
  public:
   // winograd (a tile size, 0 = none): U = transform_weight(w, c0, c1, tile) (undefined for
-  // non-finite weights; input unused), else the oneDNN reorder for this input size.
+  // non-finite weights; input unused), else the oneDNN reorder for this input size; wide: of the
+  // slice in float32 (common/onednn.h: widening), kept apart from the native pack.
   at::Tensor get(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input,
-                 int winograd = 0) {
-    if (w.is_inference()) return pack(w, c0, c1, input, winograd);
+                 int winograd = 0, bool wide = false) {
+    if (w.is_inference()) return pack(w, c0, c1, input, winograd, wide);
     Key k{w.unsafeGetTensorImpl(), w._version(), w.const_data_ptr(), w.sizes().vec(),
-          w.strides().vec(), w.scalar_type(), c0, c1, input.vec(), winograd};
+          w.strides().vec(), wide ? at::kFloat : w.scalar_type(), c0, c1, input.vec(), winograd};
     std::lock_guard<std::mutex> lock(mu_);
     ++tick_;
     for (size_t i = 0; i < entries_.size();) {
@@ -313,16 +314,16 @@ class PackCache {
         if (entries_[i].last_use < entries_[oldest].last_use) oldest = i;
       entries_.erase(entries_.begin() + static_cast<std::ptrdiff_t>(oldest));
     }
-    at::Tensor packed = pack(w, c0, c1, input, winograd);
+    at::Tensor packed = pack(w, c0, c1, input, winograd, wide);
     entries_.push_back(Entry{Weak(w.getIntrusivePtr()), std::move(k), packed, tick_});
     return packed;
   }
 
  private:
   static at::Tensor pack(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input,
-                         int winograd) {
+                         int winograd, bool wide) {
     if (winograd) return sgru_winograd::transform_weight(w, c0, c1, static_cast<Tile>(winograd));
-    return reorder_weight(w, c0, c1, input);
+    return reorder_weight(wide ? w.to(at::kFloat) : w, c0, c1, input);
   }
   using Weak = c10::weak_intrusive_ptr<c10::TensorImpl, c10::UndefinedTensorImpl>;
   struct Key {
@@ -359,38 +360,51 @@ PackCache& pack_cache() {
 }
 
 // One 3x3 convolution (stride 1, padding 1) over the input channels [c0, c1) of w: packed for
-// oneDNN when it can run the dtype, else the dense slice for at::conv2d.
+// oneDNN when it can run the dtype (natively, or widened to float32 and rounded once:
+// common/onednn.h), else the dense slice for at::conv2d.
 struct Conv3x3 {
   at::Tensor weight;
   bool packed = false;
+  bool wide = false;
 
   static Conv3x3 make(const at::Tensor& w, int64_t c0, int64_t c1, at::IntArrayRef input) {
-    if (!force_aten_conv() && mkldnn().supports(w.scalar_type()))
-      return {pack_cache().get(w, c0, c1, input), true};
-    return {w.slice(1, c0, c1).contiguous(), false};
+    if (!force_aten_conv() && mkldnn().serves(w.scalar_type())) {
+      const bool wide = mkldnn().widens(w.scalar_type());
+      return {pack_cache().get(w, c0, c1, input, 0, wide), true, wide};
+    }
+    return {w.slice(1, c0, c1).contiguous(), false, false};
   }
 
   // x (B, Cin, H, W) channels-last -> other + conv(x), channels-last; other has the output's shape.
   at::Tensor add(const at::Tensor& x, const at::Tensor& other) const {
     at::Tensor y;
     if (packed)
-      y = mkldnn().conv_add->call(x, other, weight, std::nullopt, kOne, kOne, kOne, 1, "add",
-                                  std::nullopt, std::nullopt,
+      y = mkldnn().conv_add->call(widened(x), widened(other), weight, std::nullopt, kOne, kOne,
+                                  kOne, 1, "add", std::nullopt, std::nullopt,
                                   c10::List<std::optional<at::Scalar>>(), std::nullopt);
     else
       y = at::conv2d(x, weight, {}, kOne, kOne).add_(other);
-    return y.contiguous(kCL);
+    return rounded(y, x).contiguous(kCL);
   }
 
   // x -> conv(x) + bias (bias (Cout,) or none), channels-last.
   at::Tensor bias(const at::Tensor& x, const std::optional<at::Tensor>& b) const {
     at::Tensor y;
     if (packed)
-      y = mkldnn().conv->call(x, weight, b, kOne, kOne, kOne, 1, "none",
-                              c10::List<std::optional<at::Scalar>>(), std::nullopt);
+      y = mkldnn().conv->call(widened(x), weight,
+                              wide && b ? std::optional<at::Tensor>(b->to(at::kFloat)) : b, kOne,
+                              kOne, kOne, 1, "none", c10::List<std::optional<at::Scalar>>(),
+                              std::nullopt);
     else
       y = at::conv2d(x, weight, b, kOne, kOne);
-    return y.contiguous(kCL);
+    return rounded(y, x).contiguous(kCL);
+  }
+
+ private:
+  at::Tensor widened(const at::Tensor& t) const { return wide ? t.to(at::kFloat) : t; }
+  // Widened: the float32 result rounded once to the activations' dtype.
+  at::Tensor rounded(const at::Tensor& y, const at::Tensor& x) const {
+    return wide ? y.to(x.scalar_type()) : y;
   }
 };
 
