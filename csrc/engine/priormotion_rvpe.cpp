@@ -333,11 +333,23 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
                                                   tsa_ln1_b_f_, 1e-5, dt);
 #endif
   if (!x2.defined()) {
-    x2 = tsa_fused_ ? motion_tokens_cpu(seq, tok_weight_, tok_bias_)
-                    : at::linear(seq.reshape({n * tf, 2}), tok_weight_)
-                          .view({n, tf, d})
-                          .add_(tok_bias_)
-                          .view({n * tf, d});
+    if (tsa_fused_) {
+      x2 = motion_tokens_cpu(seq, tok_weight_, tok_bias_);
+    } else if (t_.device.is_cpu() && dt != at::kFloat) {
+      // The CPU without the one-pass kernel: float32 math rounded once, as that pass does (ATen's
+      // CPU bf16 GEMM took a scalar path here: 75 ms for this 81,920 x 2 x 64 product on two
+      // Zen 3 cores, against 2 ms in float32).
+      x2 = at::linear(seq.reshape({n * tf, 2}).to(at::kFloat), tok_weight_.to(at::kFloat))
+               .view({n, tf, d})
+               .add_(tok_bias_.to(at::kFloat))
+               .to(dt)
+               .view({n * tf, d});
+    } else {
+      x2 = at::linear(seq.reshape({n * tf, 2}), tok_weight_)
+               .view({n, tf, d})
+               .add_(tok_bias_)
+               .view({n * tf, d});
+    }
     x2_norm = tsa_.norm1(x2);
   }
   at::Tensor qkv = tsa_.qkv(x2_norm).view({n, tf, 3 * d});
@@ -394,7 +406,9 @@ std::vector<std::string> RVpE::describe() const {
               (tsa_fused_ ? "one AVX-512 pass each (engine/tsa_tokens.h)"
                : tsa_cuda_ ? "tokens + TSA's first LayerNorm in one CUDA pass "
                              "(engine/tsa_tokens_cuda.cu), at::mean"
-                           : "at::linear + add, at::mean"));
+               : cpu && t_.dtype != at::kFloat
+                   ? "at::linear + add in float32, rounded once, at::mean"
+                   : "at::linear + add, at::mean"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
   if (fused_mlp_ && attention_mlp_detail::kernel_applies(t_.dtype, cfg_.pattern_channels,
