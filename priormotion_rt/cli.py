@@ -21,6 +21,12 @@ def cmd_info(args) -> int:
               f"OpenMP {'on' if info['openmp'] else 'off'}, ISA {info['cpu_isa_compiled']}")
     print(f"  torch {torch.__version__} (CUDA {torch.version.cuda}), CPU capability "
           f"{torch.backends.cpu.get_cpu_capability()}, {torch.get_num_threads()} threads")
+    from priormotion_rt.frozen.conv import supports_packing, widens
+    cpu = torch.device("cpu")
+    if supports_packing(cpu, torch.float32):
+        bf16 = ("widened: oneDNN's float32 primitives, rounded once (no native bf16 on this CPU; "
+                "fp32 is as fast here)" if widens(cpu, torch.bfloat16) else "native oneDNN")
+        print(f"  CPU bf16: {bf16}")
     print(f"  CUDA devices: {torch.cuda.device_count() if torch.cuda.is_available() else 0}"
           + (f" ({torch.cuda.get_device_name()})" if torch.cuda.is_available() else ""))
     return 0

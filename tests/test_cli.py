@@ -16,6 +16,16 @@ def test_info(capsys):
     assert "native extension: loaded" in out and "CUDA" in out and "torch" in out
 
 
+def test_info_names_the_cpu_bf16_route(capsys, monkeypatch):
+    """Whether bf16 convolutions run natively or widened (frozen/conv.py: widens) on this CPU."""
+    from priormotion_rt.frozen.conv import supports_packing
+    if not supports_packing(torch.device("cpu"), torch.float32):
+        pytest.skip("torch built without oneDNN")
+    monkeypatch.setenv("PRIORMOTION_ONEDNN_WIDEN", "1")
+    assert cli(["info"]) == 0
+    assert "CPU bf16: widened" in capsys.readouterr().out
+
+
 @pytest.fixture(scope="module")
 def sweep_files(tmp_path_factory):
     """The bundled sample written as nuScenes .pcd.bin, KITTI .bin and .npy files."""

@@ -36,9 +36,12 @@ def _conv_case(dims, seed=0):
     return w, b, x
 
 
-def test_widens_only_low_precision_on_the_cpu(widened):
-    assert widens(CPU, torch.bfloat16) and widens(CPU, torch.float16)
-    assert not widens(CPU, torch.float32) and not widens(torch.device("cuda"), torch.bfloat16)
+def test_widens_only_bf16_on_the_cpu(widened):
+    assert widens(CPU, torch.bfloat16)
+    assert not widens(CPU, torch.float32) and not widens(CPU, torch.float16)
+    assert not widens(torch.device("cuda"), torch.bfloat16)
+    # fp16 is no CPU precision of the runtime: oneDNN only where it runs it natively
+    assert supports_packing(CPU, torch.float16) == _native_packing(torch.float16)
 
 
 def test_widens_exactly_where_onednn_lacks_the_dtype(monkeypatch):

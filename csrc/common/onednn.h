@@ -5,7 +5,7 @@
 //   mkldnn::_reorder_convolution_weight       the weight in oneDNN's blocked layout for an input
 // Absent (a torch without oneDNN) or unsupported dtypes: supports() is false and callers use ATen.
 //
-// Widening. oneDNN runs bf16 (fp16) natively only with AVX512-BF16 or AMX (AVX512-FP16); on other
+// Widening. oneDNN runs bf16 natively only with AVX512-BF16 or AMX; on other
 // x86 CPUs (AVX2-only ones: AMD Zen 3, most laptops) it refuses them, and ATen's fallback is a
 // scalar low-precision im2col: a MotionNet bf16 frame took 6.7 s on 2 Zen 3 cores against 0.32 s
 // in fp32. There widens(t) is true and callers run the float32 primitive on the operands converted
@@ -56,9 +56,10 @@ struct Ops {
     return v != nullptr && std::strcmp(v, "1") == 0;
   }
   // The float32 primitive on widened operands serves t (see the header comment).
+  // bf16 only: fp16 on a CPU is not one of the runtime's precisions (no kernel of ours is tuned
+  // or tested for it there), so it keeps ATen's path as before.
   bool widens(at::ScalarType t) const {
-    return (t == at::kBFloat16 || t == at::kHalf) && supports(at::kFloat) &&
-           (!supports(t) || widen_forced());
+    return t == at::kBFloat16 && supports(at::kFloat) && (!supports(t) || widen_forced());
   }
   // oneDNN runs t natively, or widened: the callers' test for taking oneDNN at all.
   bool serves(at::ScalarType t) const { return supports(t) || widens(t); }

@@ -2,7 +2,7 @@
 // One frozen convolution for the C++ engine (the C++ twin of priormotion_rt/frozen/conv.py):
 // BatchNorm folded in float64 and rounded once, the weight reordered once per input shape into
 // oneDNN's layout (mkldnn::_reorder_convolution_weight) and run as mkldnn::_convolution_pointwise
-// with ReLU and/or a residual add as post-ops; a bf16/fp16 engine on a CPU where oneDNN has only
+// with ReLU and/or a residual add as post-ops; a bf16 engine on a CPU where oneDNN has only
 // float32 runs the float32 primitive on widened operands and rounds once (common/onednn.h:
 // widening); at::conv2d/conv3d where oneDNN is absent.
 // On CUDA: channels-last weights for cuDNN; fp16/bf16 with ReLU run as cuDNN's fused
@@ -47,7 +47,7 @@ class PackedConv {
   std::vector<int64_t> stride_, padding_, dilation_;
   at::MemoryFormat format_ = at::MemoryFormat::ChannelsLast;
   bool onednn_ = false;
-  bool widen_ = false;        // oneDNN in float32 for a bf16/fp16 engine (common/onednn.h)
+  bool widen_ = false;        // oneDNN in float32 for a bf16 engine (common/onednn.h)
   at::Tensor wide_weight_;    // widen_: weight_ and bias_ as float32 (exact)
   std::optional<at::Tensor> wide_bias_;
   bool cuda_ = false, tf32_ = false;

@@ -63,7 +63,7 @@ class Linear {
   at::Tensor weight_;
   std::optional<at::Tensor> bias_;
   bool onednn_ = false;
-  bool widen_ = false;  // a bf16/fp16 engine on oneDNN's float32 linears (common/onednn.h)
+  bool widen_ = false;  // a bf16 engine on oneDNN's float32 linears (common/onednn.h)
   std::optional<at::Tensor> wide_bias_;
   std::map<int64_t, at::Tensor> packs_;
 };

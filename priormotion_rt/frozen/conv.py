@@ -6,7 +6,7 @@ On the CPU with oneDNN the weight is reordered once per input shape into oneDNN'
 ``mkldnn._convolution_pointwise`` with the ReLU as a post-op, so the activation never makes a second
 pass. The input shape matters: oneDNN picks its kernel for the batch and spatial size it is packed
 for, and a weight packed for batch 1 runs up to 4x slower on a batch of 5 frames, so packs are
-cached per input shape. bf16/fp16 on a CPU whose oneDNN has only float32 run the float32 primitive on
+cached per input shape. bf16 on a CPU whose oneDNN has only float32 runs the float32 primitive on
 widened operands, rounded once (``widens``). Elsewhere (CUDA, no oneDNN) the same folded weights run
 through ``F.conv2d``.
 """
@@ -36,14 +36,14 @@ def widens(device: torch.device, dtype: torch.dtype) -> bool:
     """Whether the plans run dtype's convolutions and linears as oneDNN float32 primitives on
     widened operands, rounding each result to dtype once (csrc/common/onednn.h, "Widening").
 
-    That is the case for bf16/fp16 on a CPU whose oneDNN lacks them natively (AVX2-only x86: ATen's
+    That is the case for bf16 on a CPU whose oneDNN lacks it natively (AVX2-only x86: ATen's
     fallback there is a scalar low-precision im2col, ~20x slower than float32), and everywhere
     under PRIORMOTION_ONEDNN_WIDEN=1 (tests, measurements). oneDNN's native bf16 kernels do the
     same arithmetic (float32 sums, bias and post-ops, one rounding), so the function is the same up
     to the summation order."""
     if device.type != "cpu" or not torch.backends.mkldnn.is_available():
         return False
-    if dtype not in (torch.bfloat16, torch.float16):
+    if dtype != torch.bfloat16:  # fp16 is no CPU precision of the runtime: ATen's path as before
         return False
     return not _native_packing(dtype) or os.environ.get("PRIORMOTION_ONEDNN_WIDEN") == "1"
 
@@ -52,7 +52,7 @@ def supports_packing(device: torch.device, dtype: torch.dtype) -> bool:
     """Whether oneDNN prepacked convolutions serve this device and dtype (natively or widened)."""
     if device.type != "cpu" or not torch.backends.mkldnn.is_available():
         return False
-    return dtype in (torch.float32, torch.bfloat16, torch.float16)
+    return dtype == torch.bfloat16 or _native_packing(dtype)
 
 
 @torch.no_grad()
