@@ -52,6 +52,23 @@ def test_matches_float64(device, n, t, i, h):
     _check(device, _case(n, t, i, h))
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("n", [64, 1024])
+def test_cuda_tuned_route_changes_no_bit(n, monkeypatch):
+    """PRIORMOTION_LSTM_ROWS=auto (opt-in): x prefetched a step ahead, and one row a block for few
+    rows (PriorMotion's 64 instances at batch 1: 64 blocks instead of 16; 1,024 rows keep four a
+    block on any GPU of <= 512 SMs). The same operations in the same order, so the same bits as
+    the default kernel; and within the float64 bound."""
+    args = _case(n, 20, 15, 64, seed=5)
+    x, *w = (a.float().cuda() for a in args)
+    monkeypatch.delenv("PRIORMOTION_LSTM_ROWS", raising=False)
+    default = lstm_final_state(x, *w, backend="native")
+    monkeypatch.setenv("PRIORMOTION_LSTM_ROWS", "auto")
+    tuned = lstm_final_state(x, *w, backend="native")
+    assert all(torch.equal(a, b) for a, b in zip(default, tuned))
+    _check("cuda", args)
+
+
 def test_reference_is_nn_lstm():
     x, w_ih, w_hh, b_ih, b_hh = _case(7, 6, 5, 16, seed=1)
     lstm = torch.nn.LSTM(5, 16, batch_first=True).double()

@@ -4,11 +4,19 @@
 // Step by step through cuBLAS, PriorMotion's instance LSTM (N = 64 rows a sample, T = 20, I = 15,
 // H = 64) is 20 hidden GEMMs of (64 x 64) x (64 x 256) that each take a split-K SIMT kernel and
 // its reduction, plus 20 gate kernels: ~7 us a step in the H200 profile for ~1 MFLOP of work.
-// Here a block owns kRows rows for all T steps and has one thread per gate column j (4H threads):
+// Here a block owns R rows for all T steps and has one thread per gate column j (4H threads):
 // thread j keeps W_hh[j, :] in registers and W_ih^T in shared memory, and per step computes
-// gate j of its kRows rows (bias + x_t . W_ih[j] + h_{t-1} . W_hh[j], float32 FMAs in k order);
+// gate j of its R rows (bias + x_t . W_ih[j] + h_{t-1} . W_hh[j], float32 FMAs in k order);
 // then thread (r, u) applies the gate math to hidden unit u of row r and keeps c in a register.
 // h_{t-1} and x_t are read from shared memory as broadcasts. Two barriers a step.
+//
+// The recurrence is a chain of T dependent steps, so its time is a step's latency times T. R = 4
+// rows a block (four independent FMA chains a thread) suits many rows; PriorMotion's 64 instances
+// at batch 1 made only 16 blocks on 132 SMs, each issuing 4 rows' work a step. With
+// PRIORMOTION_LSTM_ROWS=auto (read at each call; opt-in until its CUDA tests have run on a GPU:
+// written in session 20 without one) R = 1 (one block a row, a quarter of the instructions a
+// step) where the rows fit 2 blocks an SM, and x_{t+1} is loaded into registers during step t,
+// so no step waits on global memory. Neither changes an operation or its order: the same bits.
 //
 // Shapes outside the instantiations (H not in {16, 32, 64}, or W_ih^T over 48 KB of shared
 // memory) take the composite path: the input product of all steps as one GEMM, then per step the
@@ -20,24 +28,29 @@
 #include <ATen/ops/mm.h>
 #include <ATen/ops/zeros.h>
 #include <ATen/ops/zeros_like.h>
+#include <ATen/cuda/CUDAContext.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <torch/library.h>
+
+#include <cstdlib>
+#include <cstring>
 
 #include "ops/lstm_final_state/lstm_final_state.h"
 
 namespace priormotion {
 namespace {
 
-constexpr int kRows = 4;                  // rows per block: kRows * H <= 4H threads update cells
+constexpr int kMaxRows = 4;               // rows per block (R <= 4: R * H <= 4H threads update cells)
+constexpr int kXPerThread = 4;            // x_t elements a thread prefetches: R * I <= 4 * 4H
 constexpr int kMaxSmemBytes = 48 * 1024;  // W_ih^T + the per-step staging, without the opt-in
 
 __device__ __forceinline__ float sigmoid_f(float v) { return 1.0f / (1.0f + expf(-v)); }
 
 // Shared memory: wih_t [I][4H] (thread j reads column j: consecutive threads, consecutive words),
 // h [kRows][H], x [kRows][I], gates [kRows][4H].
-template <int H>
+template <int H, int kRows, bool kPrefetch>
 __global__ void __launch_bounds__(4 * H)
     lstm_final_state_kernel(const float* __restrict__ x, const float* __restrict__ w_ih,
                             const float* __restrict__ w_hh, const float* __restrict__ b_ih,
@@ -67,10 +80,30 @@ __global__ void __launch_bounds__(4 * H)
   const int ur = j / H, uu = j % H;
   float c = 0.0f;
 
+  // Element e = j + q * G of x_s of this block's rows (0 past the last row), one step ahead.
+  float xn[kXPerThread];
+  const auto load_x = [&](int s) {
+#pragma unroll
+    for (int q = 0; q < kXPerThread; ++q) {
+      const int e = j + q * G, r = e / in, k = e % in;
+      xn[q] = e < kRows * in && r < rows
+                  ? x[(static_cast<int64_t>(row0 + r) * t_steps + s) * in + k]
+                  : 0.0f;
+    }
+  };
+  if constexpr (kPrefetch) load_x(0);
   for (int s = 0; s < t_steps; ++s) {
-    for (int e = j; e < kRows * in; e += G) {  // x_t of this block's rows (0 past the last row)
-      const int r = e / in, k = e % in;
-      xs[e] = r < rows ? x[(static_cast<int64_t>(row0 + r) * t_steps + s) * in + k] : 0.0f;
+    // The previous step's reads of xs ended at its second barrier.
+    if constexpr (kPrefetch) {
+#pragma unroll
+      for (int q = 0; q < kXPerThread; ++q)
+        if (j + q * G < kRows * in) xs[j + q * G] = xn[q];
+      if (s + 1 < t_steps) load_x(s + 1);  // in flight through this step's arithmetic
+    } else {
+      for (int e = j; e < kRows * in; e += G) {  // x_t of this block's rows (0 past the last row)
+        const int r = e / in, k = e % in;
+        xs[e] = r < rows ? x[(static_cast<int64_t>(row0 + r) * t_steps + s) * in + k] : 0.0f;
+      }
     }
     __syncthreads();  // xs and h_{t-1} visible (and the previous step's gates consumed)
     float acc[kRows];
@@ -110,12 +143,24 @@ __global__ void __launch_bounds__(4 * H)
   }
 }
 
-size_t smem_bytes(int64_t H, int64_t in) {
-  return static_cast<size_t>(in * 4 * H + kRows * H + kRows * in + kRows * 4 * H) * sizeof(float);
+size_t smem_bytes(int64_t H, int64_t in, int64_t rows) {
+  return static_cast<size_t>(in * 4 * H + rows * H + rows * in + rows * 4 * H) * sizeof(float);
 }
 
 bool fused_supported(int64_t H, int64_t in) {
-  return (H == 16 || H == 32 || H == 64) && smem_bytes(H, in) <= kMaxSmemBytes;
+  return (H == 16 || H == 32 || H == 64) && smem_bytes(H, in, kMaxRows) <= kMaxSmemBytes;
+}
+
+// PRIORMOTION_LSTM_ROWS=auto: the x prefetch, and R = 1 where one block a row still leaves at
+// most 2 blocks an SM (see the top). Otherwise the kernel as tested on H100 and H200: R = 4.
+// (The prefetch holds kXPerThread elements a thread: R * I <= kXPerThread * 4H.)
+bool tuned_route(int64_t H, int64_t in) {
+  const char* v = std::getenv("PRIORMOTION_LSTM_ROWS");
+  return v != nullptr && std::strcmp(v, "auto") == 0 && kMaxRows * in <= kXPerThread * 4 * H;
+}
+int rows_per_block(int64_t n, bool tuned) {
+  const int sms = at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
+  return tuned && n <= 2 * static_cast<int64_t>(sms) ? 1 : kMaxRows;
 }
 
 // Shapes the kernel does not instantiate: the step-by-step ATen composite (graph-capturable).
@@ -154,17 +199,27 @@ std::tuple<at::Tensor, at::Tensor> lstm_final_state_cuda(const at::Tensor& x_in,
   const at::Tensor x = x_in.contiguous(), w_ih = w_ih_in.contiguous(), w_hh = w_hh_in.contiguous();
   const at::Tensor b_ih = b_ih_in.contiguous(), b_hh = b_hh_in.contiguous();
   at::Tensor h = at::empty({n, H}, x.options()), c = at::empty({n, H}, x.options());
-  const int blocks = static_cast<int>((n + kRows - 1) / kRows);
-  const size_t smem = smem_bytes(H, in);
+  const bool tuned = tuned_route(H, in);
+  const int rows = rows_per_block(n, tuned);
+  const int blocks = static_cast<int>((n + rows - 1) / rows);
+  const size_t smem = smem_bytes(H, in, rows);
   auto stream = c10::cuda::getCurrentCUDAStream();
   const auto launch = [&](auto h_tag) {
     constexpr int Hc = decltype(h_tag)::value;
-    lstm_final_state_kernel<Hc><<<blocks, 4 * Hc, smem, stream>>>(
-        x.const_data_ptr<float>(), w_ih.const_data_ptr<float>(), w_hh.const_data_ptr<float>(),
-        b_ih.const_data_ptr<float>(), b_hh.const_data_ptr<float>(), h.mutable_data_ptr<float>(),
-        c.mutable_data_ptr<float>(), static_cast<int>(n), static_cast<int>(t),
-        static_cast<int>(in));
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    const auto go = [&](auto kernel) {
+      kernel<<<blocks, 4 * Hc, smem, stream>>>(
+          x.const_data_ptr<float>(), w_ih.const_data_ptr<float>(), w_hh.const_data_ptr<float>(),
+          b_ih.const_data_ptr<float>(), b_hh.const_data_ptr<float>(), h.mutable_data_ptr<float>(),
+          c.mutable_data_ptr<float>(), static_cast<int>(n), static_cast<int>(t),
+          static_cast<int>(in));
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    };
+    if (!tuned)
+      go(lstm_final_state_kernel<Hc, kMaxRows, false>);
+    else if (rows == 1)
+      go(lstm_final_state_kernel<Hc, 1, true>);
+    else
+      go(lstm_final_state_kernel<Hc, kMaxRows, true>);
   };
   switch (H) {
     case 16: launch(std::integral_constant<int, 16>{}); break;
