@@ -25,7 +25,7 @@ def cmd_info(args) -> int:
     cpu = torch.device("cpu")
     if supports_packing(cpu, torch.float32):
         bf16 = ("widened: oneDNN's float32 primitives, rounded once (no native bf16 on this CPU; "
-                "fp32 is as fast here)" if widens(cpu, torch.bfloat16) else "native oneDNN")
+                "fp32 is faster here)" if widens(cpu, torch.bfloat16) else "native oneDNN")
         print(f"  CPU bf16: {bf16}")
     print(f"  CUDA devices: {torch.cuda.device_count() if torch.cuda.is_available() else 0}"
           + (f" ({torch.cuda.get_device_name()})" if torch.cuda.is_available() else ""))
