@@ -115,6 +115,12 @@ class RVpE {
   // otherwise ATen's linear + add and layer_norm_rows.
   bool tsa_cuda_ = false;
   at::Tensor tok_weight_t_f_, tok_bias_f_, tsa_ln1_w_f_, tsa_ln1_b_f_;
+  // A low-precision CPU engine without the one-pass kernel: the tokens as float32 math (the
+  // copies above) rounded once, as that pass does (ATen's CPU bf16 GEMM took a scalar path on
+  // Zen 3: 75 ms for the 81,920 x 2 x 64 product, against 2 ms in float32).
+  bool tokens_in_float32() const {
+    return t_.device.is_cpu() && t_.dtype != at::kFloat && !tsa_fused_;
+  }
   bool side_streams_ = false;  // CUDA: the vector and local branches beside the global one
   // CUDA: each attention block's tail (proj, residual, LN2, MLP, residual) as one
   // ops::attention_mlp launch where its kernel applies; $PRIORMOTION_ATTENTION_MLP=0 (read at

@@ -147,9 +147,11 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   tsa_cuda_ = env_is("PRIORMOTION_TSA_ATEN", "0") && cuda_built() &&
               tsa_tokens_cuda_supported(t.device, t.dtype, d);
 #endif
-  if (tsa_cuda_) {  // the dtype-rounded parameters, as the CPU pass reads them
+  if (tsa_cuda_ || tokens_in_float32()) {  // the dtype-rounded parameters, as the CPU pass reads them
     tok_weight_t_f_ = tok_weight_.to(at::kFloat).t().contiguous();
     tok_bias_f_ = tok_bias_.to(at::kFloat).contiguous();
+  }
+  if (tsa_cuda_) {
     tsa_ln1_w_f_ = tsa_.norm1.weight.to(at::kFloat).contiguous();
     tsa_ln1_b_f_ = tsa_.norm1.bias.to(at::kFloat).contiguous();
   }
@@ -335,13 +337,10 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   if (!x2.defined()) {
     if (tsa_fused_) {
       x2 = motion_tokens_cpu(seq, tok_weight_, tok_bias_);
-    } else if (t_.device.is_cpu() && dt != at::kFloat) {
-      // The CPU without the one-pass kernel: float32 math rounded once, as that pass does (ATen's
-      // CPU bf16 GEMM took a scalar path here: 75 ms for this 81,920 x 2 x 64 product on two
-      // Zen 3 cores, against 2 ms in float32).
-      x2 = at::linear(seq.reshape({n * tf, 2}).to(at::kFloat), tok_weight_.to(at::kFloat))
+    } else if (tokens_in_float32()) {
+      x2 = at::linear(seq.reshape({n * tf, 2}).to(at::kFloat), tok_weight_t_f_.t())
                .view({n, tf, d})
-               .add_(tok_bias_.to(at::kFloat))
+               .add_(tok_bias_f_)
                .to(dt)
                .view({n * tf, d});
     } else {
@@ -406,8 +405,7 @@ std::vector<std::string> RVpE::describe() const {
               (tsa_fused_ ? "one AVX-512 pass each (engine/tsa_tokens.h)"
                : tsa_cuda_ ? "tokens + TSA's first LayerNorm in one CUDA pass "
                              "(engine/tsa_tokens_cuda.cu), at::mean"
-               : cpu && t_.dtype != at::kFloat
-                   ? "at::linear + add in float32, rounded once, at::mean"
+               : tokens_in_float32() ? "at::linear + add in float32, rounded once, at::mean"
                    : "at::linear + add, at::mean"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "
               "float32 bias tables) / _pca");
