@@ -44,7 +44,36 @@ def cpu_flags() -> set:
         return set()
 
 
-CPU_AVX512 = {"avx512f", "avx512bw", "avx512vl"} <= cpu_flags()  # common/avx512_load.h: supported()
+# The kernels' own conditions (common/avx512_load.h, common/avx2_vec.h: supported()): the CPU's
+# flags and ATen's CPU capability (ATEN_CPU_CAPABILITY=avx2 / default selects the narrower paths).
+_ATEN_CAPABILITY = torch.backends.cpu.get_cpu_capability()
+CPU_AVX512 = {"avx512f", "avx512bw", "avx512vl"} <= cpu_flags() and _ATEN_CAPABILITY == "AVX512"
+CPU_AVX2 = {"avx2", "fma", "f16c"} <= cpu_flags() and _ATEN_CAPABILITY in ("AVX2", "AVX512")
+
+# The CPU kernels' vector widths, as ATEN_CPU_CAPABILITY values: each runs in a fresh process
+# (ATen and the kernels read it once), skipped where this CPU lacks the instructions.
+ISA_CAPABILITIES = [
+    pytest.param("default", id="portable"),
+    pytest.param("avx2", id="avx2", marks=pytest.mark.skipif(
+        not {"avx2", "fma", "f16c"} <= cpu_flags(), reason="the CPU lacks AVX2/FMA/F16C")),
+    pytest.param("avx512", id="avx512", marks=pytest.mark.skipif(
+        not {"avx512f", "avx512bw", "avx512vl"} <= cpu_flags(), reason="the CPU lacks AVX-512")),
+]
+
+
+def run_under_capability(capability: str, code: str, timeout: float = 180) -> None:
+    """Runs code (Python, with tests/ importable) in a fresh process with ATEN_CPU_CAPABILITY set,
+    after checking that ATen took it; the code must print "ok" last."""
+    import subprocess
+    import sys
+    import textwrap
+    head = ("import sys, torch; sys.path.insert(0, %r)\n"
+            "assert torch.backends.cpu.get_cpu_capability() == %r, "
+            "torch.backends.cpu.get_cpu_capability()\n" % (str(REPO / "tests"), capability.upper()))
+    r = subprocess.run([sys.executable, "-c", head + textwrap.dedent(code)], cwd=REPO,
+                       env=dict(os.environ, ATEN_CPU_CAPABILITY=capability), capture_output=True,
+                       text=True, timeout=timeout)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), (r.stdout[-1000:], r.stderr[-3000:])
 
 
 def assert_frames_repeat(engine, bev, want, device: str, runs: int = 3) -> None:

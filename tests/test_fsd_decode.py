@@ -6,7 +6,7 @@ import torch.nn.functional as F
 
 from priormotion_rt.ops import fsd_corner_weight, fsd_decode, fsd_decode_reference
 
-from conftest import DEVICES
+from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability
 
 # Max abs error vs float64 allowed per dtype, relative to the output's scale (values are O(10)).
 TOL = {torch.float32: 1e-5, torch.bfloat16: 2e-2, torch.float16: 3e-3}
@@ -77,6 +77,25 @@ def test_nan_survives_relu(w):
     ok = ~out.isnan()
     ref = fsd_decode_reference(corners, base, w2.float(), b2.float(), 2)
     assert torch.allclose(out[ok], ref[ok], atol=1e-5)
+
+
+@pytest.mark.parametrize("capability", ISA_CAPABILITIES)
+def test_every_vector_width_matches_float64(capability):
+    """The portable rows, the AVX2 and the AVX-512 anchor rows (ATEN_CPU_CAPABILITY picks one; C
+    = 17, 20, 40 leave tails of both widths): the float64 cases, NaN, and the stepped calls."""
+    run_under_capability(capability, """
+        import itertools, torch
+        import test_fsd_decode as t
+        for dtype in t.TOL:
+            for case in [(1, 32, 8, 8, 2, 4), (2, 20, 5, 7, 3, 4), (1, 17, 3, 4, 1, 2),
+                         (1, 40, 2, 3, 9, 3), (1, 7, 3, 3, 8, 2)]:
+                t.test_matches_float64("cpu", dtype, *case)
+            for layout, case in itertools.product(["bt", "nchw"], [(1, 5, 32, 2), (2, 3, 20, 3)]):
+                t.test_steps_equal_one_step_calls("cpu", dtype, layout, *case)
+        for w in (2, 20):
+            t.test_nan_survives_relu(w)
+        print("ok")
+    """)
 
 
 def test_empty_and_opcheck():

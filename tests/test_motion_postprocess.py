@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from conftest import DEVICES
+from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability
 from priormotion_rt.ops import motion_postprocess, motion_postprocess_reference
 
 DTYPES = [torch.float64, torch.float32, torch.float16, torch.bfloat16]
@@ -73,6 +73,21 @@ def test_vector_groups_match_reference_exactly(dtype, layout, shape):
     rdisp, rkeep = motion_postprocess_reference(inc, cls, st, 0.25)
     assert torch.equal(keep, rkeep) and torch.equal(disp, rdisp)
     assert not keep[0, 0, 3] and not keep[0, 1, 2] and keep.any()
+
+
+@pytest.mark.parametrize("capability", ISA_CAPABILITIES)
+def test_every_vector_width_matches_reference_exactly(capability):
+    """The scalar cells, the AVX2 (4 float64 lanes) and AVX-512 (8) groups, picked by
+    ATEN_CPU_CAPABILITY: every vector-group case and the crafted cells, the reference's bits."""
+    run_under_capability(capability, """
+        import itertools, torch
+        import test_motion_postprocess as t
+        shapes = [(1, 20, 5, 64), (2, 20, 3, 37), (1, 7, 4, 16), (1, 1, 2, 48)]
+        for dtype, layout, shape in itertools.product(t.DTYPES, ["engine", "planar"], shapes):
+            t.test_vector_groups_match_reference_exactly(dtype, layout, shape)
+        t.test_rules_on_crafted_cells()
+        print("ok")
+    """)
 
 
 def test_rules_on_crafted_cells():

@@ -5,7 +5,7 @@ import torch
 
 from priormotion_rt.ops import occupancy_conv, occupancy_conv_reference
 
-from conftest import DEVICES
+from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability
 
 TOL = {torch.float32: 1e-5, torch.bfloat16: 1e-2, torch.float16: 1e-3}  # relative to max |out|
 
@@ -37,13 +37,13 @@ def test_matches_dense_convolution(device, dtype, b, t, h, w, z, c, density, rel
 
 
 @pytest.mark.parametrize("dtype", list(TOL))
-@pytest.mark.parametrize("c", [16, 32, 48, 64])
+@pytest.mark.parametrize("c", [8, 16, 24, 32, 40, 48, 56, 64])
 @pytest.mark.parametrize("relu", [True, False])
 def test_cpu_vector_rows_equal_the_scalar_path_bit_for_bit(dtype, c, relu):
-    """On an AVX-512 CPU, Cout in {16, 32, 48, 64} runs the vector rows; other Cout the scalar path.
-    Output channels are independent and each lane adds in the scalar order, so the op on all c
-    channels must equal, bit for bit, the op on channel slices of scalar widths (9 and c - 9),
-    concatenated. Weights with inf and -inf make NaN and infinite sums; negative sums and -0 test
+    """On an AVX-512 CPU, Cout in {16, 32, 48, 64} runs the 16-lane rows, on an AVX2 one Cout a
+    multiple of 8 up to 64 the 8-lane rows; other Cout the scalar path. Output channels are
+    independent and each lane adds in the scalar order, so the op on all c channels must equal,
+    bit for bit, the op on channel slices of scalar widths (9 and c - 9, or 3 and 5), concatenated. Weights with inf and -inf make NaN and infinite sums; negative sums and -0 test
     the ReLU; 0.5 density makes most windows non-empty, and a zeroed corner keeps empty ones."""
     bev, wt, bias = _case(1, 3, 12, 19, 13, c, 0.5, seed=c)
     bev[:, :, :4, :5] = False
@@ -51,11 +51,31 @@ def test_cpu_vector_rows_equal_the_scalar_path_bit_for_bit(dtype, c, relu):
     bias[0] = -0.0
     wt[0] = -0.0  # channel 0: sums of -0, i.e. ReLU(-0) -> +0
     whole = occupancy_conv(bev, wt, bias, relu, dtype, backend="native")
-    parts = torch.cat([occupancy_conv(bev, wt[:9], bias[:9], relu, dtype, backend="native"),
-                       occupancy_conv(bev, wt[9:], bias[9:], relu, dtype, backend="native")], 1)
+    k = 9 if c > 9 else 3
+    parts = torch.cat([occupancy_conv(bev, wt[:k], bias[:k], relu, dtype, backend="native"),
+                       occupancy_conv(bev, wt[k:], bias[k:], relu, dtype, backend="native")], 1)
     assert whole.isnan().any() and whole.isinf().any()
     bits = {torch.float32: torch.int32, torch.bfloat16: torch.int16, torch.float16: torch.int16}[dtype]
     assert torch.equal(whole.contiguous().view(bits), parts.contiguous().view(bits))
+
+
+@pytest.mark.parametrize("capability", ISA_CAPABILITIES)
+def test_every_vector_width_matches_the_dense_convolution(capability):
+    """The scalar, AVX2 and AVX-512 passes (ATEN_CPU_CAPABILITY picks them): the dense-convolution
+    cases (Z = 13, 16 and 1 bins: the masks' loads near the grid's end) and the bit-for-bit rows."""
+    run_under_capability(capability, """
+        import itertools, torch
+        import test_occupancy_conv as t
+        cases = [(1, 5, 32, 32, 13, 32, 0.02), (2, 3, 7, 9, 13, 17, 0.5), (1, 1, 1, 1, 16, 8, 1.0),
+                 (1, 2, 4, 5, 1, 3, 0.3), (1, 2, 5, 3, 13, 24, 0.9)]
+        for dtype, case, relu in itertools.product(t.TOL, cases, (True, False)):
+            t.test_matches_dense_convolution("cpu", dtype, *case, relu)
+        for dtype, c in itertools.product(t.TOL, (8, 24, 32, 64)):
+            t.test_cpu_vector_rows_equal_the_scalar_path_bit_for_bit(dtype, c, True)
+        t.test_uint8_nonzero_is_occupied_and_no_bias()
+        t.test_empty_grid_gives_act_bias()
+        print("ok")
+    """)
 
 
 @pytest.mark.cuda

@@ -9,7 +9,7 @@ import textwrap
 import pytest
 import torch
 
-from conftest import DEVICES, REPO, cpu_flags
+from conftest import DEVICES, ISA_CAPABILITIES, REPO, cpu_flags, run_under_capability
 from priormotion_rt.models.dspg import SGRU
 from priormotion_rt.ops.sgru_step import (sgru_forward, sgru_rollout, sgru_rollout_reference,
                                           sgru_step, sgru_step_reference)
@@ -186,6 +186,28 @@ def test_sigmoid_and_tanh_accuracy_in_ulp(device, dtype, max_ulps):
     sig, tanh = _kernel_sigmoid_tanh(special, device)
     assert sig[:2].tolist() == [1.0, 0.0] and sig[2].isnan() and sig[3:].tolist() == [0.5, 0.5]
     assert tanh[:2].tolist() == [1.0, -1.0] and tanh[2].isnan() and tanh[3:].tolist() == [0.0, 0.0]
+
+
+@pytest.mark.parametrize("capability", ISA_CAPABILITIES)
+def test_every_vector_width_meets_the_tolerances(capability):
+    """The gate and update passes in scalar, 8-lane AVX2 and 16-lane AVX-512 code
+    (ATEN_CPU_CAPABILITY picks one): sigmoid/tanh in ulp with their special values, steps of
+    every dtype, hid 24 and 5 (vector tails of both widths), misaligned data and NaN."""
+    run_under_capability(capability, """
+        import torch
+        import test_sgru_step as t
+        t.test_sigmoid_and_tanh_accuracy_in_ulp("cpu", torch.float32, 4)
+        t.test_sigmoid_and_tanh_accuracy_in_ulp("cpu", torch.bfloat16, 1)
+        for dtype in t.DTYPES:
+            for hid in (16, 24):
+                for cand in ("tanh", "relu"):
+                    args = t.make(2, hid, 5, 7, dtype)
+                    t.assert_close_to_fp64(t.sgru_step(*args, cand, backend="native"), args, cand)
+            t.test_scalar_paths_odd_hid_and_misaligned_data("cpu", dtype)
+        for cand in ("tanh", "relu"):
+            t.test_nan_propagates_like_the_reference("cpu", cand)
+        print("ok")
+    """)
 
 
 @pytest.mark.parametrize("env", [{"ATEN_CPU_CAPABILITY": "default"},

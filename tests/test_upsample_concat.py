@@ -5,7 +5,7 @@ import torch
 
 from priormotion_rt.ops import upsample_concat, upsample_concat_reference
 
-from conftest import DEVICES
+from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability
 
 DTYPES = [torch.float32, torch.bfloat16, torch.float16]
 CL = torch.channels_last
@@ -44,6 +44,24 @@ def test_nan_propagates_like_amax():
     out = upsample_concat(low, skip, 2, 3, backend="native")
     ref = upsample_concat_reference(low, skip, 2, 3)
     assert _same(out, ref) and out[0, 2 + 3, 1, 1].isnan() and out[0, 2 + 17, 2, 3].isnan()
+
+
+@pytest.mark.parametrize("capability", ISA_CAPABILITIES)
+def test_every_vector_width_matches_the_reference(capability):
+    """The max over frames in scalar, AVX2 and AVX-512 code (ATEN_CPU_CAPABILITY picks one):
+    every reference case (channel tails of both widths), NaN and inf, strided inputs."""
+    run_under_capability(capability, """
+        import itertools, torch
+        import test_upsample_concat as t
+        cases = [(1, 64, 32, 16, 16, 2, 5), (2, 3, 5, 7, 5, 3, 2), (1, 40, 17, 4, 6, 2, 1),
+                 (1, 0, 4, 4, 4, 2, 3), (1, 4, 0, 4, 4, 4, 1), (2, 16, 16, 3, 3, 1, 70),
+                 (1, 8, 12, 4, 4, 2, 3)]
+        for dtype, case in itertools.product(t.DTYPES, cases):
+            t.test_matches_reference("cpu", dtype, *case)
+        t.test_nan_propagates_like_amax()
+        t.test_strided_inputs_are_read_correctly()
+        print("ok")
+    """)
 
 
 def test_strided_inputs_are_read_correctly():

@@ -4,6 +4,7 @@
 // their kernels with a target that includes avx512f, avx512bw and avx512vl.
 #pragma once
 
+#include <ATen/Version.h>
 #include <c10/util/BFloat16.h>
 #include <c10/util/Half.h>
 #include <immintrin.h>
@@ -12,10 +13,13 @@
 
 namespace priormotion::avx512 {
 
-// Whether this CPU runs the AVX-512 F/BW/VL kernels that use these loads (checked once).
+// Whether this CPU runs the AVX-512 F/BW/VL kernels that use these loads: the CPU has them and
+// ATen's CPU capability is AVX512 (so ATEN_CPU_CAPABILITY=avx2 reaches the AVX2 kernels and
+// =default the portable ones on any machine, as ATen's own kernels do; the tests use both).
+// Checked once.
 inline bool supported() {
   static const bool ok = __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-                         __builtin_cpu_supports("avx512vl");
+                         __builtin_cpu_supports("avx512vl") && at::get_cpu_capability() == "AVX512";
   return ok;
 }
 

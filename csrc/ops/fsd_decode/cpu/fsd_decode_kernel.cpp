@@ -5,8 +5,9 @@
 //   out[k] = bias[k] + sum_c weight[k, c] * v[c]
 // Both inputs are read channels-last, so a pixel's C values are one contiguous run (the phase
 // blocks are ordered (qy, qx, c) for exactly this). fp32 math for every dtype; the output is
-// (B, T, K, H, W) (one step: (B, K, H, W)) contiguous in the input dtype. AVX-512: at::parallel_for
-// over anchor rows (anchor_row_avx512), each step's in turn; otherwise over output rows.
+// (B, T, K, H, W) (one step: (B, K, H, W)) contiguous in the input dtype. AVX-512 and AVX2:
+// at::parallel_for over anchor rows (anchor_row<V>), each step's in turn; otherwise (portable, or
+// more than 8 output channels) over output rows.
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
@@ -20,6 +21,7 @@
 #if defined(__x86_64__)
 #include <immintrin.h>
 
+#include "common/avx2_vec.h"
 #include "common/avx512_load.h"
 #define PM_FSD_X86 1
 #endif
@@ -30,7 +32,7 @@ namespace priormotion {
 namespace {
 
 constexpr auto kCL = at::MemoryFormat::ChannelsLast;
-constexpr int64_t kMaxVecK = 8;  // output channels kept in registers by the AVX-512 path
+constexpr int64_t kMaxVecK = 8;  // output channels kept in registers by the vector paths
 
 struct Params {
   int64_t B, T, C, K, H, W, h1, w1, s;  // T steps; h1 = h + 1, w1 = w + 1 (corner grid)
@@ -65,69 +67,75 @@ void row_scalar(const Params& p, const T* cmap, const T* brow, T* orow, int64_t 
 }
 
 #ifdef PM_FSD_X86
-#define PM_FSD_TARGET __attribute__((target("avx512f,avx512bw,avx512vl")))
-#define PM_FSD_INLINE __attribute__((target("avx512f,avx512bw,avx512vl"), always_inline)) inline
+#define PM_FSD_AVX512 __attribute__((target("avx512f,avx512bw,avx512vl")))
+#define PM_FSD_AVX512_INLINE __attribute__((target("avx512f,avx512bw,avx512vl"), always_inline)) inline
 
-using avx512::load16;  // common/avx512_load.h
-
-// relu that keeps NaN: max(x, 0) returns 0 for NaN x, so blend x back where x is unordered.
-PM_FSD_INLINE __m512 relu16(__m512 x) {
-  return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q),
-                              _mm512_max_ps(x, _mm512_setzero_ps()), x);
-}
-
-// All output pixels of one anchor row ay (rows Y with (Y + 1) / s == ay, at most s of them), anchor
-// by anchor: each anchor's s*s*C corner block (1 KB at FSD's shapes) is read once, whole and in
-// order, so a step's corner map streams through the cache front to back instead of being read in
-// 256-byte pieces at a 1 KB stride by s separate row passes (2 threads, the frame's 20 maps: 1.15-
-// 1.54 -> 1.10-1.31 ms a step in bf16, 1.18-1.44 -> 1.03-1.21 in fp32; cpu-2core.md, session 9).
-// Per pixel the arithmetic of the row pass it replaced: 16-lane fp32 partial sums over c, then
-// _mm512_reduce_add_ps and the bias (row_scalar sums in c order instead: equal within rounding).
-template <typename T>
-PM_FSD_TARGET void anchor_row_avx512(const Params& p, const T* cmap, const T* bmap, T* omap,
-                                     int64_t ay) {
-  const int64_t HW = p.H * p.W, CS = p.s * p.s * p.C;
-  const int64_t ylo = std::max<int64_t>(0, p.s * ay - 1), yhi = std::min(p.H, p.s * ay + p.s - 1);
-  for (int64_t ax = 0; ax < p.w1; ++ax) {
-    const int64_t xlo = std::max<int64_t>(0, p.s * ax - 1), xhi = std::min(p.W, p.s * ax + p.s - 1);
-    const T* block = cmap + (ay * p.w1 + ax) * CS;
-    for (int64_t Y = ylo; Y < yhi; ++Y) {
-      const int64_t qy = Y + 1 - p.s * ay;
-      for (int64_t X = xlo; X < xhi; ++X) {
-        const int64_t qx = X + 1 - p.s * ax;
-        const T* cp = block + (qy * p.s + qx) * p.C;
-        const T* bp = bmap + (Y * p.W + X) * p.C;
-        __m512 acc[kMaxVecK];
-        for (int64_t k = 0; k < p.K; ++k) acc[k] = _mm512_setzero_ps();
-        for (int64_t c = 0; c < p.C; c += 16) {
-          const __mmask16 m = p.C - c >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << (p.C - c)) - 1);
-          const __m512 v = relu16(_mm512_add_ps(load16(cp + c, m), load16(bp + c, m)));
-          for (int64_t k = 0; k < p.K; ++k)
-            acc[k] = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(m, p.wt + k * p.C + c), v, acc[k]);
-        }
-        for (int64_t k = 0; k < p.K; ++k)
-          omap[k * HW + Y * p.W + X] = static_cast<T>(p.bias[k] + _mm512_reduce_add_ps(acc[k]));
-      }
-    }
+// The two vector widths of anchor_row: 16 lanes with masks (AVX-512) or 8 lanes (AVX2, whose
+// tails go through avx2_vec.h's buffered loads). Each: lanes, zero, load of n <= lanes elements
+// (the rest 0), relu keeping NaN, fma, horizontal sum.
+struct Avx512 {
+  static constexpr int64_t kLanes = 16;
+  using V = __m512;
+  static PM_FSD_AVX512_INLINE V zero() { return _mm512_setzero_ps(); }
+  template <typename T>
+  static PM_FSD_AVX512_INLINE V load(const T* p, int64_t n) {
+    return avx512::load16(p, n >= 16 ? __mmask16(0xFFFF) : __mmask16((1u << n) - 1));
   }
-}
+  // max(x, 0) returns 0 for NaN x, so blend x back where x is unordered (torch.relu keeps NaN).
+  static PM_FSD_AVX512_INLINE V relu(V x) {
+    return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q),
+                                _mm512_max_ps(x, _mm512_setzero_ps()), x);
+  }
+  static PM_FSD_AVX512_INLINE V add(V a, V b) { return _mm512_add_ps(a, b); }
+  static PM_FSD_AVX512_INLINE V fma(V a, V b, V c) { return _mm512_fmadd_ps(a, b, c); }
+  static PM_FSD_AVX512_INLINE float sum(V v) { return _mm512_reduce_add_ps(v); }
+};
+struct Avx2 {
+  static constexpr int64_t kLanes = 8;
+  using V = __m256;
+  static PM_AVX2_INLINE V zero() { return _mm256_setzero_ps(); }
+  template <typename T>
+  static PM_AVX2_INLINE V load(const T* p, int64_t n) { return avx2::load8(p, n); }
+  static PM_AVX2_INLINE V relu(V x) {
+    return _mm256_blendv_ps(_mm256_max_ps(x, _mm256_setzero_ps()), x, _mm256_cmp_ps(x, x, _CMP_UNORD_Q));
+  }
+  static PM_AVX2_INLINE V add(V a, V b) { return _mm256_add_ps(a, b); }
+  static PM_AVX2_INLINE V fma(V a, V b, V c) { return _mm256_fmadd_ps(a, b, c); }
+  static PM_AVX2_INLINE float sum(V v) { return avx2::reduce_add8(v); }
+};
+
+// anchor_row_avx512 / anchor_row_avx2: fsd_decode_anchor_row.inc, once per vector width (a target
+// attribute cannot depend on a template argument, and the Isa members only inline into a function
+// of their own target).
+#define PM_FSD_ISA Avx512
+#define PM_FSD_ISA_TARGET PM_FSD_AVX512
+#define PM_FSD_ANCHOR_ROW anchor_row_avx512
+#include "ops/fsd_decode/cpu/fsd_decode_anchor_row.inc"
+#define PM_FSD_ISA Avx2
+#define PM_FSD_ISA_TARGET PM_AVX2_TARGET
+#define PM_FSD_ANCHOR_ROW anchor_row_avx2
+#include "ops/fsd_decode/cpu/fsd_decode_anchor_row.inc"
 
 #endif
 
 template <typename T>
 void run(const Params& p, const T* corners, const T* base, T* out) {
-  bool vec = false;
 #ifdef PM_FSD_X86
-  vec = avx512::supported() && p.K <= kMaxVecK;
-#endif
-#ifdef PM_FSD_X86
-  if (vec) {
+  using RowFn = void (*)(const Params&, const T*, const T*, T*, int64_t);
+  RowFn row = nullptr;
+  if (p.K <= kMaxVecK) {
+    if (avx512::supported())
+      row = &anchor_row_avx512<T>;
+    else if (avx2::supported())
+      row = &anchor_row_avx2<T>;
+  }
+  if (row) {
     at::parallel_for(0, p.B * p.h1, 1, [&](int64_t begin, int64_t end) {
       for (int64_t g = begin; g < end; ++g) {
         const int64_t b = g / p.h1, ay = g % p.h1;
         for (int64_t t = 0; t < p.T; ++t)
-          anchor_row_avx512(p, corners + b * p.stride_b + t * p.stride_t,
-                            base + b * p.H * p.W * p.C, out + (b * p.T + t) * p.K * p.H * p.W, ay);
+          row(p, corners + b * p.stride_b + t * p.stride_t, base + b * p.H * p.W * p.C,
+              out + (b * p.T + t) * p.K * p.H * p.W, ay);
       }
     });
     return;

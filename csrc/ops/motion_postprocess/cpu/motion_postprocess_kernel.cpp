@@ -5,7 +5,7 @@
 // two passes (the sums for the mask, the running sums for the output) run on 8 float64 lanes with
 // the scalar path's additions in the scalar path's order, so every bit is the same. The scalar path
 // spent ~4 ms on one 256 x 256 frame on 2 cores (7% of a bf16 MotionNet frame), in strided scalar
-// float64 adds.
+// float64 adds. Without AVX-512, AVX2 runs the same steps on 4 float64 lanes (cells4x4_avx2).
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
@@ -19,9 +19,13 @@
 #if defined(__x86_64__)
 #include <immintrin.h>
 
+#include "common/avx2_vec.h"
 #include "common/avx512_load.h"
 #define PM_PP_X86 1
 #define PM_PP_TARGET __attribute__((target("avx512f,avx512vl")))
+// AVX2 without FMA on purpose: GCC writes _mm256_mul_pd / _mm256_add_pd as vector arithmetic, which
+// it may contract into an FMA where the target has one; the scalar path rounds the product first.
+#define PM_PP_AVX2 __attribute__((target("avx2")))
 #endif
 
 #include "ops/motion_postprocess/motion_postprocess.h"
@@ -148,17 +152,75 @@ PM_PP_TARGET void cells16_avx512(const Params& p, const TI* inc, const TI* cls, 
     _mm256_storeu_ps(dy + 8, _mm512_maskz_cvtpd_ps(m1, ay1));
   }
 }
+
+// cells16_avx512's steps for CPUs without AVX-512: the same 16 cells as 4 groups of 4 float64
+// lanes, the same additions in the same order, each operation rounded (no FMA: PM_PP_AVX2).
+PM_PP_AVX2 inline unsigned moving_enough4(__m256d x, __m256d y, __m256d thr) {
+  const __m256d norm = _mm256_sqrt_pd(_mm256_add_pd(_mm256_mul_pd(x, x), _mm256_mul_pd(y, y)));
+  return static_cast<unsigned>(_mm256_movemask_pd(_mm256_cmp_pd(norm, thr, _CMP_GT_OQ)));
+}
+
+template <typename TI>
+PM_PP_AVX2 void cells4x4_avx2(const Params& p, const TI* inc, const TI* cls, const TI* st,
+                              float* out, bool* keep, int64_t b, int64_t h, int64_t w0,
+                              double* blk) {
+  constexpr int kG = kCells / 4;  // 4 groups of 4 lanes
+  const TI* ib = inc + b * p.inc_s[0] + h * p.inc_s[3] + w0 * p.inc_s[4];
+  for (int64_t t = 0; t < p.T; ++t)
+    for (int64_t c = 0; c < 2; ++c) {
+      const TI* src = ib + t * p.inc_s[1] + c * p.inc_s[2];
+      double* d = blk + (2 * t + c) * kCells;
+      for (int j = 0; j < kCells; ++j) d[j] = static_cast<double>(src[j * p.inc_s[4]]);
+    }
+  __m256d ax[kG], ay[kG];
+  for (int g = 0; g < kG; ++g) ax[g] = ay[g] = _mm256_setzero_pd();
+  for (int64_t t = 0; t < p.T; ++t) {
+    const double* x = blk + (2 * t) * kCells;
+    for (int g = 0; g < kG; ++g) {
+      ax[g] = _mm256_add_pd(ax[g], _mm256_loadu_pd(x + 4 * g));
+      ay[g] = _mm256_add_pd(ay[g], _mm256_loadu_pd(x + kCells + 4 * g));
+    }
+  }
+  const __m256d thr = _mm256_set1_pd(p.threshold);
+  unsigned m = 0;
+  for (int g = 0; g < kG; ++g) m |= moving_enough4(ax[g], ay[g], thr) << (4 * g);
+  for (int j = 0; j < kCells; ++j) {
+    if (((m >> j) & 1) && !moving_foreground(p, cls, st, b, h, w0 + j)) m &= ~(1u << j);
+    keep[(b * p.H + h) * p.W + w0 + j] = (m >> j) & 1;
+  }
+  // Per group, all-ones lanes where kept: the float32 results are and-ed with them (0 elsewhere).
+  __m128 kept[kG];
+  for (int g = 0; g < kG; ++g) {
+    const unsigned q = (m >> (4 * g)) & 0xF;
+    kept[g] = _mm_castsi128_ps(_mm_set_epi32(q & 8 ? -1 : 0, q & 4 ? -1 : 0, q & 2 ? -1 : 0, q & 1 ? -1 : 0));
+    ax[g] = ay[g] = _mm256_setzero_pd();
+  }
+  float* row = out + h * p.W + w0;
+  const int64_t plane = p.H * p.W;
+  for (int64_t t = 0; t < p.T; ++t) {
+    const double* x = blk + (2 * t) * kCells;
+    float* dx = row + ((b * p.T + t) * 2) * plane;
+    float* dy = dx + plane;
+    for (int g = 0; g < kG; ++g) {
+      ax[g] = _mm256_add_pd(ax[g], _mm256_loadu_pd(x + 4 * g));
+      ay[g] = _mm256_add_pd(ay[g], _mm256_loadu_pd(x + kCells + 4 * g));
+      _mm_storeu_ps(dx + 4 * g, _mm_and_ps(_mm256_cvtpd_ps(ax[g]), kept[g]));  // round to float32
+      _mm_storeu_ps(dy + 4 * g, _mm_and_ps(_mm256_cvtpd_ps(ay[g]), kept[g]));
+    }
+  }
+}
 #endif
 
 template <typename TI>
 void run(const Params& p, const TI* inc, const TI* cls, const TI* st, float* out, bool* keep) {
-  bool vec = false;
+  bool vec = false, vec4 = false;
 #ifdef PM_PP_X86
   vec = avx512::supported();
+  vec4 = !vec && avx2::supported();
 #endif
   // Rows of W cells: the T*2 input streams of a row stay in L1/L2 between the two passes.
   at::parallel_for(0, p.B * p.H, 1, [&](int64_t begin, int64_t end) {
-    std::vector<double> acc(2 * p.W), blk(vec ? 2 * p.T * 16 : 0);
+    std::vector<double> acc(2 * p.W), blk(vec || vec4 ? 2 * p.T * 16 : 0);
     std::vector<char> kept(p.W);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / p.H, h = r % p.H;
@@ -167,6 +229,9 @@ void run(const Params& p, const TI* inc, const TI* cls, const TI* st, float* out
       if (vec)
         for (; w0 + kCells <= p.W; w0 += kCells)
           cells16_avx512(p, inc, cls, st, out, keep, b, h, w0, blk.data());
+      if (vec4)
+        for (; w0 + kCells <= p.W; w0 += kCells)
+          cells4x4_avx2(p, inc, cls, st, out, keep, b, h, w0, blk.data());
 #endif
       if (w0 < p.W) cells_scalar(p, inc, cls, st, out, keep, b, h, w0, p.W, acc, kept);
     }

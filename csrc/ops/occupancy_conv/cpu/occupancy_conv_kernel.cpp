@@ -14,6 +14,10 @@
 // the scalar path (tests/test_occupancy_conv.py compares them), and finds empty windows from
 // per-column ORs of the 3 rows. One bundled nuScenes frame (5 x 256 x 256, bf16, 2 threads):
 // 5.0 -> 1.8 ms; a dense random grid 24 -> 11.5 ms.
+// AVX2 (no AVX-512; ATEN_CPU_CAPABILITY=default takes the scalar path): pass 1 takes a cell's bins
+// in one 16-byte load (the grid's last cells, where it would read past the end, bin by bin) and one
+// compare; pass 2 (Cout a multiple of 8, <= 64) keeps the sums in 1-8 registers: again the same
+// additions in the same order, the same bits.
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
@@ -34,6 +38,7 @@
 #include "ops/occupancy_conv/occupancy_conv.h"
 
 #if PM_OCC_X86
+#include "common/avx2_vec.h"
 #include "common/avx512_load.h"
 #include "common/avx512_store.h"
 #define PM_OCC_TARGET __attribute__((target("avx512f,avx512bw,avx512vl")))
@@ -60,12 +65,32 @@ PM_OCC_TARGET void row_masks_avx512(const uint8_t* cell, uint16_t* m, int64_t W,
     m[x] = static_cast<uint16_t>(_mm_test_epi8_mask(v, v));
   }
 }
+
+// The same with SSE2/AVX2: 16 bytes from the cell (the next cell's bytes are masked off), bytes
+// equal to 0 -> movemask, inverted. `end` is the grid's end: cells within 16 bytes of it are
+// binned one byte at a time, so no load reads past the tensor.
+PM_AVX2_TARGET void row_masks_avx2(const uint8_t* cell, uint16_t* m, int64_t W, int64_t Z,
+                                   const uint8_t* end) {
+  const uint32_t bins = (1u << Z) - 1;
+  for (int64_t x = 0; x < W; ++x, cell += Z) {
+    if (end - cell >= 16) {
+      const __m128i v = _mm_loadu_si128(reinterpret_cast<const __m128i*>(cell));
+      const uint32_t zero = static_cast<uint32_t>(_mm_movemask_epi8(_mm_cmpeq_epi8(v, _mm_setzero_si128())));
+      m[x] = static_cast<uint16_t>(~zero & bins);
+    } else {
+      uint32_t bits = 0;
+      for (int64_t z = 0; z < Z; ++z) bits |= uint32_t(cell[z] != 0) << z;
+      m[x] = static_cast<uint16_t>(bits);
+    }
+  }
+}
 #endif
 
 void build_masks(const uint8_t* bev, uint16_t* masks, const Geometry& g) {
   std::memset(masks, 0, g.frames * g.plane() * sizeof(uint16_t));
 #if PM_OCC_X86
-  const bool vec = avx512::supported();
+  const bool vec = avx512::supported(), vec8 = !vec && avx2::supported();
+  const uint8_t* grid_end = bev + g.frames * g.H * g.W * g.Z;
 #endif
   at::parallel_for(0, g.frames * g.H, 16, [&](int64_t begin, int64_t end) {
     for (int64_t row = begin; row < end; ++row) {
@@ -75,6 +100,10 @@ void build_masks(const uint8_t* bev, uint16_t* masks, const Geometry& g) {
 #if PM_OCC_X86
       if (vec) {
         row_masks_avx512(cell, m, g.W, g.Z);
+        continue;
+      }
+      if (vec8) {
+        row_masks_avx2(cell, m, g.W, g.Z, grid_end);
         continue;
       }
 #endif
@@ -132,10 +161,46 @@ PM_OCC_TARGET void convolve_row_avx512(const uint16_t* m, const float* table, co
   }
 }
 
-// Whether the AVX-512 rows run: C = 16, 32, 48 or 64 on a CPU with AVX-512 F/BW/VL.
-bool vector_rows(int64_t C) { return avx512::supported() && C % 16 == 0 && C >= 16 && C <= 64; }
+// One output row in 8-lane registers, NV * 8 = C channels a pixel: convolve_row_avx512's steps.
+template <typename T, int NV>
+PM_AVX2_TARGET void convolve_row_avx2(const uint16_t* m, const float* table, const float* bias,
+                                      const T* bias_px, bool relu, T* o, const int64_t* offs,
+                                      int64_t W, int64_t Z, uint16_t* column_or) {
+  constexpr int64_t C = NV * 8;
+  const __m256 zero = _mm256_setzero_ps();
+  for (int64_t x = -1; x <= W; ++x) column_or[x + 1] = m[x + offs[1]] | m[x] | m[x + offs[7]];
+  for (int64_t x = 0; x < W; ++x, o += C) {
+    const uint16_t* mc = m + x;
+    if (!(column_or[x] | column_or[x + 1] | column_or[x + 2])) {
+      std::memcpy(o, bias_px, C * sizeof(T));
+      continue;
+    }
+    __m256 acc[NV];
+    for (int k = 0; k < NV; ++k) acc[k] = _mm256_loadu_ps(bias + 8 * k);
+    for (int64_t tap = 0; tap < 9; ++tap) {
+      for (uint32_t bits = mc[offs[tap]]; bits; bits &= bits - 1) {
+        const float* wcol = table + (tap * Z + __builtin_ctz(bits)) * C;
+        for (int k = 0; k < NV; ++k) acc[k] = _mm256_add_ps(acc[k], _mm256_loadu_ps(wcol + 8 * k));
+      }
+    }
+    for (int k = 0; k < NV; ++k) {
+      if (relu)  // keep where acc > 0 or NaN, else +0 (also for -0)
+        acc[k] = _mm256_and_ps(acc[k], _mm256_or_ps(_mm256_cmp_ps(acc[k], zero, _CMP_GT_OQ),
+                                                    _mm256_cmp_ps(acc[k], acc[k], _CMP_UNORD_Q)));
+      avx2::store8(o + 8 * k, acc[k]);
+    }
+  }
+}
+
+// Which vector rows run: AVX-512 for C = 16, 32, 48 or 64 on a CPU with AVX-512 F/BW/VL, else
+// AVX2 for C a multiple of 8 up to 64; 0: the scalar rows.
+int vector_rows(int64_t C) {
+  if (avx512::supported() && C % 16 == 0 && C >= 16 && C <= 64) return 16;
+  if (avx2::supported() && C % 8 == 0 && C >= 8 && C <= 64) return 8;
+  return 0;
+}
 #else
-bool vector_rows(int64_t) { return false; }
+int vector_rows(int64_t) { return 0; }
 #endif
 
 template <typename T>
@@ -151,7 +216,25 @@ void convolve(const uint16_t* masks, const float* table, const float* bias, bool
   const int64_t offs[9] = {-g.pw() - 1, -g.pw(), -g.pw() + 1, -1, 0, 1,
                            g.pw() - 1,  g.pw(),  g.pw() + 1};
 #if PM_OCC_X86
-  if (vector_rows(C)) {
+  if (vector_rows(C) == 8) {
+    at::parallel_for(0, g.frames * g.H, 8, [&](int64_t begin, int64_t end) {
+      std::vector<uint16_t> column_or(g.W + 2);
+      for (int64_t row = begin; row < end; ++row) {
+        const int64_t f = row / g.H, y = row % g.H;
+        const uint16_t* m = masks + f * g.plane() + (y + 1) * g.pw() + 1;
+        T* o = out + row * g.W * C;
+        switch (C / 8) {
+#define PM_OCC_ROW8(nv) \
+  case nv: convolve_row_avx2<T, nv>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
+          PM_OCC_ROW8(1) PM_OCC_ROW8(2) PM_OCC_ROW8(3) PM_OCC_ROW8(4)
+          PM_OCC_ROW8(5) PM_OCC_ROW8(6) PM_OCC_ROW8(7) PM_OCC_ROW8(8)
+#undef PM_OCC_ROW8
+        }
+      }
+    });
+    return;
+  }
+  if (vector_rows(C) == 16) {
     at::parallel_for(0, g.frames * g.H, 8, [&](int64_t begin, int64_t end) {
       std::vector<uint16_t> column_or(g.W + 2);
       for (int64_t row = begin; row < end; ++row) {

@@ -20,6 +20,8 @@
 //   rh = sigmoid(G[:, hid:]) * h              gate pass (ours)                           (P, hid)
 //   C  = cand_z + conv3x3(rh, cand_weight)    oneDNN, add fused                          (P, hid)
 //   h' = h + u * (act(C) - h), u = sigmoid(G[:, :hid])          update pass (ours)      (P, hid)
+// The two passes run in 16 lanes (AVX-512, sgru_math_avx512.h), 8 (AVX2, sgru_math_avx2.h: the
+// same functions) or scalar (ATEN_CPU_CAPABILITY=default, or no AVX2).
 // u is recomputed from G in the update pass instead of being stored: the gate pass then writes
 // hid values per pixel instead of 2*hid, and a sigmoid costs less than a store + reload.
 // Convolution weights are reordered once into oneDNN's blocked layout (or Winograd-transformed)
@@ -57,6 +59,7 @@
 #if defined(__x86_64__)
 #include <immintrin.h>
 
+#include "ops/sgru_step/cpu/sgru_math_avx2.h"
 #include "ops/sgru_step/cpu/sgru_math_avx512.h"
 #define PRIORMOTION_SGRU_AVX512 1
 #endif
@@ -184,6 +187,56 @@ bool use_avx512() {
   }();
   return yes;
 }
+
+// The same passes in 8 lanes (sgru_math_avx2.h), for CPUs without AVX-512 (or without its BF16
+// extension, which use_avx512 requires): AVX2/FMA/F16C and ATen's capability AVX2 or above.
+template <typename T>
+PM_AVX2_TARGET void gate_rows_avx2(const PassParams& p, int64_t begin, int64_t end) {
+  using namespace sgru_avx2;
+  const T* g = static_cast<const T*>(p.g);
+  const T* h = static_cast<const T*>(p.h);
+  T* out = static_cast<T*>(p.out);
+  const int64_t hid = p.hid;
+  for (int64_t px = begin; px < end; ++px) {
+    const T* gr = g + px * 2 * hid + hid;
+    const T* hp = h + px * hid;
+    T* o = out + px * hid;
+    int64_t c = 0;
+    for (; c + 8 <= hid; c += 8)
+      store8(o + c, _mm256_mul_ps(sigmoid8<kFastMath<T>>(load8(gr + c)), load8(hp + c)));
+    if (c < hid)
+      store8(o + c, _mm256_mul_ps(sigmoid8<kFastMath<T>>(load8(gr + c, hid - c)), load8(hp + c, hid - c)),
+             hid - c);
+  }
+}
+
+template <typename T, Candidate kAct>
+PM_AVX2_INLINE __m256 update8(const T* gu, const T* hp, const T* cp, int64_t n) {
+  using namespace sgru_avx2;
+  const __m256 u = sigmoid8<kFastMath<T>>(load8(gu, n));
+  const __m256 hv = load8(hp, n);
+  const __m256 x = load8(cp, n);
+  const __m256 cv = kAct == Candidate::kTanh ? tanh8<kFastMath<T>>(x) : relu8(x);
+  return _mm256_fmadd_ps(u, _mm256_sub_ps(cv, hv), hv);
+}
+
+template <typename T, Candidate kAct>
+PM_AVX2_TARGET void update_rows_avx2(const PassParams& p, int64_t begin, int64_t end) {
+  const T* g = static_cast<const T*>(p.g);
+  const T* h = static_cast<const T*>(p.h);
+  const T* cc = static_cast<const T*>(p.c);
+  T* out = static_cast<T*>(p.out);
+  const int64_t hid = p.hid;
+  for (int64_t px = begin; px < end; ++px) {
+    const T* gu = g + px * 2 * hid;
+    const T* hp = h + px * hid;
+    const T* cp = cc + px * hid;
+    T* o = out + px * hid;
+    int64_t c = 0;
+    for (; c + 8 <= hid; c += 8) avx2::store8(o + c, update8<T, kAct>(gu + c, hp + c, cp + c, 8));
+    if (c < hid) avx2::store8(o + c, update8<T, kAct>(gu + c, hp + c, cp + c, hid - c), hid - c);
+  }
+}
 #endif  // PRIORMOTION_SGRU_AVX512
 
 // at::parallel_for hands each thread one contiguous range of pixels. Below ~16k elements (a few
@@ -195,6 +248,7 @@ void gate_pass(const PassParams& p) {
   at::parallel_for(0, p.pixels, pixel_grain(p.hid), [&](int64_t b, int64_t e) {
 #ifdef PRIORMOTION_SGRU_AVX512
     if (use_avx512()) return gate_rows_avx512<T>(p, b, e);
+    if (avx2::supported()) return gate_rows_avx2<T>(p, b, e);
 #endif
     gate_rows_scalar<T>(p, b, e);
   });
@@ -207,6 +261,10 @@ void update_pass(const PassParams& p) {
     if (use_avx512()) {
       if (p.act == Candidate::kTanh) return update_rows_avx512<T, Candidate::kTanh>(p, b, e);
       return update_rows_avx512<T, Candidate::kRelu>(p, b, e);
+    }
+    if (avx2::supported()) {
+      if (p.act == Candidate::kTanh) return update_rows_avx2<T, Candidate::kTanh>(p, b, e);
+      return update_rows_avx2<T, Candidate::kRelu>(p, b, e);
     }
 #endif
     update_rows_scalar<T>(p, b, e);

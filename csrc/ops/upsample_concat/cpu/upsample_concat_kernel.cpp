@@ -4,6 +4,7 @@
 // written in one pass over output rows (at::parallel_for over B*H rows): the low half is a memcpy
 // of a C_low run, the skip half a copy (T = 1) or an elementwise max over T runs. Inputs that are
 // not channels-last dense are made so first (one copy; the STPN hands dense NHWC maps).
+// The max runs in 16 lanes (AVX-512), 8 (AVX2) or scalar (ATEN_CPU_CAPABILITY=default or neither).
 // The max propagates NaN like torch.amax. For bf16/fp16 the max is taken in fp32: widening is
 // exact and the result is one of the inputs, so narrowing back is exact too.
 #include <ATen/Parallel.h>
@@ -20,6 +21,7 @@
 #if defined(__x86_64__)
 #include <immintrin.h>
 
+#include "common/avx2_vec.h"
 #include "common/avx512_load.h"
 #define PM_UPCAT_X86 1
 #endif
@@ -72,15 +74,37 @@ PM_UPCAT_TARGET void max_runs_avx512(T* dst, const T* const* src, int64_t frames
   }
 }
 
+// The same in 8 lanes (no AVX-512): avx2_vec.h's stores round, which leaves a value that came
+// from T unchanged, so they are exact here too.
+PM_AVX2_INLINE __m256 nan_max8(__m256 a, __m256 b) {
+  return _mm256_blendv_ps(_mm256_max_ps(a, b), a, _mm256_cmp_ps(a, a, _CMP_UNORD_Q));
+}
+
+template <typename T>
+PM_AVX2_TARGET void max_runs_avx2(T* dst, const T* const* src, int64_t frames, int64_t n) {
+  int64_t c = 0;
+  for (; c + 8 <= n; c += 8) {
+    __m256 v = avx2::load8(src[0] + c);
+    for (int64_t t = 1; t < frames; ++t) v = nan_max8(v, avx2::load8(src[t] + c));
+    avx2::store8(dst + c, v);
+  }
+  if (c < n) {
+    __m256 v = avx2::load8(src[0] + c, n - c);
+    for (int64_t t = 1; t < frames; ++t) v = nan_max8(v, avx2::load8(src[t] + c, n - c));
+    avx2::store8(dst + c, v, n - c);
+  }
+}
+
 #endif
 
 template <typename T>
 void run(const T* low, const T* skip, T* out, int64_t B, int64_t Cl, int64_t Cs, int64_t h,
          int64_t w, int64_t s, int64_t frames) {
   const int64_t H = h * s, W = w * s, C = Cl + Cs;
-  bool vec = false;
+  bool vec = false, vec8 = false;
 #ifdef PM_UPCAT_X86
   vec = avx512::supported();
+  vec8 = !vec && avx2::supported();
 #endif
   // grain: rows of about 64 KiB of output, so tiny maps stay on one thread.
   const int64_t grain = std::max<int64_t>(1, (64 << 10) / std::max<int64_t>(1, W * C * sizeof(T)));
@@ -102,6 +126,10 @@ void run(const T* low, const T* skip, T* out, int64_t B, int64_t Cl, int64_t Cs,
 #ifdef PM_UPCAT_X86
         if (vec) {
           max_runs_avx512(o + Cl, cur.data(), frames, Cs);
+          continue;
+        }
+        if (vec8) {
+          max_runs_avx2(o + Cl, cur.data(), frames, Cs);
           continue;
         }
 #endif
