@@ -18,7 +18,7 @@ from priormotion_rt.frozen.conv import widens
 from priormotion_rt.models import MotionNet
 from priormotion_rt.models.priormotion import build_priormotion
 
-from conftest import CPU_AVX512, DEVICES, assert_frames_repeat, randomise_bn
+from conftest import CPU_AVX2, CPU_AVX512, DEVICES, assert_frames_repeat, randomise_bn
 
 pytestmark = pytest.mark.skipif(
     not _native.available() or not hasattr(_native._C, "PriorMotionEngine")
@@ -534,8 +534,8 @@ def test_m0_pass_equals_atens_cumsum(model, path, monkeypatch, device, precision
     motion branch and the TSA tokens, so a wrong M0 moves every output."""
     if device == "cpu" and precision == "fp16":
         pytest.skip("fp16 has no fast CPU path")
-    if device == "cpu" and not CPU_AVX512:
-        pytest.skip("the CPU pass needs AVX512-F/BW/VL; without them both settings run ATen's")
+    if device == "cpu" and not (CPU_AVX512 or CPU_AVX2):
+        pytest.skip("the CPU pass needs AVX512-F/BW/VL or AVX2; without them both settings run ATen's")
     bev = _bev(2, h=64, w=96, seed=8)
 
     def frame(aten):
@@ -546,7 +546,7 @@ def test_m0_pass_equals_atens_cumsum(model, path, monkeypatch, device, precision
         return out, "\n".join(eng.report())
 
     (ref, rep_aten), (got, rep) = frame("1"), frame("0")
-    assert "at::cumsum" in rep_aten and ("one CUDA pass" if device == "cuda" else "one AVX-512 pass") in rep
+    assert "at::cumsum" in rep_aten and ("one CUDA pass" if device == "cuda" else "one CPU pass") in rep
     for a, b in zip(ref, got):
         assert torch.equal(a, b)
 

@@ -16,6 +16,7 @@
 #if defined(__x86_64__)
 #include <immintrin.h>
 
+#include "common/avx2_vec.h"
 #include "common/avx512_load.h"
 #include "common/avx512_store.h"
 #define PM_M0_TARGET __attribute__((target("avx512f,avx512bw,avx512vl")))
@@ -68,6 +69,36 @@ PM_M0_TARGET void block(const TI* in, float* m0f, TO* m0, const Geometry& g, int
   }
 }
 
+// block's steps without AVX-512: the 16 pixels' values staged transposed (stage[(t*C + c)*16 + i],
+// zero past n), the float64 running sums in 4 x 4 lanes (each add rounded as ATen's: no FMA can
+// form from adds alone), each step's sums rounded to float32 and stored as 2 x 8 lanes.
+template <typename TI, typename TO>
+PM_AVX2_TARGET void block_avx2(const TI* in, float* m0f, TO* m0, const Geometry& g, int64_t b,
+                               int64_t y, int64_t x0, int64_t n, float* stage) {
+  const int64_t tc = g.T * g.C;
+  for (int64_t k = 0; k < tc; ++k) {
+    const TI* p = in + b * g.sb + y * g.sy + x0 * g.sx + (k / g.C) * g.st + (k % g.C) * g.sc;
+    for (int64_t i = 0; i < 16; ++i) stage[k * 16 + i] = i < n ? static_cast<float>(p[i * g.sx]) : 0.0f;
+  }
+  const int64_t plane = g.H * g.W;
+  for (int64_t c = 0; c < g.C; ++c) {
+    __m256d acc[4] = {_mm256_setzero_pd(), _mm256_setzero_pd(), _mm256_setzero_pd(), _mm256_setzero_pd()};
+    for (int64_t t = 0; t < g.T; ++t) {
+      const float* v = stage + (t * g.C + c) * 16;
+      for (int q = 0; q < 4; ++q) acc[q] = _mm256_add_pd(acc[q], _mm256_cvtps_pd(_mm_loadu_ps(v + 4 * q)));
+      const __m256 lo = _mm256_set_m128(_mm256_cvtpd_ps(acc[1]), _mm256_cvtpd_ps(acc[0]));
+      const __m256 hi = _mm256_set_m128(_mm256_cvtpd_ps(acc[3]), _mm256_cvtpd_ps(acc[2]));
+      const int64_t o = ((b * g.T + t) * g.C + c) * plane + y * g.W + x0;
+      avx2::store8(m0f + o, lo, n);
+      avx2::store8(m0 + o, lo, n);
+      if (n > 8) {
+        avx2::store8(m0f + o + 8, hi, n - 8);
+        avx2::store8(m0 + o + 8, hi, n - 8);
+      }
+    }
+  }
+}
+
 template <typename TI, typename TO>
 void run(const at::Tensor& inc, at::Tensor& m0f, at::Tensor& m0, const Geometry& g) {
   const TI* in = inc.const_data_ptr<TI>();
@@ -75,14 +106,28 @@ void run(const at::Tensor& inc, at::Tensor& m0f, at::Tensor& m0, const Geometry&
   TO* o = m0.mutable_data_ptr<TO>();
   at::parallel_for(0, g.B * g.H, 4, [&](int64_t begin, int64_t end) {
     std::vector<float> stage(16 * g.T * g.C);
+    const bool wide = avx512::supported();
     for (int64_t row = begin; row < end; ++row)
-      for (int64_t x0 = 0; x0 < g.W; x0 += 16)
-        block<TI, TO>(in, f, o, g, row / g.H, row % g.H, x0, std::min<int64_t>(16, g.W - x0), stage.data());
+      for (int64_t x0 = 0; x0 < g.W; x0 += 16) {
+        const int64_t n = std::min<int64_t>(16, g.W - x0);
+        if (wide)
+          block<TI, TO>(in, f, o, g, row / g.H, row % g.H, x0, n, stage.data());
+        else
+          block_avx2<TI, TO>(in, f, o, g, row / g.H, row % g.H, x0, n, stage.data());
+      }
   });
 }
 #endif
 
 }  // namespace
+
+bool cumulative_motion_cpu_pass() {
+#if defined(__x86_64__)
+  return avx512::supported() || avx2::supported();
+#else
+  return false;
+#endif
+}
 
 std::pair<at::Tensor, at::Tensor> cumulative_motion_cpu(const at::Tensor& inc, at::ScalarType dtype) {
   TORCH_CHECK(inc.device().is_cpu() && inc.dim() == 5, "cumulative_motion_cpu: inc must be a CPU "
@@ -90,7 +135,8 @@ std::pair<at::Tensor, at::Tensor> cumulative_motion_cpu(const at::Tensor& inc, a
   const at::ScalarType ti = inc.scalar_type();
   const bool types = is_float_type(ti) && is_float_type(dtype);
 #if defined(__x86_64__)
-  if (types && avx512::supported() && inc.size(1) * inc.size(2) <= kMaxSteps && inc.numel() > 0) {
+  if (types && cumulative_motion_cpu_pass() && inc.size(1) * inc.size(2) <= kMaxSteps &&
+      inc.numel() > 0) {
     const Geometry g{inc.size(0), inc.size(1), inc.size(2), inc.size(3), inc.size(4),
                      inc.stride(0), inc.stride(1), inc.stride(2), inc.stride(3), inc.stride(4)};
     at::Tensor m0f = at::empty(inc.sizes(), inc.options().dtype(at::kFloat));

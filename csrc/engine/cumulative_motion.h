@@ -17,8 +17,12 @@ namespace priormotion::engine {
 //
 // Why: ATen converts the strided view to a contiguous float32 copy, then sums along a dim of stride
 // H*W, one cell at a time, and .to(dtype) is a third pass: 5-6 ms of a bf16 frame on 2 cores.
-// Without AVX-512 (or for T > 64) it is exactly that ATen path.
+// The pass runs with AVX-512 (2 x 8 float64 lanes) or AVX2 (4 x 4); without either (or for T * C >
+// 64) it is exactly that ATen path.
 std::pair<at::Tensor, at::Tensor> cumulative_motion_cpu(const at::Tensor& inc, at::ScalarType dtype);
+
+// Whether cumulative_motion_cpu runs its one pass on this CPU (for T * C <= 64), not ATen's path.
+bool cumulative_motion_cpu_pass();
 
 // The same on CUDA (cumulative_motion_cuda.cu, CUDA builds only): the bits of at::cumsum(inc, 1,
 // at::kFloat) on CUDA, a float32 running sum in time order (ATen's CUDA cumsum accumulates in

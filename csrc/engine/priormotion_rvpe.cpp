@@ -26,9 +26,6 @@
 #include <tuple>
 #include <utility>
 
-#if defined(__x86_64__)
-#include "common/avx512_load.h"
-#endif
 #include "engine/cuda_graph.h"
 #include "engine/cumulative_motion.h"
 #include "engine/priormotion_parts.h"
@@ -41,15 +38,9 @@ namespace {
 constexpr int64_t kDown = 4;  // rvpe.DOWNSAMPLE: the pattern grid is 1/4 of the BEV grid
 int64_t strided_len(int64_t n) { return (n - 1) / 2 + 1; }  // after a k3 s2 p1 convolution
 
-// Whether cumulative_motion_cpu takes its one-pass kernel here (it needs AVX-512 F/BW/VL and runs
-// ATen's cumsum + cast without them): what the route flag and the report go by.
-bool cpu_m0_pass_runs() {
-#if defined(__x86_64__)
-  return avx512::supported();
-#else
-  return false;
-#endif
-}
+// Whether cumulative_motion_cpu takes its one-pass kernel here (it needs AVX-512 F/BW/VL or AVX2
+// and runs ATen's cumsum + cast without them): what the route flag and the report go by.
+bool cpu_m0_pass_runs() { return cumulative_motion_cpu_pass(); }
 
 // A Conv3d (k3 over time, stride 2, padding 1) weight (Cout, Cin, 3, kh, kw) and bias over `steps`
 // input steps as the equivalent 2-D conv over time-folded channels, (t, c) order on both sides:
@@ -398,7 +389,7 @@ std::vector<std::string> RVpE::describe() const {
                                  : (cpu ? "at::linear" : "at::linear (cuBLAS)")) +
               "; LayerNorm priormotion::layer_norm_rows");
   r.push_back(std::string("RVpE M0: ") +
-              (m0_fused_ ? (cpu ? "one AVX-512 pass (engine/cumulative_motion.h, ATen's bits)"
+              (m0_fused_ ? (cpu ? "one CPU pass (engine/cumulative_motion.h, ATen's bits)"
                                 : "one CUDA pass (engine/cumulative_motion_cuda.cu, ATen's bits)")
                          : "at::cumsum (float64 accumulation on the CPU) + cast") +
               "; motion tokens and TSA mean over time: " +
