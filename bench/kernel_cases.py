@@ -32,7 +32,7 @@ from priormotion_rt.ops import (attention_mlp, attention_mlp_reference,  # noqa:
                                 occupancy_stem,
                                 motion_outputs, motion_outputs_reference,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
-                                sgru_forward, sgru_step, sgru_z_terms, stable_topk, upsample_concat,
+                                sgru_forward, sgru_step, sgru_z_terms, stable_topk, upsample_concat, conv3x3_fused,
                                 upsample_concat_reference, voxel_cells, voxel_cells_reference,
                                 voxel_scatter, voxel_scatter_reference)
 from priormotion_rt.ops.voxel_scatter import output_shape  # noqa: E402
@@ -51,7 +51,8 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
          "motion_heads": "motion_heads", "fsd_decode": "fsd_decode",
          "fsd_corner_decode": "fsd_corner_decode", "stable_topk_b1": "stable_topk",
-         "stable_topk_b8": "stable_topk"}
+         "stable_topk_b8": "stable_topk", "conv3x3_conv8_1": "conv3x3_fused",
+         "conv3x3_conv7_2": "conv3x3_fused", "conv3x3_dspg_body": "conv3x3_fused"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",),  # ops with fewer dtypes than the suite's
                "stable_topk_b1": ("fp32",), "stable_topk_b8": ("fp32",),
@@ -635,7 +636,50 @@ def build_motion_heads(dtype: str, dev: torch.device) -> Case:
                 tol={"fp32": 1e-3, "fp16": 2e-2, "bf16": 1e-1}[dtype])
 
 
+# (B, C_in, C_out, H, W, residual add) of the 3x3 convolutions conv3x3_fused targets at batch 1:
+# MotionNet's conv8_1 (96 -> 32 at 256^2) and conv7_2 (64 -> 64 at 128^2), and DSpG's second
+# 192-channel body convolution at 64^2 (with the residual add), all with ReLU.
+CONV3X3_SHAPES = {"conv3x3_conv8_1": (1, 96, 32, 256, 256, False),
+                  "conv3x3_conv7_2": (1, 64, 64, 128, 128, False),
+                  "conv3x3_dspg_body": (1, 192, 192, 64, 64, True)}
+
+
+def conv3x3_cost(b: int, cin: int, cout: int, h: int, w: int, add: bool, elem: int) -> tuple[int, int]:
+    """Reads x, the weight (and add) once, writes the output once; 2 flops a multiply-add."""
+    return (b * h * w * (cin + cout * (2 if add else 1)) + 9 * cin * cout) * elem + 4 * cout, \
+        2 * b * h * w * cout * 9 * cin
+
+
+def conv3x3_library(x, wt, bias, add):
+    """What the engines ran before: a channels-last conv2d in the dtype (cuDNN / oneDNN), + add,
+    ReLU (the reference that torch_eager and torch_compile run)."""
+    import torch.nn.functional as F
+    y = F.conv2d(x, wt, bias.to(x.dtype), padding=1)
+    return (y + add if add is not None else y).relu()
+
+
+def build_conv3x3(key: str, dtype: str, dev: torch.device) -> Case:
+    b, cin, cout, h, w, with_add = CONV3X3_SHAPES[key]
+    dt, cl = DTYPES[dtype], torch.channels_last
+    g = torch.Generator().manual_seed(14)
+    x = torch.randn(b, cin, h, w, generator=g).to(dev, dt).contiguous(memory_format=cl)
+    wt = (torch.randn(cout, cin, 3, 3, generator=g) / (3 * cin ** 0.5)).to(dev, dt).contiguous(memory_format=cl)
+    bias = (0.1 * torch.randn(cout, generator=g)).to(dev)
+    add = torch.randn(b, cout, h, w, generator=g).to(dev, dt).contiguous(memory_format=cl) if with_add else None
+
+    def ours():
+        _need_kernel("conv3x3_fused", dev)
+        return lambda: conv3x3_fused(x, wt, bias, add, True, backend="native")
+
+    nbytes, flops = conv3x3_cost(b, cin, cout, h, w, with_add, _elem(dtype))
+    return Case(key, f"{cin}->{cout} 3x3 at {h}x{w}{' + residual' if with_add else ''}, ReLU",
+                nbytes, flops, (conv3x3_library, (x, wt, bias, add)), {"ours": ours},
+                tol={"fp32": 2e-3, "fp16": 2e-2, "bf16": 1e-1}[dtype])
+
+
 def build(key: str, dtype: str, dev: torch.device) -> Case:
+    if key in CONV3X3_SHAPES:
+        return build_conv3x3(key, dtype, dev)
     if key in ("tsa", "ssa_shift0", "ssa_shift4", "pca"):
         return build_attention(key, dtype, dev)
     if key in ATTENTION_MLP_SHAPES:

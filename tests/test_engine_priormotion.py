@@ -501,6 +501,22 @@ def test_cuda_attention_mlp_is_as_exact_as_atens_ops(model, path, precision, mon
     _assert_as_exact_as(fused, aten, ref, tols)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "bf16"])
+def test_cuda_conv3x3_fused_route_is_as_exact_as_cudnn(model, path, precision, monkeypatch):
+    """PRIORMOTION_CONV3X3=1: every fp16/bf16 3x3 stride-1 convolution that conv3x3_fused's kernel
+    takes (STPN decoder, DSpG bodies) runs as that op instead of cuDNN, in a graph-captured batch-2
+    frame: every output within the table and within twice cuDNN's route's error of the float64
+    reference; the report names it."""
+    bev = _bev(2, seed=36)
+    ref = _reference(model, bev)
+    tols = _tolerances(model, bev, ref, precision, "cuda")
+    (lib, rep_lib), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                      "PRIORMOTION_CONV3X3", v) for v in "01")
+    assert "conv3x3_fused" in rep and "conv3x3_fused" not in rep_lib
+    _assert_as_exact_as(ours, lib, ref, tols)
+
+
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
     """The local motion encoder's two forms (CUDA's time-folded 2-D convs with time-banded
     weights, the CPU's Conv3d) compute the same function; forced here on the CPU. The local branch

@@ -50,6 +50,14 @@ __device__ __forceinline__ void cp_async_16(void* smem_dst, const void* gmem_src
   const auto addr = static_cast<uint32_t>(__cvta_generic_to_shared(smem_dst));
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(addr), "l"(gmem_src) : "memory");
 }
+// The same, or 16 zero bytes where !valid (the source is then not read: src-size 0); for halos
+// and tails. gmem_src must still be a mapped address (pass the tensor's base).
+__device__ __forceinline__ void cp_async_16_or_zero(void* smem_dst, const void* gmem_src, bool valid) {
+  const auto addr = static_cast<uint32_t>(__cvta_generic_to_shared(smem_dst));
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(addr), "l"(gmem_src),
+               "r"(valid ? 16 : 0)
+               : "memory");
+}
 __device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
 template <int N>
 __device__ __forceinline__ void cp_async_wait() {

@@ -13,12 +13,21 @@
 #include <ATen/Context.h>
 #include <c10/util/Exception.h>
 
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <string>
 
 #include "common/onednn.h"
 #include "engine/conv_epilogue.h"
+#include "ops/conv3x3_fused/conv3x3_fused.h"
+#include "ops/ops.h"
+
+#if PRIORMOTION_WITH_CUDA
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAStream.h>
+#include <cuda_runtime_api.h>
+#endif
 
 namespace priormotion::engine {
 using onednn::ops;
@@ -60,6 +69,14 @@ PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>
   }
   cuda_ = device.is_cuda();
   tf32_ = tf32;
+  const bool shape3x3 = dims == 2 && weight_.size(2) == 3 && weight_.size(3) == 3 &&
+                        stride_ == std::vector<int64_t>{1, 1} && padding_ == std::vector<int64_t>{1, 1};
+  if (cuda_ && shape3x3 && (dtype == at::kHalf || dtype == at::kBFloat16)) {
+    const char* v = std::getenv("PRIORMOTION_CONV3X3");
+    if (v && std::strcmp(v, "1") == 0) fused3x3_ = Fused3x3::kOn;
+    if (v && std::strcmp(v, "auto") == 0) fused3x3_ = Fused3x3::kTimed;
+    if (bias_) bias_f32_ = bias_->to(at::kFloat);
+  }
 }
 
 std::string PackedConv::describe() const {
@@ -70,6 +87,14 @@ std::string PackedConv::describe() const {
   if (onednn_) return "oneDNN prepacked (mkldnn::_convolution_pointwise, ReLU/add post-ops)";
   if (!cuda_) return "at::conv2d/conv3d (no oneDNN for this dtype)";
   const std::string prec = tf32_ ? "TF32" : c10::toString(weight_.scalar_type());
+  int fused = 0;
+  for (const auto& [shape, pick] : fused3x3_pick_) fused += pick;
+  if (fused3x3_ == Fused3x3::kOn)
+    return "conv3x3_fused (implicit GEMM on tensor cores, bias/add/ReLU fused; PRIORMOTION_CONV3X3=1) "
+           "where its kernel applies, else cuDNN, " + prec + ", channels-last";
+  if (fused3x3_ == Fused3x3::kTimed && fused > 0)
+    return "conv3x3_fused, timed faster than cuDNN (" + fused3x3_times_ + "; PRIORMOTION_CONV3X3=auto), " +
+           prec + ", channels-last";
   if (weight_.scalar_type() != at::kFloat && cuda_fused_)
     return "cuDNN fused conv+bias(+add)+ReLU where ReLU follows (else cuDNN conv + one-pass "
            "bias/add epilogue, engine/conv_epilogue.h), " + prec + ", channels-last";
@@ -84,6 +109,65 @@ at::Tensor PackedConv::run_cuda(const at::Tensor& x_in, bool relu,
   TORCH_CHECK(x_in.device() == weight_.device(), "PackedConv: input on ", x_in.device(),
               ", weights on ", weight_.device());
   const at::Tensor x = x_in.contiguous(format_);
+  if (fused3x3_ != Fused3x3::kOff && takes_fused3x3(x, relu, add)) return run_fused3x3(x, relu, add);
+  return run_cudnn(x, relu, add);
+}
+
+at::Tensor PackedConv::run_fused3x3(const at::Tensor& x, bool relu,
+                                    const std::optional<at::Tensor>& add) {
+  return ops::conv3x3_fused(x, weight_, bias_f32_,
+                            add ? std::optional<at::Tensor>(add->contiguous(format_)) : std::nullopt,
+                            relu);
+}
+
+bool PackedConv::takes_fused3x3(const at::Tensor& x, bool relu, const std::optional<at::Tensor>& add) {
+  if (!conv3x3_fused_detail::kernel_applies(x, weight_)) return false;
+  if (fused3x3_ == Fused3x3::kOn) return true;
+  const std::vector<int64_t> key = x.sizes().vec();
+  const auto it = fused3x3_pick_.find(key);
+  if (it != fused3x3_pick_.end()) return it->second;
+#if PRIORMOTION_WITH_CUDA
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  cudaStreamCaptureStatus status = cudaStreamCaptureStatusNone;
+  C10_CUDA_CHECK(cudaStreamIsCapturing(stream, &status));
+  if (status != cudaStreamCaptureStatusNone) return false;  // no timing inside a capture: cuDNN
+  // GPU time of `reps` back-to-back calls (after one warm-up, which also runs cuDNN's algorithm
+  // search in benchmark mode), in ms.
+  const auto gpu_ms = [&](auto&& fn) {
+    constexpr int reps = 5;
+    fn();
+    cudaEvent_t e0, e1;
+    C10_CUDA_CHECK(cudaEventCreate(&e0));
+    C10_CUDA_CHECK(cudaEventCreate(&e1));
+    C10_CUDA_CHECK(cudaEventRecord(e0, stream));
+    for (int i = 0; i < reps; ++i) fn();
+    C10_CUDA_CHECK(cudaEventRecord(e1, stream));
+    C10_CUDA_CHECK(cudaEventSynchronize(e1));
+    float ms = 0.0f;
+    C10_CUDA_CHECK(cudaEventElapsedTime(&ms, e0, e1));
+    C10_CUDA_CHECK(cudaEventDestroy(e0));
+    C10_CUDA_CHECK(cudaEventDestroy(e1));
+    return ms / reps;
+  };
+  const float lib = gpu_ms([&] { return run_cudnn(x, relu, add); });
+  const float ours = gpu_ms([&] { return run_fused3x3(x, relu, add); });
+  const bool pick = ours < lib;
+  fused3x3_pick_.emplace(key, pick);
+  if (pick) {
+    char buf[96];
+    std::snprintf(buf, sizeof buf, "%.1f us against cuDNN's %.1f us", 1e3 * ours, 1e3 * lib);
+    fused3x3_times_ = buf;
+  }
+  return pick;
+#else
+  (void)relu;
+  (void)add;
+  return false;
+#endif
+}
+
+at::Tensor PackedConv::run_cudnn(const at::Tensor& x, bool relu,
+                                 const std::optional<at::Tensor>& add) {
   if (relu && cuda_fused_ && weight_.scalar_type() != at::kFloat) {
     try {
       if (add)

@@ -10,6 +10,11 @@
 // at::cudnn_convolution with TF32 explicitly on or off (the engine's precision, not the process's
 // global flag), then bias/add/ReLU. If cuDNN refuses the fused form for a shape, the first call
 // falls back to the unfused one for good and describe() says why.
+// $PRIORMOTION_CONV3X3 (read when the convolution is built): "1" runs every fp16/bf16 3x3, stride 1,
+// padding 1 convolution that conv3x3_fused's kernel takes (C_in, C_out multiples of 32) as that op
+// instead of cuDNN; "auto" times both on each new input shape (outside graph capture: CUDA events,
+// after a warm-up call of each) and keeps the faster; unset or anything else: cuDNN only (the
+// default until the kernel has run on a GPU). describe() says which ran.
 // Not thread-safe by itself: the pack cache fills on first use of a shape (the engine serialises).
 #pragma once
 
@@ -41,6 +46,10 @@ class PackedConv {
  private:
   const at::Tensor& pack(const at::Tensor& x);
   at::Tensor run_cuda(const at::Tensor& x, bool relu, const std::optional<at::Tensor>& add);
+  at::Tensor run_cudnn(const at::Tensor& x, bool relu, const std::optional<at::Tensor>& add);
+  at::Tensor run_fused3x3(const at::Tensor& x, bool relu, const std::optional<at::Tensor>& add);
+  // Whether this input shape runs conv3x3_fused (PRIORMOTION_CONV3X3), timing it once if "auto".
+  bool takes_fused3x3(const at::Tensor& x, bool relu, const std::optional<at::Tensor>& add);
 
   at::Tensor weight_;
   std::optional<at::Tensor> bias_;
@@ -54,6 +63,10 @@ class PackedConv {
   bool cuda_fused_ = true;    // fp16/bf16 + ReLU: cuDNN's fused form until it refuses a shape
   std::string unfused_why_;  // cuDNN's message when it did
   std::map<std::vector<int64_t>, at::Tensor> packs_;
+  enum class Fused3x3 { kOff, kOn, kTimed } fused3x3_ = Fused3x3::kOff;
+  std::optional<at::Tensor> bias_f32_;                 // bias_ widened, for conv3x3_fused
+  std::map<std::vector<int64_t>, bool> fused3x3_pick_;  // kTimed: the faster, per input shape
+  std::string fused3x3_times_;                          // kTimed: the last timing, for describe()
 };
 
 // cuDNN benchmark mode for the duration of an engine call on CUDA: cuDNN times the candidate

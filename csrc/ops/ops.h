@@ -144,6 +144,14 @@ at::Tensor phase_shuffle(const at::Tensor& corners, int64_t scale);
 at::Tensor layer_norm_rows(const at::Tensor& x, const at::Tensor& weight, const at::Tensor& bias,
                            double eps);
 
+// act(conv2d(x, weight, padding 1) + bias + add): x (B, C_in, H, W) float32/bfloat16/float16,
+// weight (C_out, C_in, 3, 3) in x's dtype, bias (C_out,) any float dtype or none, add (B, C_out, H,
+// W) in x's dtype or none; float32 sums, the epilogue in float32 (ReLU keeps NaN), one rounding to
+// x's dtype -> (B, C_out, H, W) channels-last.
+at::Tensor conv3x3_fused(const at::Tensor& x, const at::Tensor& weight,
+                         const std::optional<at::Tensor>& bias, const std::optional<at::Tensor>& add,
+                         bool relu);
+
 // The k largest values of each row of x (B, N) float32 in descending order, ties by the lower
 // index first (the first k of a stable sort of -x; NaN last, -0.0 == +0.0) -> (values (B, k)
 // float32, indices (B, k) int64).

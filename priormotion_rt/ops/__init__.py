@@ -3,6 +3,7 @@
 Python wrapper choosing native vs the plain PyTorch reference (`backend="auto"|"native"|"reference"`)
 and a `<name>_reference` function that is the test oracle and the definition of its semantics."""
 from .attention_mlp import attention_mlp, attention_mlp_reference
+from .conv3x3_fused import conv3x3_fused, conv3x3_fused_reference
 from .fsd_corner_decode import fsd_corner_decode, fsd_corner_decode_reference
 from .fsd_decode import fsd_corner_weight, fsd_decode, fsd_decode_reference
 from .layer_norm_rows import layer_norm_rows, layer_norm_rows_reference
@@ -34,4 +35,4 @@ __all__ = ["motion_heads", "motion_heads_reference", "motion_outputs", "motion_o
            "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",
            "lstm_final_state", "lstm_final_state_reference", "voxel_cells",
            "voxel_cells_reference", "attention_mlp", "attention_mlp_reference", "stable_topk",
-           "stable_topk_reference"]
+           "stable_topk_reference", "conv3x3_fused", "conv3x3_fused_reference"]

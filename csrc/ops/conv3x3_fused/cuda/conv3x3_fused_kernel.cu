@@ -1,0 +1,256 @@
+// SPDX-License-Identifier: Apache-2.0
+// CUDA kernel of conv3x3_fused: fp16/bf16 with C_in and C_out multiples of 32 (kernel_applies);
+// other shapes and float32 run the composite (cuDNN in float32, TF32 off, then the epilogue).
+//
+// Implicit GEMM on tensor cores: M = output pixels, N = C_out, K = 9 taps x C_in, mma.m16n8k16 with
+// fp32 accumulators. A CTA owns kRows x 32 output pixels of one image x BN output channels and
+// walks C_in in chunks of 32 channels, two chunks in flight (cp.async):
+//   halo     the (kRows + 2) x 34 input pixels around the tile, 32 channels each, zero outside the
+//            image (the padding): loaded once a chunk and read by all 9 taps, a tap's A rows being
+//            the halo rows shifted by it (loading A per tap would read every input 9 times);
+//   weights  the chunk's 9 x BN rows of 32 channels, ordered [tap][n] so that the 8 rows one
+//            ldmatrix reads are consecutive.
+// Every shared row is 64 bytes whose four 16-byte parts are XOR-swizzled by bits 1-2 of the row:
+// the 8 consecutive rows an ldmatrix reads then fall in 8 distinct bank groups, whatever row they
+// start at (the taps shift the start by 0-2 and 34-70 rows).
+// Warp w computes tile row w % kRows (two m16 halves of 16 pixels) x 32 channels (four n8 tiles).
+// Epilogue: + bias + add (widened) in float32, ReLU keeping NaN, one rounding, the channel pairs
+// stored as 32-bit words.
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <cuda_bf16.h>
+#include <cuda_fp16.h>
+#include <torch/library.h>
+
+#include <cstdlib>
+#include <cstring>
+
+#include "common/cuda_launch.cuh"
+#include "common/cuda_mma.cuh"
+#include "ops/conv3x3_fused/conv3x3_fused.h"
+
+namespace priormotion {
+namespace {
+
+using cuda_mma::cp_async_16;
+using cuda_mma::cp_async_16_or_zero;
+using cuda_mma::cp_async_commit;
+using cuda_mma::cp_async_wait;
+using cuda_mma::ldmatrix_x4;
+using cuda_mma::mma_16816;
+using cuda_mma::pack2;
+using cuda_mma::relu_keep_nan;
+using cuda_mma::unpack2;
+
+constexpr int kTW = 32;       // tile width in pixels (two m16 halves)
+constexpr int kHW = kTW + 2;  // halo width
+constexpr int kChunk = 32;    // input channels a K chunk: one 64-byte shared row a pixel or weight
+
+// Element offset of 16-byte part j (0-3) of shared row r.
+__device__ __forceinline__ int swz(int r, int j) { return r * kChunk + ((j ^ ((r >> 1) & 3)) << 3); }
+
+struct Params {
+  const void* x;       // (B, H, W, C_in) channels-last
+  const void* w;       // (C_out, 3, 3, C_in): the (C_out, C_in, 3, 3) weight channels-last
+  const float* bias;   // (C_out,) or nullptr
+  const void* add;     // (B, H, W, C_out) or nullptr
+  void* out;           // (B, H, W, C_out)
+  int H, W, Cin, Cout, tiles_x, tiles_y;
+  bool relu;
+};
+
+template <int kRows, int BN>
+struct Shape {
+  static constexpr int kWarps = kRows * (BN / 32), kThreads = 32 * kWarps;
+  static constexpr int kHaloRows = (kRows + 2) * kHW;
+  static constexpr int kWRows = 9 * BN;
+  static constexpr int kStageElems = (kHaloRows + kWRows) * kChunk;
+  static constexpr int kSmemBytes = 2 * kStageElems * 2;  // two stages of 16-bit elements
+};
+
+template <typename T, int kRows, int BN>
+__global__ void __launch_bounds__(Shape<kRows, BN>::kThreads)
+    conv3x3_fused_kernel(Params p) {
+  using S = Shape<kRows, BN>;
+  extern __shared__ __align__(16) unsigned char smem[];
+  T* const stages = reinterpret_cast<T*>(smem);
+  const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
+  const int ty = warp % kRows, wn = warp / kRows;
+  int t = blockIdx.x;
+  const int tx = t % p.tiles_x;
+  t /= p.tiles_x;
+  const int y0 = (t % p.tiles_y) * kRows, x0 = tx * kTW, n0 = blockIdx.y * BN;
+  const int64_t img = int64_t(t / p.tiles_y) * p.H * p.W;  // the image's first pixel
+  const T* x = static_cast<const T*>(p.x);
+  const T* w = static_cast<const T*>(p.w);
+  const int chunks = p.Cin / kChunk;
+
+  const auto load = [&](int slot, int kc) {
+    T* sh = stages + slot * S::kStageElems;
+    T* sw = sh + S::kHaloRows * kChunk;
+    const int c0 = kc * kChunk;
+    for (int i = tid; i < S::kHaloRows * 4; i += S::kThreads) {
+      const int r = i >> 2, j = i & 3, hy = r / kHW, hx = r - hy * kHW;
+      const int y = y0 - 1 + hy, xx = x0 - 1 + hx;
+      const bool inside = y >= 0 && y < p.H && xx >= 0 && xx < p.W;
+      const T* src = inside ? x + (img + int64_t(y) * p.W + xx) * p.Cin + c0 + 8 * j : x;
+      cp_async_16_or_zero(sh + swz(r, j), src, inside);
+    }
+    for (int i = tid; i < S::kWRows * 4; i += S::kThreads) {
+      const int r = i >> 2, j = i & 3, tap = r / BN, n = r - tap * BN;
+      cp_async_16(sw + swz(r, j), w + (int64_t(n0 + n) * 9 + tap) * p.Cin + c0 + 8 * j);
+    }
+  };
+
+  float acc[2][4][4];
+#pragma unroll
+  for (int m = 0; m < 2; ++m)
+#pragma unroll
+    for (int n = 0; n < 4; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) acc[m][n][e] = 0.0f;
+  // ldmatrix roles (cuda_mma.cuh's fragment layouts): A matrices (rows 0-7 | 8-15) x (k 0-7 | 8-15),
+  // B matrices n 0-7 (k 0-7, k 8-15), then n 8-15.
+  const int a_row = (lane & 7) + 8 * ((lane >> 3) & 1), a_part = lane >> 4;
+  const int b_row = (lane & 7) + 8 * (lane >> 4), b_part = (lane >> 3) & 1;
+
+  load(0, 0);
+  cp_async_commit();
+  for (int kc = 0; kc < chunks; ++kc) {
+    if (kc + 1 < chunks) load((kc + 1) & 1, kc + 1);
+    cp_async_commit();  // (an empty group on the last chunk keeps the count uniform)
+    cp_async_wait<1>();  // chunk kc has landed (only kc + 1 may still be in flight)
+    __syncthreads();
+    const T* sh = stages + (kc & 1) * S::kStageElems;
+    const T* sw = sh + S::kHaloRows * kChunk;
+#pragma unroll
+    for (int tap = 0; tap < 9; ++tap) {
+      const int dy = tap / 3, dx = tap % 3;
+#pragma unroll
+      for (int ks = 0; ks < 2; ++ks) {  // the chunk's two k16 steps: parts 2ks, 2ks + 1
+        uint32_t a[2][4], b[2][4];
+#pragma unroll
+        for (int mh = 0; mh < 2; ++mh)
+          ldmatrix_x4(a[mh], sh + swz((ty + dy) * kHW + 16 * mh + a_row + dx, 2 * ks + a_part));
+#pragma unroll
+        for (int nh = 0; nh < 2; ++nh)
+          ldmatrix_x4(b[nh], sw + swz(tap * BN + 32 * wn + 16 * nh + b_row, 2 * ks + b_part));
+#pragma unroll
+        for (int mh = 0; mh < 2; ++mh)
+#pragma unroll
+          for (int n = 0; n < 4; ++n)
+            mma_16816<T>(acc[mh][n], a[mh], b[n / 2][2 * (n % 2)], b[n / 2][2 * (n % 2) + 1]);
+      }
+    }
+    __syncthreads();  // every warp is done with this slot before the next load refills it
+  }
+
+  const int y = y0 + ty;
+  if (y >= p.H) return;
+  const int g = lane >> 2, q = lane & 3;
+  T* out = static_cast<T*>(p.out);
+  const T* add = static_cast<const T*>(p.add);
+#pragma unroll
+  for (int n = 0; n < 4; ++n) {
+    const int ch = n0 + 32 * wn + 8 * n + 2 * q;
+    const float bl = p.bias ? p.bias[ch] : 0.0f, bh = p.bias ? p.bias[ch + 1] : 0.0f;
+#pragma unroll
+    for (int mh = 0; mh < 2; ++mh)
+#pragma unroll
+      for (int h = 0; h < 2; ++h) {  // fragment rows g and g + 8
+        const int xx = x0 + 16 * mh + g + 8 * h;
+        if (xx >= p.W) continue;
+        const int64_t o = (img + int64_t(y) * p.W + xx) * p.Cout + ch;
+        float v0 = acc[mh][n][2 * h] + bl, v1 = acc[mh][n][2 * h + 1] + bh;
+        if (add) {
+          const float2 r = unpack2<T>(*reinterpret_cast<const uint32_t*>(add + o));
+          v0 += r.x;
+          v1 += r.y;
+        }
+        if (p.relu) {
+          v0 = relu_keep_nan(v0);
+          v1 = relu_keep_nan(v1);
+        }
+        *reinterpret_cast<uint32_t*>(out + o) = pack2<T>(v0, v1);
+      }
+  }
+}
+
+// $PRIORMOTION_CONV3X3_ROWS = 2 or 4 fixes the tile rows (tests, benchmarks); otherwise 4 where
+// that still gives two CTAs a multiprocessor, else 2 (more, smaller tiles for small maps).
+int tile_rows(int64_t images, int64_t H, int64_t W, int64_t n_tiles, int device) {
+  const char* v = std::getenv("PRIORMOTION_CONV3X3_ROWS");
+  if (v && std::strcmp(v, "2") == 0) return 2;
+  if (v && std::strcmp(v, "4") == 0) return 4;
+  int sms = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
+  const int64_t tiles4 = images * ((H + 3) / 4) * ((W + kTW - 1) / kTW) * n_tiles;
+  return tiles4 >= 2 * int64_t(sms) ? 4 : 2;
+}
+
+template <typename T, int kRows, int BN>
+void launch_shape(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Tensor>& bias,
+                  const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
+  using S = Shape<kRows, BN>;
+  const int H = static_cast<int>(x.size(2)), W = static_cast<int>(x.size(3));
+  Params p{x.const_data_ptr(), w.const_data_ptr(), cuda_launch::ptr_or_null(bias),
+           add ? add->const_data_ptr() : nullptr, out.mutable_data_ptr(), H, W,
+           static_cast<int>(x.size(1)), static_cast<int>(w.size(0)), (W + kTW - 1) / kTW,
+           (H + kRows - 1) / kRows, relu};
+  const void* kernel = reinterpret_cast<const void*>(conv3x3_fused_kernel<T, kRows, BN>);
+  cuda_launch::allow_dynamic_shared_memory(kernel, S::kSmemBytes, x.device().index());
+  const dim3 grid(static_cast<unsigned>(x.size(0) * p.tiles_y * p.tiles_x),
+                  static_cast<unsigned>(p.Cout / BN));
+  conv3x3_fused_kernel<T, kRows, BN>
+      <<<grid, S::kThreads, S::kSmemBytes, c10::cuda::getCurrentCUDAStream()>>>(p);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename T>
+void launch(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Tensor>& bias,
+            const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
+  const bool wide = w.size(0) % 64 == 0;
+  const int rows = tile_rows(x.size(0), x.size(2), x.size(3), w.size(0) / (wide ? 64 : 32),
+                             x.device().index());
+  if (wide)
+    rows == 4 ? launch_shape<T, 4, 64>(x, w, bias, add, relu, out)
+              : launch_shape<T, 2, 64>(x, w, bias, add, relu, out);
+  else
+    rows == 4 ? launch_shape<T, 4, 32>(x, w, bias, add, relu, out)
+              : launch_shape<T, 2, 32>(x, w, bias, add, relu, out);
+}
+
+at::Tensor conv3x3_fused_cuda(const at::Tensor& x_in, const at::Tensor& weight,
+                              const std::optional<at::Tensor>& bias_in,
+                              const std::optional<at::Tensor>& add_in, bool relu) {
+  conv3x3_fused_detail::check_inputs(x_in, weight, bias_in, add_in);
+  TORCH_CHECK(x_in.is_cuda(), "x must be a CUDA tensor here, got ", describe(x_in));
+  c10::cuda::CUDAGuard guard(x_in.device());
+  if (!conv3x3_fused_detail::kernel_applies(x_in, weight))
+    return conv3x3_fused_detail::composite(x_in, weight, bias_in, add_in, relu);
+  constexpr auto kCL = at::MemoryFormat::ChannelsLast;
+  // 16-byte cp.async reads: channels-last dense operands at aligned addresses (a free view for the
+  // engine's activations and weights).
+  const at::Tensor x = cuda_launch::aligned16(x_in.contiguous(kCL));
+  const at::Tensor w = cuda_launch::aligned16(weight.contiguous(kCL));
+  const std::optional<at::Tensor> bias =
+      bias_in ? std::optional<at::Tensor>(bias_in->to(at::kFloat).contiguous()) : std::nullopt;
+  const std::optional<at::Tensor> add =
+      add_in ? std::optional<at::Tensor>(cuda_launch::aligned16(add_in->contiguous(kCL))) : std::nullopt;
+  at::Tensor out = at::empty({x.size(0), w.size(0), x.size(2), x.size(3)}, x.options(), kCL);
+  if (out.numel() == 0) return out;
+  if (x.scalar_type() == at::kHalf)
+    launch<__half>(x, w, bias, add, relu, out);
+  else
+    launch<__nv_bfloat16>(x, w, bias, add, relu, out);
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY_IMPL(priormotion, CUDA, m) { m.impl("conv3x3_fused", &conv3x3_fused_cuda); }
+
+}  // namespace priormotion
