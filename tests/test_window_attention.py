@@ -9,7 +9,7 @@ import textwrap
 import pytest
 import torch
 
-from conftest import DEVICES, REPO
+from conftest import DEVICES, REPO, cpu_flags, run_under_capability
 from priormotion_rt.models import attention as A
 from priormotion_rt.ops.window_attention import (window_attention_pca, window_attention_ssa,
                                                  window_attention_tsa)
@@ -478,13 +478,25 @@ def test_backends_and_autograd_guard():
         window_attention_tsa(qkv, 4, backend="fast")
 
 
-@pytest.mark.parametrize("env", [{"ATEN_CPU_CAPABILITY": "default"}, {"PRIORMOTION_NO_AMX": "1"}],
-                         ids=["portable", "avx512_bf16_without_amx"])
+# The AVX2 engine's condition (common/avx2_vec.h: supported()), less ATen's capability, which the
+# fresh processes set themselves.
+AVX2_SKIP = pytest.mark.skipif(not {"avx2", "fma", "f16c"} <= cpu_flags(),
+                               reason="the CPU lacks AVX2/FMA/F16C: no AVX2 engine to test")
+
+
+@pytest.mark.parametrize("env", [{"ATEN_CPU_CAPABILITY": "default"},
+                                 pytest.param({"ATEN_CPU_CAPABILITY": "avx2"}, marks=AVX2_SKIP),
+                                 {"PRIORMOTION_NO_AMX": "1"}],
+                         ids=["portable", "avx2", "avx512_bf16_without_amx"])
 def test_other_engines_match_reference(env):
-    """ATEN_CPU_CAPABILITY=default selects the plain C++ engine; PRIORMOTION_NO_AMX=1 keeps bf16
-    on the AVX-512 engine where AMX would run (>= 32 keys). Both are read once: a fresh process."""
+    """ATEN_CPU_CAPABILITY=default selects the plain C++ engine, =avx2 the AVX2 engine (on an
+    AVX-512 machine too); PRIORMOTION_NO_AMX=1 keeps bf16 on the AVX-512 engine where AMX would run
+    (>= 32 keys). All are read once: a fresh process, which checks that ATen took the capability."""
+    want = env.get("ATEN_CPU_CAPABILITY")
     code = textwrap.dedent("""
         import torch
+        want = %r
+        assert want is None or torch.backends.cpu.get_cpu_capability() == want.upper()
         from priormotion_rt.models import attention as A
         from priormotion_rt.ops.window_attention import (window_attention_pca,
             window_attention_ssa, window_attention_tsa)
@@ -503,10 +515,140 @@ def test_other_engines_match_reference(env):
             assert err(window_attention_pca(q.to(dt), k.to(dt), v.to(dt), 2, kv, backend="native"),
                        A.cross_attention_pca(q.double(), k.double(), v.double(), 2, kv)) < tol
         print("ok")
-    """)
+    """) % want
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=dict(os.environ, **env),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
+
+
+# --------------------------------------------------------------------------------------------
+# The AVX2 engine against the portable one: shapes that leave tails of its 8-lane blocks (queries
+# in lanes, blocks of 32 queries, 8 x 8 transposes of 8-channel groups), and NaN / Inf
+# --------------------------------------------------------------------------------------------
+AWKWARD_TSA = [(3, 1, 2, 5), (2, 7, 3, 3), (2, 9, 1, 13), (2, 33, 2, 8), (1, 20, 4, 16),
+               (1, 65, 1, 1), (2, 40, 1, 24)]  # (n, t, heads, d): t = queries = keys
+AWKWARD_SSA = [(3, 1, 2, 5), (5, 2, 1, 12), (8, 4, 2, 16), (6, 0, 3, 7)]  # window, shift, heads, d
+AWKWARD_PCA = [(3, 1, 1, 1, 8), (3, 45, 13, 2, 5), (3, 70, 40, 2, 16), (3, 257, 9, 1, 3)]
+#               (b, nq, nk, heads, d); sample 1 has no valid key, sample 2 all valid
+
+
+def awkward_cases():
+    """[(op, op args, core, float64 core args)] in float64 (the op args are cast per dtype). The
+    last three (one per op) hold NaN / Inf: in q (poisons that query's row of its head), in a valid
+    key's k (+-Inf scores: NaN rows where +Inf, weight 0 where -Inf), in v (that channel of every
+    query), -Inf in SSA's bias table (weight 0), and in masked PCA keys (never read: the core gets
+    them as zeros)."""
+    cases = []
+    for n, t, heads, d in AWKWARD_TSA:
+        qkv = randn(n, t, 3 * heads * d, seed=100 + t * d)
+        cases.append((tsa_native, (qkv, heads), tsa_core, (qkv, heads)))
+    for window, shift, heads, d in AWKWARD_SSA:
+        qkv, table = ssa_inputs(1, 2, 2, window, heads, d, seed=200 + window)
+        core = lambda q, tb, h=heads, w=window, s=shift: ssa_core(q, h, w, s, tb)  # noqa: E731
+        cases.append((ssa_native, (qkv, heads, window, shift, table), core, (qkv, table)))
+    for b, nq, nk, heads, d in AWKWARD_PCA:
+        q, k, v, kv = pca_inputs(b, nq, nk, heads, d, seed=300 + nq)
+        core = lambda q, k, v, kv, h=heads: pca_core(q, k, v, h, kv)  # noqa: E731
+        cases.append((pca_native, (q, k, v, heads, kv), core, (q, k, v, kv)))
+    heads, d, c = 2, 5, 10
+    qkv = randn(2, 11, 3 * c, seed=400)
+    qkv[0, 3, 1] = float("nan")               # q: sequence 0, token 3, head 0
+    qkv[1, 2, c + d] = float("inf")           # k: sequence 1, token 2, head 1, channel 0
+    qkv[0, 6, 2 * c + d + 2] = float("nan")   # v: sequence 0, token 6, head 1, channel 2
+    qkv[1, 4, 2 * c + 1] = -float("inf")      # v: sequence 1, token 4, head 0, channel 1
+    cases.append((tsa_native, (qkv, heads), tsa_core, (qkv, heads)))
+    qkv, table = ssa_inputs(1, 2, 2, 5, 2, 6, seed=401)
+    qkv[0, 1, 3, 2] = float("nan")            # q of one token, head 0
+    # v of one token, head 1, channel 0, in a window of one region: the core's masked P V would
+    # multiply it by 0 (NaN) for the other regions' queries, which the kernels never pair with it
+    qkv[0, 3, 4, 2 * 12 + 6] = float("inf")
+    table[0, 0] = -float("inf")               # head 0, offset (-4, -4)
+    core = lambda q, tb: ssa_core(q, 2, 5, 2, tb)  # noqa: E731
+    cases.append((ssa_native, (qkv, 2, 5, 2, table), core, (qkv, table)))
+    q, k, v, kv = pca_inputs(3, 21, 11, 2, 6, seed=402)
+    kv[0, :3] = torch.tensor([True, False, False])
+    qk, vk = k.clone(), v.clone()
+    k[0, 1, 4], v[0, 2, 7] = float("nan"), float("inf")  # masked keys of sample 0
+    qk[0, 1, 4] = vk[0, 2, 7] = 0.0
+    q[2, 5, 6] = float("nan")                 # sample 2, query 5, head 1
+    k[2, 3, 0] = qk[2, 3, 0] = float("inf")   # sample 2, valid key 3, head 0, channel 0
+    core = lambda q, k, v, kv: pca_core(q, k, v, 2, kv)  # noqa: E731
+    cases.append((pca_native, (q, k, v, 2, kv), core, (q, qk, vk, kv)))
+    return cases
+
+
+def awkward_outputs(path):
+    """Every awkward case in every dtype through the native op of this process's engine."""
+    outs = []
+    for op, args, _, _ in awkward_cases():
+        for dtype in DTYPES:
+            a = [x.to(dtype) if torch.is_tensor(x) and x.is_floating_point() else x for x in args]
+            if op is ssa_native:
+                a[4] = args[4].float()
+            outs.append(op(*a))
+    torch.save(outs, path)
+
+
+def check_nonfinite(out, core, args, dtype):
+    """check() where the oracle itself has NaN / Inf: the same NaN, +Inf and -Inf elements, and
+    the finite ones within check()'s bound (taken over the finite elements)."""
+    def cast(dt):
+        return [a.to(dt) if torch.is_tensor(a) and a.is_floating_point() else a for a in args]
+    ref = core(*cast(torch.float64))
+    got = out.double()
+    for pred in (torch.isnan, torch.isposinf, torch.isneginf):
+        assert torch.equal(pred(got), pred(ref)), pred.__name__
+    fin = ref.isfinite()
+    err = (got[fin] - ref[fin]).abs().max().item()
+    big = max(ref[fin].abs().max().item(), 1.0)
+    if dtype == torch.float32:
+        bound = TOL[dtype]["atol"] + TOL[dtype]["rtol"] * big
+    else:
+        low = core(*cast(dtype)).double()
+        ref_err = (low[fin] - ref[fin]).abs().max().item()
+        bound = TOL[dtype]["factor"] * ref_err + TOL[dtype]["floor"] * big
+    assert err <= bound, f"max error {err:.3g} > bound {bound:.3g}"
+    return bound
+
+
+@AVX2_SKIP
+def test_avx2_engine_matches_portable(tmp_path):
+    """The AVX2 engine (ATEN_CPU_CAPABILITY=avx2) and the portable one (=default), each in a fresh
+    process, on the awkward cases in every dtype: both within the tolerance of the float64 core,
+    and of each other (float32: within the tolerance itself; bf16/fp16: 2x it, as the CUDA/CPU
+    comparison of check_op: both outputs are rounded once from slightly different float32 sums);
+    NaN and Inf in the same elements as the portable engine and the core."""
+    outs = {}
+    for cap in ("default", "avx2"):
+        path = tmp_path / f"{cap}.pt"
+        run_under_capability(cap, f"""
+            import test_window_attention as t
+            t.awkward_outputs({str(path)!r})
+            print("ok")
+        """)
+        outs[cap] = torch.load(path)
+    i = 0
+    for n_case, (_, _, core, core_args) in enumerate(awkward_cases()):
+        nonfinite = not all(torch.isfinite(a).all() for a in core_args
+                            if torch.is_tensor(a) and a.is_floating_point())
+        for dtype in DTYPES:
+            avx2, portable = outs["avx2"][i], outs["default"][i]
+            i += 1
+            what = f"case {n_case}, {dtype}"
+            assert avx2.dtype == dtype and avx2.shape == portable.shape, what
+            if nonfinite:
+                bound = check_nonfinite(avx2, core, core_args, dtype)
+                check_nonfinite(portable, core, core_args, dtype)
+                fin = portable.isfinite()
+                a, p = avx2[fin].double(), portable[fin].double()
+            else:
+                bound = check(avx2, core, core_args, dtype)
+                check(portable, core, core_args, dtype)
+                a, p = avx2.double(), portable.double()
+            diff = (a - p).abs().max().item() if a.numel() else 0.0
+            limit = bound if dtype == torch.float32 else 2 * bound
+            assert diff <= limit, f"{what}: AVX2 vs portable {diff:.3g} > {limit:.3g}"
+    assert i == len(outs["avx2"])
 
 
 # --------------------------------------------------------------------------------------------

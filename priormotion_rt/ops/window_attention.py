@@ -15,9 +15,10 @@ tensors, transposed batch/token axes and the like are read through their strides
 run the reference under ``backend="auto"`` (the kernels have no float64 path).
 
 CPU engines (chosen per call): AVX-512 (fp32 math for every dtype, fast exp with relative error
-<= 2e-7 on every weight >= 1e-6 of the row's largest), AMX for bfloat16 with an even head dim and
+<= 1.1e-6 on every weight >= 1e-6 of the row's largest), AMX for bfloat16 with an even head dim and
 >= 32 keys (the products in bf16 with fp32 accumulation, P rounded to bf16 like the reference's
-bf16 softmax output), and plain C++ elsewhere (``ATEN_CPU_CAPABILITY=default``, non-AVX-512 CPUs).
+bf16 softmax output), AVX2 on CPUs without AVX-512 (the AVX-512 engine's arithmetic on 8 lanes),
+and plain C++ elsewhere (``ATEN_CPU_CAPABILITY=default``, CPUs without AVX2/FMA/F16C).
 ``PRIORMOTION_NO_AMX=1`` keeps bfloat16 on the AVX-512 engine.
 
 Defined behaviour beyond the reference: masked PCA keys are never read (NaN/Inf in an invalid

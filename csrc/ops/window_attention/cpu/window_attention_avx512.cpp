@@ -73,8 +73,9 @@ PM_AVX512_INLINE __mmask16 tail_mask(int64_t n) {
 // y >= -126, then 2^y = 2^f * 2^floor(y) with f = y - floor(y) in [0, 1) from vreduceps, 2^f by a
 // degree-6 polynomial fitted here for minimal relative error on [0, 1) (1.9e-9 exact, ~1 ulp in
 // fp32) and the power of two applied by vscalefps (which takes floor(y) itself). Measured against
-// float64 exp(s - max): relative error <= 2e-7 where exp(s - max) >= 1e-6, i.e. for every weight
-// that matters. 10 vector uops. Below -87.3 (y < -126) the result is 2^-126 = 1.2e-38 instead of
+// float64 exp(s - max): relative error <= 1.1e-6 where exp(s - max) >= 1e-6, i.e. for every weight
+// that matters (session 21; the polynomial is within 8e-8, the rest is y's fp32 rounding, which
+// grows with |y|: an earlier comment here said 2e-7). 10 vector uops. Below -87.3 (y < -126) the result is 2^-126 = 1.2e-38 instead of
 // a denormal or 0: 1e-38 of the row's largest weight, and no denormal microcode assists (~100
 // cycles each). NaN propagates (vmaxps returns its second operand when one is NaN).
 PM_AVX512_INLINE __m512 exp_shifted(__m512 s, __m512 mlog) {

@@ -1,7 +1,8 @@
 // SPDX-License-Identifier: Apache-2.0
 // CPU kernels of window_attention_{tsa,ssa,pca}: the drivers that cut each op into attention tiles
 // (window_attention_tile.h) read straight from the caller's tensors, the portable engine, and the
-// ATen entries. The AVX-512 engine is in window_attention_avx512.cpp.
+// ATen entries. The AVX-512 and AMX engines are in window_attention_avx512.cpp, the AVX2 engine in
+// window_attention_avx2.cpp; pick_engine chooses AMX -> AVX-512 -> AVX2 -> portable.
 //
 // Layout handling (no partitioned, rolled or split-head copies; a tile covers all heads):
 //   TSA  tile = sequence n: tokens at n*s0 + t*s1, head h's channels [h*d, h*d + d) of q | k | v.
@@ -45,7 +46,8 @@ using namespace window_attention_detail;
 
 // ---------------------------------------------------------------------------------------------
 // Portable engine: plain C++ (float accumulation, std::exp), any ISA. The reference for what the
-// AVX-512 engines compute; used when ATen's CPU capability is below AVX512 or the CPU lacks it.
+// AVX2 / AVX-512 / AMX engines compute; used when ATen's CPU capability is DEFAULT
+// (ATEN_CPU_CAPABILITY=default) or the CPU has neither AVX-512 nor AVX2 + FMA + F16C.
 // ---------------------------------------------------------------------------------------------
 template <typename T>
 void engine_portable(const TileDesc& t, const RelBias* rb, Workspace& ws) {
@@ -98,8 +100,9 @@ Dtype to_dtype(at::ScalarType s) {
   return s == at::kFloat ? Dtype::f32 : s == at::kBFloat16 ? Dtype::bf16 : Dtype::f16;
 }
 
-// ATen's choice (honours ATEN_CPU_CAPABILITY=default/avx2, which the tests use to reach the
-// portable engine) and the CPU's own report (inside avx512_engine).
+// ATen's choice (honours ATEN_CPU_CAPABILITY=avx2 / default, which the tests use to reach the
+// AVX2 / portable engine on any machine) and the CPU's own report (inside avx512_engine; the AVX2
+// engine checks both itself, in avx2::supported()).
 bool aten_allows_avx512() {
   static const bool yes = at::get_cpu_capability() == std::string("AVX512");
   return yes;
@@ -124,6 +127,7 @@ EngineFn pick_engine(at::ScalarType st, int64_t d, int64_t nk) {
       if (EngineFn e = amx_bf16_engine()) return e;
     if (EngineFn e = avx512_engine(dt)) return e;
   }
+  if (EngineFn e = avx2_engine(dt)) return e;
   switch (dt) {
     case Dtype::f32: return &engine_portable<float>;
     case Dtype::bf16: return &engine_portable<c10::BFloat16>;
@@ -145,6 +149,7 @@ struct TsaParams {
   int64_t N, T, C, heads, d, s_n, s_t, esize;
   float scale;
   EngineFn engine;
+  bool prefetch_next;  // prefetch the next sequence (see run_tsa)
 };
 
 void run_tsa(const TsaParams& p) {
@@ -158,9 +163,12 @@ void run_tsa(const TsaParams& p) {
       const char* base = p.qkv + n * p.s_n * p.esize;
       char* obase = p.out + n * p.T * p.C * p.esize;
       // NB: the next sequence is fetched while this one computes: at 4096 x 20 tokens TSA streams
-      // 63 MB (fp32) and would otherwise wait on memory for every sequence (measured: 26 -> 16 ms
-      // on one thread, 10.3 -> 8.0 ms on two).
-      if (n + 1 < end) {
+      // 63 MB (fp32) and would otherwise wait on memory for every sequence (measured on the Xeon,
+      // AVX-512 engine: 26 -> 16 ms on one thread, 10.3 -> 8.0 ms on two). Not for the AVX2
+      // engine: it copies each sequence's K and V in address order first, which the hardware
+      // prefetcher follows, and this prefetch on top made it slower on Zen 3 (one thread: 21.0 ->
+      // 22.5 ms fp32, 15.4 -> 15.9 ms bf16).
+      if (p.prefetch_next && n + 1 < end) {
         const char* next = base + p.s_n * p.esize;
         for (int64_t t = 0; t < p.T; ++t)
           for (int64_t b = 0; b < row_bytes; b += 64)
@@ -182,11 +190,12 @@ at::Tensor window_attention_tsa_cpu(const at::Tensor& qkv_in, int64_t heads) {
   const int64_t N = qkv.size(0), T = qkv.size(1), C = qkv.size(2) / 3, d = C / heads;
   at::Tensor out = at::empty({N, T, C}, qkv.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
+  const EngineFn engine = pick_engine(qkv.scalar_type(), d, T);
   TsaParams p{static_cast<const char*>(qkv.const_data_ptr()),
               static_cast<char*>(out.mutable_data_ptr()),
               N, T, C, heads, d, qkv.stride(0), qkv.stride(1), qkv.element_size(),
               static_cast<float>(1.0 / std::sqrt(static_cast<double>(d))),
-              pick_engine(qkv.scalar_type(), d, T)};
+              engine, engine != avx2_engine(to_dtype(qkv.scalar_type()))};
   run_tsa(p);
   return out;
 }

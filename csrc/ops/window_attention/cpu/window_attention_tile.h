@@ -2,7 +2,8 @@
 // The unit of work of the window_attention CPU kernels: one attention tile, i.e. all heads of one
 // sequence (TSA), of one same-region rectangle of one window (SSA), or of one block of queries of
 // one sample (PCA). The drivers (window_attention_kernel.cpp) describe a tile with row offsets into
-// the caller's tensors; an engine (portable C++, AVX-512 or AMX) computes, for every head h < nh,
+// the caller's tensors; an engine (portable C++, AVX2, AVX-512 or AMX) computes, for every head
+// h < nh,
 //   out[i, h] = sum_j softmax_j(scale * q[i, h] . k[j, h] + bias_h(i, j)) v[j, h]
 // for i < nq, j < nk, where x[r, h] are the d elements at x + xoff[r] + h*d.
 // No torch types here: raw pointers, element offsets and sizes.
@@ -75,6 +76,10 @@ using EngineFn = void (*)(const TileDesc&, const RelBias*, Workspace&);
 // The AVX-512 engine for inputs of dtype t (cpu/window_attention_avx512.cpp); nullptr when the
 // build has none or the CPU lacks AVX512F/BW/VL/DQ.
 EngineFn avx512_engine(Dtype t);
+// The AVX2 engine for inputs of dtype t (cpu/window_attention_avx2.cpp), for CPUs without
+// AVX-512; nullptr when the build has none, the CPU lacks AVX2/FMA/F16C or ATen's CPU capability is
+// DEFAULT (avx2::supported()).
+EngineFn avx2_engine(Dtype t);
 // The AMX engine for bfloat16 inputs with an even head dim; nullptr without AMX-BF16 or without the
 // kernel's permission to use the tile state.
 EngineFn amx_bf16_engine();
