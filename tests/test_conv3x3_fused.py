@@ -47,13 +47,9 @@ def _plain(x, wt, bias, add, relu):
 
 
 def _check(out, x, wt, bias, add, relu):
-    exact = F.conv2d(x.double(), wt.double(), None, padding=1)
-    if bias is not None:
-        exact = exact + bias.double().view(1, -1, 1, 1)
-    if add is not None:
-        exact = exact + add.double()
-    if relu:
-        exact = torch.relu(exact)
+    # The reference on float64 operands: the exact value, unrounded.
+    exact = conv3x3_fused_reference(x.double(), wt.double(), bias,
+                                    None if add is None else add.double(), relu)
     assert out.shape == exact.shape and out.dtype == x.dtype and out.is_contiguous(memory_format=CL)
     scale = exact.abs().max().clamp_min(1e-30)
     err = ((out.double() - exact).abs().max() / scale).item()

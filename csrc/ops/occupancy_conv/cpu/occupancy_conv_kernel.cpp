@@ -192,15 +192,28 @@ PM_AVX2_TARGET void convolve_row_avx2(const uint16_t* m, const float* table, con
   }
 }
 
-// Which vector rows run: AVX-512 for C = 16, 32, 48 or 64 on a CPU with AVX-512 F/BW/VL, else
-// AVX2 for C a multiple of 8 up to 64; 0: the scalar rows.
-int vector_rows(int64_t C) {
-  if (avx512::supported() && C % 16 == 0 && C >= 16 && C <= 64) return 16;
-  if (avx2::supported() && C % 8 == 0 && C >= 8 && C <= 64) return 8;
-  return 0;
+// The vector row kernel for C channels, or nullptr (the scalar rows): AVX-512 for C = 16, 32, 48 or
+// 64 on a CPU with AVX-512 F/BW/VL, else AVX2 for C a multiple of 8 up to 64.
+template <typename T>
+using RowFn = void (*)(const uint16_t*, const float*, const float*, const T*, bool, T*,
+                       const int64_t*, int64_t, int64_t, uint16_t*);
+
+template <typename T>
+RowFn<T> vector_rows(int64_t C) {
+  if (avx512::supported() && C % 16 == 0 && C >= 16 && C <= 64) {
+    constexpr RowFn<T> by_nv[] = {&convolve_row_avx512<T, 1>, &convolve_row_avx512<T, 2>,
+                                  &convolve_row_avx512<T, 3>, &convolve_row_avx512<T, 4>};
+    return by_nv[C / 16 - 1];
+  }
+  if (avx2::supported() && C % 8 == 0 && C >= 8 && C <= 64) {
+    constexpr RowFn<T> by_nv[] = {&convolve_row_avx2<T, 1>, &convolve_row_avx2<T, 2>,
+                                  &convolve_row_avx2<T, 3>, &convolve_row_avx2<T, 4>,
+                                  &convolve_row_avx2<T, 5>, &convolve_row_avx2<T, 6>,
+                                  &convolve_row_avx2<T, 7>, &convolve_row_avx2<T, 8>};
+    return by_nv[C / 8 - 1];
+  }
+  return nullptr;
 }
-#else
-int vector_rows(int64_t) { return 0; }
 #endif
 
 template <typename T>
@@ -216,37 +229,13 @@ void convolve(const uint16_t* masks, const float* table, const float* bias, bool
   const int64_t offs[9] = {-g.pw() - 1, -g.pw(), -g.pw() + 1, -1, 0, 1,
                            g.pw() - 1,  g.pw(),  g.pw() + 1};
 #if PM_OCC_X86
-  if (vector_rows(C) == 8) {
+  if (const RowFn<T> row_fn = vector_rows<T>(C)) {
     at::parallel_for(0, g.frames * g.H, 8, [&](int64_t begin, int64_t end) {
       std::vector<uint16_t> column_or(g.W + 2);
       for (int64_t row = begin; row < end; ++row) {
         const int64_t f = row / g.H, y = row % g.H;
-        const uint16_t* m = masks + f * g.plane() + (y + 1) * g.pw() + 1;
-        T* o = out + row * g.W * C;
-        switch (C / 8) {
-#define PM_OCC_ROW8(nv) \
-  case nv: convolve_row_avx2<T, nv>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
-          PM_OCC_ROW8(1) PM_OCC_ROW8(2) PM_OCC_ROW8(3) PM_OCC_ROW8(4)
-          PM_OCC_ROW8(5) PM_OCC_ROW8(6) PM_OCC_ROW8(7) PM_OCC_ROW8(8)
-#undef PM_OCC_ROW8
-        }
-      }
-    });
-    return;
-  }
-  if (vector_rows(C) == 16) {
-    at::parallel_for(0, g.frames * g.H, 8, [&](int64_t begin, int64_t end) {
-      std::vector<uint16_t> column_or(g.W + 2);
-      for (int64_t row = begin; row < end; ++row) {
-        const int64_t f = row / g.H, y = row % g.H;
-        const uint16_t* m = masks + f * g.plane() + (y + 1) * g.pw() + 1;
-        T* o = out + row * g.W * C;
-        switch (C / 16) {
-          case 1: convolve_row_avx512<T, 1>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
-          case 2: convolve_row_avx512<T, 2>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
-          case 3: convolve_row_avx512<T, 3>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
-          default: convolve_row_avx512<T, 4>(m, table, bias, bias_px.data(), relu, o, offs, g.W, Z, column_or.data()); break;
-        }
+        row_fn(masks + f * g.plane() + (y + 1) * g.pw() + 1, table, bias, bias_px.data(), relu,
+               out + row * g.W * C, offs, g.W, Z, column_or.data());
       }
     });
     return;
