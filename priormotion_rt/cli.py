@@ -19,13 +19,15 @@ def cmd_info(args) -> int:
         print(f"  kernels: CPU yes, CUDA {'yes' if info['with_cuda'] else 'no (not built)'}")
         print(f"  built against torch {info['torch_version_built']} with gcc {info['compiler']}, "
               f"OpenMP {'on' if info['openmp'] else 'off'}, ISA {info['cpu_isa_compiled']}")
+        print(f"  CPU kernels run: {info.get('cpu_kernels_isa', '?')} paths "
+              "(AVX-512, else AVX2, else portable; ATEN_CPU_CAPABILITY narrows them)")
     print(f"  torch {torch.__version__} (CUDA {torch.version.cuda}), CPU capability "
           f"{torch.backends.cpu.get_cpu_capability()}, {torch.get_num_threads()} threads")
     from priormotion_rt.frozen.conv import supports_packing, widens
     cpu = torch.device("cpu")
     if supports_packing(cpu, torch.float32):
         bf16 = ("widened: oneDNN's float32 primitives, rounded once (no native bf16 on this CPU; "
-                "fp32 is faster here)" if widens(cpu, torch.bfloat16) else "native oneDNN")
+                "bf16 saves no time here)" if widens(cpu, torch.bfloat16) else "native oneDNN")
         print(f"  CPU bf16: {bf16}")
     print(f"  CUDA devices: {torch.cuda.device_count() if torch.cuda.is_available() else 0}"
           + (f" ({torch.cuda.get_device_name()})" if torch.cuda.is_available() else ""))

@@ -56,8 +56,9 @@ ISA_CAPABILITIES = [
     pytest.param("default", id="portable"),
     pytest.param("avx2", id="avx2", marks=pytest.mark.skipif(
         not {"avx2", "fma", "f16c"} <= cpu_flags(), reason="the CPU lacks AVX2/FMA/F16C")),
-    pytest.param("avx512", id="avx512", marks=pytest.mark.skipif(
-        not {"avx512f", "avx512bw", "avx512vl"} <= cpu_flags(), reason="the CPU lacks AVX-512")),
+    pytest.param("avx512", id="avx512", marks=pytest.mark.skipif(  # ATen's AVX512 needs DQ too
+        not {"avx512f", "avx512bw", "avx512vl", "avx512dq"} <= cpu_flags(),
+        reason="the CPU lacks AVX-512 F/BW/VL/DQ")),
 ]
 
 

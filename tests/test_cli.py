@@ -9,11 +9,31 @@ import torch
 from priormotion_rt import pointio
 from priormotion_rt.cli import main as cli
 
+from conftest import ISA_CAPABILITIES, run_under_capability
+
 
 def test_info(capsys):
     assert cli(["info"]) == 0
     out = capsys.readouterr().out
     assert "native extension: loaded" in out and "CUDA" in out and "torch" in out
+
+
+@pytest.mark.parametrize("capability", ISA_CAPABILITIES)
+def test_info_names_the_cpu_kernels_vector_width(capability):
+    """build_info / `info` report the width the CPU kernels take: the widest this CPU and
+    ATEN_CPU_CAPABILITY allow (common/avx512_load.h, avx2_vec.h: supported())."""
+    want = {"default": "portable", "avx2": "avx2", "avx512": "avx512"}[capability]
+    run_under_capability(capability, f"""
+        import contextlib, io
+        from priormotion_rt import _native
+        from priormotion_rt.cli import main
+        assert _native.build_info()["cpu_kernels_isa"] == {want!r}, _native.build_info()
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert main(["info"]) == 0
+        assert "CPU kernels run: {want} paths" in out.getvalue(), out.getvalue()
+        print("ok")
+    """)
 
 
 def test_info_names_the_cpu_bf16_route(capsys, monkeypatch):

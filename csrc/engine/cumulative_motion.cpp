@@ -14,6 +14,9 @@
 #include "common/check.h"
 
 #if defined(__x86_64__)
+// GCC 12's AVX-512 headers make their "undefined" vectors as `__m512 __Y = __Y;`, which
+// -Wmaybe-uninitialized reports wherever they inline (GCC bug 105593, fixed in GCC 13).
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 #include <immintrin.h>
 
 #include "common/avx2_vec.h"

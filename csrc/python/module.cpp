@@ -8,6 +8,10 @@
 #include <optional>
 #include <string>
 
+#if defined(__x86_64__)
+#include "common/avx2_vec.h"
+#include "common/avx512_load.h"
+#endif
 #include "engine/host_malloc.h"
 #include "engine/motionnet_engine.h"
 #include "python/frame_bindings.h"
@@ -28,12 +32,23 @@ std::string cpu_isa_compiled() {
 #endif
 }
 
+// The vector width the CPU kernels take at run time (their own supported() checks: the CPU's flags
+// and ATen's CPU capability), which ATEN_CPU_CAPABILITY can narrow.
+std::string cpu_kernels_isa() {
+#if defined(__x86_64__)
+  if (priormotion::avx512::supported()) return "avx512";
+  if (priormotion::avx2::supported()) return "avx2";
+#endif
+  return "portable";
+}
+
 pybind11::dict build_info() {
   pybind11::dict d;
   d["with_cuda"] = static_cast<bool>(PRIORMOTION_WITH_CUDA);
   d["torch_version_built"] = std::string(TORCH_VERSION);
   d["compiler"] = std::string(__VERSION__);
   d["cpu_isa_compiled"] = cpu_isa_compiled();
+  d["cpu_kernels_isa"] = cpu_kernels_isa();
   d["openmp"] =
 #if defined(_OPENMP)
       true;
