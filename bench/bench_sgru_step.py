@@ -68,8 +68,11 @@ def rollout_flops() -> int:
 
 def conv_floor_fn(h, gz, cz, wg, wc):
     """The two oneDNN convolutions of a step alone (prepacked weights, z terms added in the conv):
-    the floor of any implementation that keeps the convolutions in the library."""
+    the floor of any implementation that keeps the convolutions in the library. Where oneDNN has
+    no bf16 kernels on this CPU (AVX2 only), the float32 ones: the op widens bf16 to them there."""
     mk, one = torch.ops.mkldnn, [1, 1]
+    if h.dtype == torch.bfloat16 and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        h, gz, cz, wg, wc = (t.float() for t in (h, gz, cz, wg, wc))
     size = list(h.shape)
     wgp = mk._reorder_convolution_weight(wg, one, one, one, 1, size)
     wcp = mk._reorder_convolution_weight(wc, one, one, one, 1, size)
@@ -103,14 +106,16 @@ def interleaved(fns: dict, repeats: int, warmup: int, rounds: int = 10) -> dict:
     return {k: summarize(v) for k, v in samples.items()}
 
 
-def run(threads: int = 2, repeats: int = 100, quick: bool = False) -> list[dict]:
+def run(threads: int = 2, repeats: int = 100, quick: bool = False,
+        dtypes: tuple = tuple(DTYPES)) -> list[dict]:
     """Time every implementation in this process; returns benchmark rows (and prints nothing)."""
     torch.set_num_threads(threads)
     repeats = max(50, min(repeats, 50) if quick else repeats)
     warmup = 5 if quick else 20
     cl = torch.channels_last
     rows = []
-    for dname, dtype in DTYPES.items():
+    for dname in dtypes:
+        dtype = DTYPES[dname]
         torch.manual_seed(0)
         sgru = SGRU(LATENT, HID, STEPS).eval().to(dtype)
         z = torch.randn(B, LATENT, H, W).to(dtype)
@@ -185,9 +190,15 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=100, help="timed runs per row (>= 50)")
     ap.add_argument("--quick", action="store_true", help="50 runs, short warm-up")
     ap.add_argument("--json", help="also write the rows (with the environment) here")
+    ap.add_argument("--dtypes", default=",".join(DTYPES),
+                    help="comma-separated subset of " + ", ".join(DTYPES) + " (bf16's baselines "
+                    "take minutes on CPUs without native bf16 convolutions)")
     args = ap.parse_args()
+    dtypes = tuple(args.dtypes.split(","))
+    if not set(dtypes) <= set(DTYPES):
+        ap.error(f"--dtypes: {args.dtypes!r}: each must be one of {', '.join(DTYPES)}")
     load0 = os.getloadavg()[0]
-    rows = run(args.threads, args.repeats, args.quick)
+    rows = run(args.threads, args.repeats, args.quick, dtypes)
     env = environment()
     env["loadavg_1min_before_after"] = f"{load0:.2f}/{os.getloadavg()[0]:.2f}"
     print("environment: " + ", ".join(f"{k}={v}" for k, v in env.items())

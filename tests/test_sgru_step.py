@@ -9,7 +9,7 @@ import textwrap
 import pytest
 import torch
 
-from conftest import DEVICES, ISA_CAPABILITIES, REPO, cpu_flags, run_under_capability
+from conftest import CPU_AVX2, DEVICES, ISA_CAPABILITIES, REPO, cpu_flags, run_under_capability
 from priormotion_rt.models.dspg import SGRU
 from priormotion_rt.ops.sgru_step import (sgru_forward, sgru_rollout, sgru_rollout_reference,
                                           sgru_step, sgru_step_reference)
@@ -192,9 +192,10 @@ def test_sigmoid_and_tanh_accuracy_in_ulp(device, dtype, max_ulps):
 def test_every_vector_width_meets_the_tolerances(capability):
     """The gate and update passes in scalar, 8-lane AVX2 and 16-lane AVX-512 code
     (ATEN_CPU_CAPABILITY picks one): sigmoid/tanh in ulp with their special values, steps of
-    every dtype, hid 24 and 5 (vector tails of both widths), misaligned data and NaN."""
+    every dtype, hid 24 and 5 (vector tails of both widths), misaligned data and NaN; and the fp32
+    Winograd step in the same width (AVX2 or AVX-512; the portable width has none)."""
     run_under_capability(capability, """
-        import torch
+        import pytest, torch
         import test_sgru_step as t
         t.test_sigmoid_and_tanh_accuracy_in_ulp("cpu", torch.float32, 4)
         t.test_sigmoid_and_tanh_accuracy_in_ulp("cpu", torch.bfloat16, 1)
@@ -206,6 +207,16 @@ def test_every_vector_width_meets_the_tolerances(capability):
             t.test_scalar_paths_odd_hid_and_misaligned_data("cpu", dtype)
         for cand in ("tanh", "relu"):
             t.test_nan_propagates_like_the_reference("cpu", cand)
+        if t.WINOGRAD_AVX512 or t.CPU_AVX2:  # the Winograd step in this width (not "default")
+            mp = pytest.MonkeyPatch()
+            for mode in ("auto", "winograd2"):
+                for shape in ((1, 64, 64, 64), (2, 16, 13, 11), (1, 128, 3, 10)):
+                    t.test_winograd_matches_float64_and_the_direct_path(mp, mode, "tanh", shape)
+                t.test_winograd_layouts_and_non_contiguous_inputs(mp, mode)
+            for where in ("h", "h_inf", "gate_z_r", "weight"):
+                t.test_winograd_non_finite_values_fall_back_to_the_direct_path(mp, where)
+            t.test_winograd_rollout_matches_float64(mp, "auto", "relu")
+            mp.undo()
         print("ok")
     """)
 
@@ -263,12 +274,16 @@ def test_weight_cache_follows_in_place_updates_and_new_tensors():
 #   with 2x the init weights (make_sgru's):   F(4x4) 2.4e-6 / 2.5e-6 (20-step rollout: 2.4e-6 / 2.5e-6)
 #   with make()'s larger test weights and |h| up to 4: F(4x4) 9.5e-6 / 1.7e-5, F(2x2) 1.3e-6 / 1.8e-6,
 # so the design-shape test uses the model-like inputs and step_atol stays 2e-5 for every path.
-# The kernel's own condition (sgru_step_kernel.cpp: use_avx512): ATen's AVX-512 capability and
-# these extensions. A CPU without AVX512-BF16 (seen on a CI machine) runs the direct path only.
+# The kernel's own condition (sgru_step_kernel.cpp: use_winograd): its AVX-512 kernels (ATen's
+# AVX-512 capability and AVX512-F/BW/VL/DQ/BF16) or its AVX2 ones (CPU_AVX2: AVX2/FMA/F16C and
+# ATen's capability AVX2 or above). test_every_vector_width_meets_the_tolerances runs the Winograd
+# cases below once per width.
+WINOGRAD_AVX512 = (torch.backends.cpu.get_cpu_capability() == "AVX512" and
+                   {"avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512_bf16"} <= cpu_flags())
 WINOGRAD = pytest.mark.skipif(
-    torch.backends.cpu.get_cpu_capability() != "AVX512" or
-    not {"avx512f", "avx512bw", "avx512vl", "avx512dq", "avx512_bf16"} <= cpu_flags(),
-    reason="the Winograd path needs ATen's AVX-512 capability and AVX512-F/BW/VL/DQ/BF16")
+    not (WINOGRAD_AVX512 or CPU_AVX2),
+    reason="the Winograd path needs our AVX-512 kernels (ATen's AVX-512 capability and "
+           "AVX512-F/BW/VL/DQ/BF16) or the AVX2 ones (AVX2/FMA/F16C, capability AVX2 or above)")
 
 
 def make_model_like(b, hid, h, w, seed=0):

@@ -208,6 +208,32 @@ def test_ssa_strided_inputs(device, dtype):
                  lambda q, tb: ssa_core(q, heads, window, 2, tb), (x.double(), table), dtype)
 
 
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_ssa_other_regions_never_read(dtype, device="cpu"):
+    """Shifted windows, CPU kernels: a token never pairs with the tokens of another region of its
+    window, so NaN/Inf in one token's k and v stay in its region. The reference gives those pairs
+    softmax weight exactly 0 and then multiplies the Inf by it, so there it is NaN (the documented
+    difference, as for PCA's masked keys). The CUDA tensor-core path multiplies the zero weights
+    by v as the reference does, so this is a CPU guarantee only (window_attention.py)."""
+    window, shift, heads, d = 4, 2, 2, 16
+    qkv, table = ssa_inputs(1, 2, 3, window, heads, d, device=device, seed=21)  # 8 x 12 cells
+    hh, ww, c = qkv.shape[1], qkv.shape[2], heads * d
+    dirty = qkv.clone()
+    dirty[0, hh - 1, ww - 1, c:2 * c] = float("nan")  # its k, then its v
+    dirty[0, hh - 1, ww - 1, 2 * c:] = float("inf")
+    clean_out = ssa_native(qkv.to(dtype), heads, window, shift, table.float())
+    out = ssa_native(dirty.to(dtype), heads, window, shift, table.float())
+    # After the cyclic shift, (H-1, W-1) shares the last window with the grid's corners (0, 0),
+    # (0, W-1) and (H-1, 0), each in another region; (H-2, W-2) is in its own region.
+    for y, x in [(0, 0), (0, ww - 1), (hh - 1, 0)]:
+        assert torch.isfinite(out[0, y, x]).all() and torch.equal(out[0, y, x], clean_out[0, y, x])
+    assert out[0, hh - 2, ww - 2].isnan().all()
+    changed = (out != clean_out) | out.isnan()
+    assert changed.any(-1).sum().item() == (window - shift) ** 2  # the region's tokens only
+    ref = ssa_core(dirty.double(), heads, window, shift, table.double())
+    assert ref[0, 0, 0].isnan().all()
+
+
 @pytest.mark.parametrize("device", DEVICES)
 def test_ssa_empty(device):
     qkv, table = ssa_inputs(1, 1, 1, 4, 4, 16, device=device)

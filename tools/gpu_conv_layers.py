@@ -7,6 +7,8 @@ gaps are gone as in the engine's captured frame), by route:
   im2col   for the small-pixel layers: F.unfold of the NCHW copy, then one cuBLASLt GEMM with the
            bias + ReLU epilogue (torch._addmm_activation), output (pixels, Cout) = channels-last
            (cuBLAS may split K where cuDNN's tiles leave most SMs idle)
+  fused    our conv3x3_fused (3x3 stride 1, C_in and C_out multiples of 32; PackedConv's
+           PRIORMOTION_CONV3X3 route), checked against cuDNN's output first
 
 with the GFLOP, the achieved TFLOP/s and the sum over the frame. Which layers sit far from the
 card's tensor-core rate says where a faster route pays.
@@ -46,6 +48,9 @@ LAYERS = [
     ("conv7_2", 1, 64, 128, 128, 64, 1, (3, 3)),
     ("conv8_1", 1, 96, 256, 256, 32, 1, (3, 3)),
     ("conv8_2", 1, 32, 256, 256, 32, 1, (3, 3)),
+    # PriorMotion's DSpG bodies at 64 x 64 (models/priormotion.py: dynamic 192, static 96 channels)
+    ("dspg_dyn", 1, 192, 64, 64, 192, 1, (3, 3)),
+    ("dspg_sta", 1, 96, 64, 64, 96, 1, (3, 3)),
 ]
 
 
@@ -67,9 +72,11 @@ def main() -> None:
     torch.backends.cudnn.benchmark = True
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, CUDA {torch.version.cuda}, "
           f"cuDNN {torch.backends.cudnn.version()}, {a.dtype}, {a.reps} calls per graph")
+    import priormotion_rt  # noqa: F401  registers torch.ops.priormotion
+    fused_op = torch.ops.priormotion.conv3x3_fused
     print(f"{'layer':10} {'GEMM M x N x K':>22} {'GFLOP':>6} {'cudnn us':>9} {'TF/s':>6} "
-          f"{'im2col us':>10} {'TF/s':>6}")
-    total = {"cudnn": 0.0, "best": 0.0}
+          f"{'im2col us':>10} {'TF/s':>6} {'fused us':>9} {'TF/s':>6}")
+    total = {"cudnn": 0.0, "best": 0.0, "cudnn_3x3s1": 0.0, "best_3x3s1": 0.0}
     g = torch.Generator().manual_seed(0)
     with torch.inference_mode():
         for name, frames, cin, h, w, cout, stride, k in LAYERS:
@@ -99,12 +106,28 @@ def main() -> None:
                 err = (im2col().float() - ref).abs().max().item()
                 assert err < 0.05 * ref.abs().max().item() + 1e-2, (name, err)
                 t_im2col = replay_us(im2col, a.reps)
+            t_fused = float("nan")
+            if stride == 1 and k == (3, 3) and cin % 32 == 0 and cout % 32 == 0:
+                b32 = b.float()
+
+                def fused():
+                    return fused_op(x, wt, b32, None, True)
+
+                ref = cudnn().float()
+                err = (fused().float() - ref).abs().max().item()
+                assert err < 0.02 * ref.abs().max().item() + 1e-2, (name, "fused", err)
+                t_fused = replay_us(fused, a.reps)
+                total["cudnn_3x3s1"] += t_cudnn
+                total["best_3x3s1"] += min(t_cudnn, t_fused)
+            best = min(t for t in (t_cudnn, t_im2col, t_fused) if t == t)
             total["cudnn"] += t_cudnn
-            total["best"] += min(t_cudnn, t_im2col) if t_im2col == t_im2col else t_cudnn
-            tf = lambda t: gflop / t * 1e3  # noqa: E731  GFLOP per us -> TFLOP/s
+            total["best"] += best
+            tf = lambda t: gflop / t * 1e3 if t == t else float("nan")  # noqa: E731  TFLOP/s
             print(f"{name:10} {f'{m} x {cout} x {kk}':>22} {gflop:6.2f} {t_cudnn:9.1f} {tf(t_cudnn):6.0f} "
-                  f"{t_im2col:10.1f} {tf(t_im2col) if t_im2col == t_im2col else float('nan'):6.0f}")
-    print(f"sum: cudnn {total['cudnn']:.1f} us, best route per layer {total['best']:.1f} us")
+                  f"{t_im2col:10.1f} {tf(t_im2col):6.0f} {t_fused:9.1f} {tf(t_fused):6.0f}")
+    print(f"sum: cudnn {total['cudnn']:.1f} us, best route per layer {total['best']:.1f} us; "
+          f"the 3x3 stride-1 layers: cudnn {total['cudnn_3x3s1']:.1f} us, with conv3x3_fused where "
+          f"faster {total['best_3x3s1']:.1f} us")
 
 
 if __name__ == "__main__":

@@ -95,13 +95,14 @@ std::string PackedConv::describe() const {
   if (fused3x3_ == Fused3x3::kTimed && fused > 0)
     return "conv3x3_fused, timed faster than cuDNN (" + fused3x3_times_ + "; PRIORMOTION_CONV3X3=auto), " +
            prec + ", channels-last";
+  const std::string timed = fused3x3_times_.empty() ? "" : " (conv3x3_fused timed slower: " + fused3x3_times_ + ")";
   if (weight_.scalar_type() != at::kFloat && cuda_fused_)
     return "cuDNN fused conv+bias(+add)+ReLU where ReLU follows (else cuDNN conv + one-pass "
-           "bias/add epilogue, engine/conv_epilogue.h), " + prec + ", channels-last";
+           "bias/add epilogue, engine/conv_epilogue.h), " + prec + ", channels-last" + timed;
   std::string d = "cuDNN conv, " + prec + ", channels-last, then bias/add/ReLU in one pass "
                   "(engine/conv_epilogue.h)";
   if (!unfused_why_.empty()) d += " (fused form refused: " + unfused_why_ + ")";
-  return d;
+  return d + timed;
 }
 
 at::Tensor PackedConv::run_cuda(const at::Tensor& x_in, bool relu,
@@ -131,33 +132,45 @@ bool PackedConv::takes_fused3x3(const at::Tensor& x, bool relu, const std::optio
   cudaStreamCaptureStatus status = cudaStreamCaptureStatusNone;
   C10_CUDA_CHECK(cudaStreamIsCapturing(stream, &status));
   if (status != cudaStreamCaptureStatusNone) return false;  // no timing inside a capture: cuDNN
-  // GPU time of `reps` back-to-back calls (after one warm-up, which also runs cuDNN's algorithm
-  // search in benchmark mode), in ms.
+  // GPU time a call, in ms: the best of 3 batches of `reps` back-to-back calls, after one warm-up
+  // (which also runs cuDNN's algorithm search in benchmark mode). The device is idle first: during
+  // an engine's warm-up frame its side streams may still be running kernels, and events on this
+  // stream would count the time those hold the SMs against whichever route ran beside them (the
+  // first H200 run of this route, session 22, made frames slower, which timing under contention
+  // would explain).
   const auto gpu_ms = [&](auto&& fn) {
-    constexpr int reps = 5;
+    constexpr int reps = 10;
     fn();
+    C10_CUDA_CHECK(cudaDeviceSynchronize());
     cudaEvent_t e0, e1;
     C10_CUDA_CHECK(cudaEventCreate(&e0));
     C10_CUDA_CHECK(cudaEventCreate(&e1));
-    C10_CUDA_CHECK(cudaEventRecord(e0, stream));
-    for (int i = 0; i < reps; ++i) fn();
-    C10_CUDA_CHECK(cudaEventRecord(e1, stream));
-    C10_CUDA_CHECK(cudaEventSynchronize(e1));
-    float ms = 0.0f;
-    C10_CUDA_CHECK(cudaEventElapsedTime(&ms, e0, e1));
+    float best = 0.0f;
+    for (int batch = 0; batch < 3; ++batch) {
+      C10_CUDA_CHECK(cudaEventRecord(e0, stream));
+      for (int i = 0; i < reps; ++i) fn();
+      C10_CUDA_CHECK(cudaEventRecord(e1, stream));
+      C10_CUDA_CHECK(cudaEventSynchronize(e1));
+      float ms = 0.0f;
+      C10_CUDA_CHECK(cudaEventElapsedTime(&ms, e0, e1));
+      if (batch == 0 || ms < best) best = ms;
+    }
     C10_CUDA_CHECK(cudaEventDestroy(e0));
     C10_CUDA_CHECK(cudaEventDestroy(e1));
-    return ms / reps;
+    return best / reps;
   };
   const float lib = gpu_ms([&] { return run_cudnn(x, relu, add); });
   const float ours = gpu_ms([&] { return run_fused3x3(x, relu, add); });
   const bool pick = ours < lib;
   fused3x3_pick_.emplace(key, pick);
-  if (pick) {
-    char buf[96];
-    std::snprintf(buf, sizeof buf, "%.1f us against cuDNN's %.1f us", 1e3 * ours, 1e3 * lib);
-    fused3x3_times_ = buf;
-  }
+  // Every timed shape, picked or not, for describe() (and so for the engine's report).
+  char buf[160];
+  std::snprintf(buf, sizeof buf, "%s%lldx%lld %lld->%lld: %.1f us, cuDNN %.1f us%s",
+                fused3x3_times_.empty() ? "" : "; ", static_cast<long long>(x.size(2)),
+                static_cast<long long>(x.size(3)), static_cast<long long>(x.size(1)),
+                static_cast<long long>(weight_.size(0)), 1e3 * ours, 1e3 * lib,
+                pick ? " (taken)" : "");
+  fused3x3_times_ += buf;
   return pick;
 #else
   (void)relu;

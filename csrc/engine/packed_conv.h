@@ -66,7 +66,7 @@ class PackedConv {
   enum class Fused3x3 { kOff, kOn, kTimed } fused3x3_ = Fused3x3::kOff;
   std::optional<at::Tensor> bias_f32_;                 // bias_ widened, for conv3x3_fused
   std::map<std::vector<int64_t>, bool> fused3x3_pick_;  // kTimed: the faster, per input shape
-  std::string fused3x3_times_;                          // kTimed: the last timing, for describe()
+  std::string fused3x3_times_;                          // kTimed: every shape's timing, for describe()
 };
 
 // cuDNN benchmark mode for the duration of an engine call on CUDA: cuDNN times the candidate

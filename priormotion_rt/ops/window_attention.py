@@ -23,8 +23,12 @@ and plain C++ elsewhere (``ATEN_CPU_CAPABILITY=default``, CPUs without AVX2/FMA/
 
 Defined behaviour beyond the reference: masked PCA keys are never read (NaN/Inf in an invalid
 key's k or v cannot leak into the output; the reference multiplies them by 0), and a sample
-without valid keys is exactly 0. Otherwise NaN/Inf propagate like the reference: a NaN in q
-poisons that query's row of its head, a NaN in k or v every query that attends to it.
+without valid keys is exactly 0. Likewise the CPU kernels of SSA with shifted windows never pair a
+token with the tokens of another region of its window: NaN/Inf in their k or v stay in their own
+region, where the reference's softmax gives those pairs weight exactly 0 and then multiplies the
+Inf/NaN v by it (NaN). On CUDA only the fp32 kernel skips those pairs; the tensor-core kernel
+(fp16/bf16) multiplies their zero weights by v, as the reference does. Otherwise NaN/Inf propagate like the reference: a NaN in q poisons that query's row of its
+head, a NaN in k or v every query that attends to it.
 """
 from __future__ import annotations
 

@@ -4,10 +4,11 @@
 // Two paths compute one step (all activations channels-last (NHWC), P = B*H*W pixels):
 //
 // Winograd (winograd_f32.cpp), fp32 only: both convolutions as F(4x4, 3x3) Winograd, 4x fewer
-// multiplies, with the input transform, per-frequency GEMMs (our AVX-512 micro-kernel) and output
+// multiplies, with the input transform, per-frequency GEMMs (our AVX-512 or AVX2 micro-kernel) and output
 // transform fused per block of tiles, and the z add and gate math in the output transforms; two
 // passes (gate, then candidate, because of rh's 3x3 halo). Taken, deterministically, when
-//   h is float32, ATen's CPU capability is AVX512 and the CPU has the extensions of use_avx512(),
+//   h is float32, the CPU runs our AVX-512 kernels (use_avx512()) or AVX2 ones (avx2::supported(),
+//   the same kernels in 8 lanes: AMD Zen 2/3, client x86),
 //   hid % 16 == 0 and 16 <= hid <= 128, and PRIORMOTION_SGRU_CONV is unset or "auto"
 //   ("winograd2" selects F(2x2, 3x3): 2.25x fewer multiplies, about the direct path's error);
 // any B, H, W (partial tiles zero-padded). A step whose convolution inputs, outputs or transformed
@@ -307,15 +308,25 @@ ConvMode conv_mode() {
   return ConvMode::kAuto;
 }
 using sgru_winograd::Tile;
+// The widest of the Winograd kernels' vector widths this CPU runs (use_winograd checked one does).
+sgru_winograd::Width winograd_width() {
+#ifdef PRIORMOTION_SGRU_AVX512
+  if (use_avx512()) return sgru_winograd::Width::kAvx512;
+#endif
+  return sgru_winograd::Width::kAvx2;
+}
 constexpr Tile kDefaultTile = Tile::k4;
 bool force_aten_conv() { return conv_mode() == ConvMode::kAten; }
 
-// The Winograd step (winograd_f32.cpp): fp32 activations, the AVX-512 kernels, hid a multiple of
-// 16 in [16, 128], and PRIORMOTION_SGRU_CONV unset or "auto". Any H, W, B (partial tiles are
-// zero-padded and their outside pixels not written). Everything else takes the direct path.
+// The Winograd step (winograd_f32.cpp): fp32 activations, the AVX-512 kernels (use_avx512) or
+// else the AVX2 ones (avx2::supported), hid a multiple of 16 in [16, 128], and
+// PRIORMOTION_SGRU_CONV unset or "auto". Any H, W, B (partial tiles are zero-padded and their
+// outside pixels not written). Everything else takes the direct path.
 std::optional<Tile> use_winograd(at::ScalarType t, int64_t hid) {
 #ifdef PRIORMOTION_SGRU_AVX512
-  if (t != at::kFloat || !use_avx512() || !sgru_winograd::eligible_hid(hid)) return std::nullopt;
+  if (t != at::kFloat || !(use_avx512() || avx2::supported()) ||
+      !sgru_winograd::eligible_hid(hid))
+    return std::nullopt;
   switch (conv_mode()) {
     case ConvMode::kAuto: return kDefaultTile;
     case ConvMode::kWinograd2: return Tile::k2;
@@ -508,7 +519,8 @@ bool winograd_step(const at::Tensor& h, const at::Tensor& gz, const at::Tensor& 
                                   scratch.data() + n,
                                   dst.mutable_data_ptr<float>(),
                                   act,
-                                  tile};
+                                  tile,
+                                  winograd_width()};
   return sgru_winograd::step(a);
 }
 

@@ -32,9 +32,11 @@
 // so V and M (147 + 295 KB) never leave L2 and G/C never exist as whole maps. The candidate pass
 // needs rh of the neighbouring tiles (3x3 halo), so the step is two passes over the blocks
 // (at::parallel_for each, a join between): rh and u (1 MB each at the design shape) stay in L2/L3.
-// GEMM: a register-blocked AVX-512 micro-kernel, 6 tiles x 64 output channels (24 accumulators),
-// the V values broadcast from memory, U rows loaded once per k; it runs near the FMA peak (about
-// the rate of oneDNN's direct convolution), so the 4x fewer multiplies are ~4x less GEMM time.
+// GEMM: a register-blocked micro-kernel, 6 tiles x 64 output channels on AVX-512 (24 accumulators)
+// or 6 x 16 on AVX2 (12 of its 16 registers), the V values broadcast from memory, U rows loaded
+// once per k; it runs near the FMA peak (about the rate of oneDNN's direct convolution), so the 4x
+// fewer multiplies are ~4x less GEMM time. The kernels are winograd_f32_kernels.inc, compiled once
+// per vector width (16 lanes AVX-512, 8 lanes AVX2); the caller picks the width (StepArgs::isa).
 // Where the time goes (F(4x4), design shape, one thread, perf): the GEMMs ~65 %, the output
 // transforms with the gate math ~25 %, the input transforms ~8 %.
 //
@@ -57,6 +59,7 @@
 #include <vector>
 
 #if defined(__x86_64__)
+#include "ops/sgru_step/cpu/sgru_math_avx2.h"
 #include "ops/sgru_step/cpu/sgru_math_avx512.h"
 #endif
 
@@ -131,210 +134,12 @@ bool step(const StepArgs&) { return false; }
 
 namespace {
 using sgru_step_detail::Candidate;
-using namespace sgru_avx512;
 #pragma GCC diagnostic push
 #pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
-
-constexpr int kRows = 6;  // micro-kernel rows (tiles) x 4 vectors of output channels
-
-// y = sum_l M[R][l] x[l] with the coefficients known at compile time: zeros skipped, +-1 as add /
-// sub, the first term a multiply (or a copy), the others FMAs.
-template <const auto& Mat, int kCols, int R, int L = 0, bool kStarted = false>
-PM_AVX512_INLINE __m512 comb(const __m512* x, __m512 acc) {
-  if constexpr (L == kCols) {
-    if constexpr (kStarted) return acc;
-    return _mm512_setzero_ps();
-  } else {
-    constexpr float c = Mat[R][L];
-    if constexpr (c == 0.0f) {
-      return comb<Mat, kCols, R, L + 1, kStarted>(x, acc);
-    } else if constexpr (!kStarted) {
-      if constexpr (c == 1.0f) return comb<Mat, kCols, R, L + 1, true>(x, x[L]);
-      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_mul_ps(_mm512_set1_ps(c), x[L]));
-    } else if constexpr (c == 1.0f) {
-      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_add_ps(acc, x[L]));
-    } else if constexpr (c == -1.0f) {
-      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_sub_ps(acc, x[L]));
-    } else {
-      return comb<Mat, kCols, R, L + 1, true>(x, _mm512_fmadd_ps(_mm512_set1_ps(c), x[L], acc));
-    }
-  }
-}
-
-// y[R] = sum_l Mat[R][l] x[l] for every row R of Mat.
-template <const auto& Mat, int kCols, int... R>
-PM_AVX512_INLINE void apply(const __m512* x, __m512* y, std::integer_sequence<int, R...>) {
-  ((y[R] = comb<Mat, kCols, R>(x, _mm512_setzero_ps())), ...);
-}
-template <const auto& Mat, int kRowsOf, int kCols>
-PM_AVX512_INLINE void apply(const __m512* x, __m512* y) {
-  apply<Mat, kCols>(x, y, std::make_integer_sequence<int, kRowsOf>{});
-}
-
-// inf, -inf, quiet or signalling NaN.
-PM_AVX512_INLINE __mmask16 non_finite(__m512 v) { return _mm512_fpclass_ps_mask(v, 0x99); }
 
 struct Geometry {
   int64_t H, W, tiles_y, tiles_x, tiles;
 };
-
-// V[f * vstride + k] (k in [0, K)) = (B^T d B)[f] of the kA x kA input tile whose top-left pixel
-// is (y0, x0) of image img (H x W x K, dense NHWC), zeros outside the image. The intermediate d B
-// goes through a small stack buffer: its kA^2 vectors do not fit the 32 registers, and explicit
-// stores are cheaper than the compiler's spills. No non-finite check here: an inf/NaN input makes
-// V, hence M, non-finite for every output channel (inf * 0 and inf - inf are NaN, every input of a
-// tile has a nonzero coefficient in some f and every f in some output), which output_part sees.
-template <typename S>
-PM_AVX512 void input_tile(const float* img, const Geometry& g, int64_t K, int64_t y0, int64_t x0,
-                          float* v, int64_t vstride) {
-  constexpr int kA = S::kA;
-  alignas(64) float t[kA][kA][16];  // t[i] = (d B) row i, 16 channels
-  bool col_ok[kA];
-  for (int j = 0; j < kA; ++j) col_ok[j] = x0 + j >= 0 && x0 + j < g.W;
-  for (int64_t kk = 0; kk < K; kk += 16) {
-    for (int i = 0; i < kA; ++i) {
-      __m512 d[kA], o[kA];
-      const int64_t y = y0 + i;
-      const bool row_ok = y >= 0 && y < g.H;
-      const float* row = img + (y * g.W + x0) * K + kk;
-      for (int j = 0; j < kA; ++j) {
-        d[j] = row_ok && col_ok[j] ? _mm512_loadu_ps(row + j * K) : _mm512_setzero_ps();
-      }
-      apply<S::BT, kA, kA>(d, o);
-      for (int j = 0; j < kA; ++j) _mm512_store_ps(t[i][j], o[j]);
-    }
-    for (int j = 0; j < kA; ++j) {
-      __m512 col[kA], o[kA];
-      for (int i = 0; i < kA; ++i) col[i] = _mm512_load_ps(t[i][j]);
-      apply<S::BT, kA, kA>(col, o);
-      for (int i = 0; i < kA; ++i) _mm512_storeu_ps(v + (i * kA + j) * vstride + kk, o[i]);
-    }
-  }
-}
-
-// C (R x 16 NV) = A (R x K, row stride lda) . B (K x 16 NV, row stride ldb).
-template <int R, int NV>
-PM_AVX512 void gemm_kernel(const float* __restrict a, int64_t lda, const float* __restrict b,
-                           int64_t ldb, float* __restrict c, int64_t ldc, int64_t K) {
-  __m512 acc[R][NV];
-#pragma GCC unroll 8
-  for (int r = 0; r < R; ++r)
-#pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
-#pragma GCC unroll 2
-  for (int64_t k = 0; k < K; ++k) {
-    __m512 bv[NV];
-#pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) bv[v] = _mm512_loadu_ps(b + k * ldb + 16 * v);
-#pragma GCC unroll 8
-    for (int r = 0; r < R; ++r) {
-      const __m512 av = _mm512_set1_ps(a[r * lda + k]);
-#pragma GCC unroll 4
-      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(av, bv[v], acc[r][v]);
-    }
-  }
-#pragma GCC unroll 8
-  for (int r = 0; r < R; ++r)
-#pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) _mm512_storeu_ps(c + r * ldc + 16 * v, acc[r][v]);
-}
-
-using GemmFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t);
-
-template <int R, int... V>
-constexpr std::array<GemmFn, sizeof...(V)> gemm_row(std::integer_sequence<int, V...>) {
-  return {&gemm_kernel<R, V + 1>...};
-}
-template <int... R>
-constexpr std::array<std::array<GemmFn, 4>, sizeof...(R)> gemm_table(
-    std::integer_sequence<int, R...>) {
-  return {gemm_row<R + 1>(std::make_integer_sequence<int, 4>{})...};
-}
-// kGemm[R - 1][NV - 1]
-constexpr auto kGemm = gemm_table(std::make_integer_sequence<int, kRows>{});
-
-// M[f] (nt x N) = V[f] (nt x K) . U[f] (K x N) for the 36 f of a block.
-template <typename S>
-void block_gemm(const float* V, int64_t vstride, const float* U, float* M, int64_t mstride,
-                int64_t nt, int64_t K, int64_t N) {
-  for (int f = 0; f < S::kF; ++f) {
-    const float* a = V + f * vstride;
-    const float* b = U + f * K * N;
-    float* c = M + f * mstride;
-    for (int64_t n0 = 0; n0 < N; n0 += 64) {
-      const int64_t nv = std::min<int64_t>(4, (N - n0) / 16);
-      for (int64_t r0 = 0; r0 < nt; r0 += kRows) {
-        const int64_t r = std::min<int64_t>(kRows, nt - r0);
-        kGemm[r - 1][nv - 1](a + r0 * K, K, b + n0, N, c + r0 * N + n0, N, K);
-      }
-    }
-  }
-}
-
-// Output transforms and epilogue of one tile (top-left output pixel (b, oy, ox)), output channels
-// [c0, c1). y = A^T m A from m[f] = M[f * mstride] per 16 channels (m A through a stack buffer, as
-// in input_tile), then per valid pixel with G or C = z + y:
-//   kPart 0 (gate, channels [0, hid)):      u = sigmoid(G) -> a.u
-//   kPart 1 (gate, channels [hid, 2 hid)):  rh = sigmoid(G) h -> a.rh
-//   kPart 2 (candidate, [0, hid)):           out = h + u (act(C) - h)
-// Returns whether any of the transform's outputs (all m^2 pixels, inside the image or not) is not
-// finite: the one check of the pass for inf/NaN inputs, weights or overflow (see input_tile).
-template <typename S, int kPart, Candidate kAct>
-PM_AVX512 bool output_part(const StepArgs& a, const Geometry& g, const float* m, int64_t mstride,
-                           int64_t b, int64_t oy, int64_t ox) {
-  constexpr int kA = S::kA, kM = S::kM;
-  const int64_t hid = a.hid;
-  const int rows = static_cast<int>(std::min<int64_t>(kM, g.H - oy));
-  const int cols = static_cast<int>(std::min<int64_t>(kM, g.W - ox));
-  const int64_t c0 = kPart == 1 ? hid : 0;
-  alignas(64) float t[kA][kM][16];  // t[i] = (m A) row i
-  __mmask16 bad = 0;
-  for (int64_t c = 0; c < hid; c += 16) {
-    const float* mc = m + c0 + c;
-    for (int i = 0; i < kA; ++i) {
-      __m512 row[kA], o[kM];
-      for (int j = 0; j < kA; ++j) row[j] = _mm512_loadu_ps(mc + (i * kA + j) * mstride);
-      apply<S::AT, kM, kA>(row, o);
-      for (int jj = 0; jj < kM; ++jj) _mm512_store_ps(t[i][jj], o[jj]);
-    }
-    for (int jj = 0; jj < kM; ++jj) {
-      __m512 col[kA], y[kM];
-      for (int i = 0; i < kA; ++i) col[i] = _mm512_load_ps(t[i][jj]);
-      apply<S::AT, kM, kA>(col, y);
-      for (int ii = 0; ii < kM; ++ii) bad |= non_finite(y[ii]);
-      if (jj >= cols) continue;
-      for (int ii = 0; ii < rows; ++ii) {
-        const int64_t p = (b * g.H + oy + ii) * g.W + ox + jj;
-        if constexpr (kPart < 2) {
-          const __m512 s = sigmoid16<false>(
-              _mm512_add_ps(_mm512_loadu_ps(a.gate_z + p * 2 * hid + c0 + c), y[ii]));
-          if constexpr (kPart == 0)
-            _mm512_storeu_ps(a.u + p * hid + c, s);
-          else
-            _mm512_storeu_ps(a.rh + p * hid + c,
-                             _mm512_mul_ps(s, _mm512_loadu_ps(a.h + p * hid + c)));
-        } else {
-          const __m512 x = _mm512_add_ps(_mm512_loadu_ps(a.cand_z + p * hid + c), y[ii]);
-          const __m512 cv = kAct == Candidate::kTanh ? tanh16<false>(x) : relu16(x);
-          const __m512 hv = _mm512_loadu_ps(a.h + p * hid + c);
-          const __m512 uv = _mm512_loadu_ps(a.u + p * hid + c);
-          _mm512_storeu_ps(a.out + p * hid + c, _mm512_fmadd_ps(uv, _mm512_sub_ps(cv, hv), hv));
-        }
-      }
-    }
-  }
-  return bad != 0;
-}
-
-template <typename S, bool kGate, Candidate kAct>
-bool output_tile(const StepArgs& a, const Geometry& g, const float* m, int64_t mstride, int64_t b,
-                 int64_t oy, int64_t ox) {
-  if constexpr (kGate) {
-    const bool bad_u = output_part<S, 0, kAct>(a, g, m, mstride, b, oy, ox);
-    return output_part<S, 1, kAct>(a, g, m, mstride, b, oy, ox) || bad_u;
-  }
-  return output_part<S, 2, kAct>(a, g, m, mstride, b, oy, ox);
-}
 
 // Per-thread scratch of V and M, 64-byte aligned, kept between calls.
 float* scratch(size_t floats) {
@@ -344,63 +149,71 @@ float* scratch(size_t floats) {
   return reinterpret_cast<float*>((p + 63) & ~uintptr_t{63});
 }
 
-// One pass over all blocks: the gate convolution (kGate, input h) or the candidate one (input rh).
-template <typename S, bool kGate, Candidate kAct>
-bool pass(const StepArgs& a, const Geometry& g) {
-  constexpr int kM = S::kM, kF = S::kF, kTiles = S::kTiles;
-  const int64_t K = a.hid, N = kGate ? 2 * a.hid : a.hid;
-  const float* src = kGate ? a.h : a.rh;
-  const float* U = kGate ? a.ug : a.uc;
-  // +16 floats: the 36 slices of a block are not 4 KiB apart (L1 set conflicts on the stores).
-  const int64_t vstride = kTiles * K + 16, mstride = kTiles * N + 16;
-  const int64_t blocks = (g.tiles + kTiles - 1) / kTiles;
-  std::atomic<bool> bad{false};
-  // Blocks are handed out one at a time from a shared counter rather than in fixed ranges: on a
-  // shared host a thread that loses its core for a while then costs the pass only the blocks it
-  // holds, not half of them (the join at the end of the pass waits for the slowest thread).
-  std::atomic<int64_t> next{0};
-  const int64_t workers = std::min<int64_t>(at::get_num_threads(), blocks);
-  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
-    float* V = scratch(static_cast<size_t>(kF * (vstride + mstride)));
-    float* M = V + kF * vstride;
-    bool local_bad = false;
-    for (int64_t blk; (blk = next.fetch_add(1, std::memory_order_relaxed)) < blocks;) {
-      const int64_t t0 = blk * kTiles, nt = std::min<int64_t>(kTiles, g.tiles - t0);
-      for (int64_t s = 0; s < nt; ++s) {
-        const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
-                      b = t / (g.tiles_x * g.tiles_y);
-        input_tile<S>(src + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1,
-                                V + s * K, vstride);
-      }
-      block_gemm<S>(V, vstride, U, M, mstride, nt, K, N);
-      for (int64_t s = 0; s < nt; ++s) {
-        const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
-                      b = t / (g.tiles_x * g.tiles_y);
-        local_bad |= output_tile<S, kGate, kAct>(a, g, M + s * N, mstride, b, ty * kM, tx * kM);
-      }
-    }
-    if (local_bad) bad.store(true, std::memory_order_relaxed);
-  });
-  return !bad.load();
-}
+// The two vector widths of the kernels (winograd_f32_kernels.inc): the same algorithm, blocking
+// and coefficients; the pointwise functions are sgru_math_avx512.h's and sgru_math_avx2.h's (the
+// same polynomials, see there). kNV: vectors of output channels in a micro-kernel row, so that
+// its 6 x kNV accumulators, kNV loaded B vectors and one broadcast fit the register file.
+struct Avx512 {
+  using V = __m512;
+  static constexpr int kLanes = 16, kNV = 4;  // 24 + 4 + 1 of 32 registers
+  static PM_AVX512_INLINE V zero() { return _mm512_setzero_ps(); }
+  static PM_AVX512_INLINE V set1(float c) { return _mm512_set1_ps(c); }
+  static PM_AVX512_INLINE V load(const float* p) { return _mm512_load_ps(p); }
+  static PM_AVX512_INLINE V loadu(const float* p) { return _mm512_loadu_ps(p); }
+  static PM_AVX512_INLINE void store(float* p, V v) { _mm512_store_ps(p, v); }
+  static PM_AVX512_INLINE void storeu(float* p, V v) { _mm512_storeu_ps(p, v); }
+  static PM_AVX512_INLINE V add(V a, V b) { return _mm512_add_ps(a, b); }
+  static PM_AVX512_INLINE V sub(V a, V b) { return _mm512_sub_ps(a, b); }
+  static PM_AVX512_INLINE V mul(V a, V b) { return _mm512_mul_ps(a, b); }
+  static PM_AVX512_INLINE V fmadd(V a, V b, V c) { return _mm512_fmadd_ps(a, b, c); }
+  // inf, -inf, quiet or signalling NaN.
+  static PM_AVX512_INLINE unsigned non_finite(V v) { return _mm512_fpclass_ps_mask(v, 0x99); }
+  static PM_AVX512_INLINE V sigmoid(V x) { return sgru_avx512::sigmoid16<false>(x); }
+  static PM_AVX512_INLINE V tanh(V x) { return sgru_avx512::tanh16<false>(x); }
+  static PM_AVX512_INLINE V relu(V x) { return sgru_avx512::relu16(x); }
+};
+struct Avx2 {
+  using V = __m256;
+  static constexpr int kLanes = 8, kNV = 2;  // 12 + 2 + 1 of 16 registers
+  static PM_AVX2_INLINE V zero() { return _mm256_setzero_ps(); }
+  static PM_AVX2_INLINE V set1(float c) { return _mm256_set1_ps(c); }
+  static PM_AVX2_INLINE V load(const float* p) { return _mm256_load_ps(p); }
+  static PM_AVX2_INLINE V loadu(const float* p) { return _mm256_loadu_ps(p); }
+  static PM_AVX2_INLINE void store(float* p, V v) { _mm256_store_ps(p, v); }
+  static PM_AVX2_INLINE void storeu(float* p, V v) { _mm256_storeu_ps(p, v); }
+  static PM_AVX2_INLINE V add(V a, V b) { return _mm256_add_ps(a, b); }
+  static PM_AVX2_INLINE V sub(V a, V b) { return _mm256_sub_ps(a, b); }
+  static PM_AVX2_INLINE V mul(V a, V b) { return _mm256_mul_ps(a, b); }
+  static PM_AVX2_INLINE V fmadd(V a, V b, V c) { return _mm256_fmadd_ps(a, b, c); }
+  // x - x is 0 for finite x and NaN for inf or NaN.
+  static PM_AVX2_INLINE unsigned non_finite(V v) {
+    return static_cast<unsigned>(
+        _mm256_movemask_ps(_mm256_cmp_ps(_mm256_sub_ps(v, v), _mm256_setzero_ps(), _CMP_NEQ_UQ)));
+  }
+  static PM_AVX2_INLINE V sigmoid(V x) { return sgru_avx2::sigmoid8<false>(x); }
+  static PM_AVX2_INLINE V tanh(V x) { return sgru_avx2::tanh8<false>(x); }
+  static PM_AVX2_INLINE V relu(V x) { return sgru_avx2::relu8(x); }
+};
 
-template <typename S>
-bool step_with(const StepArgs& a) {
-  constexpr int kM = S::kM;
-  Geometry g{a.height, a.width, (a.height + kM - 1) / kM, (a.width + kM - 1) / kM, 0};
-  g.tiles = a.batch * g.tiles_y * g.tiles_x;
-  if (g.tiles == 0) return true;
-  if (!pass<S, true, Candidate::kTanh>(a, g)) return false;
-  if (a.act == Candidate::kTanh) return pass<S, false, Candidate::kTanh>(a, g);
-  return pass<S, false, Candidate::kRelu>(a, g);
-}
+#define PM_WG_ISA Avx512
+#define PM_WG_TARGET PM_AVX512
+#define PM_WG_INLINE PM_AVX512_INLINE
+#define PM_WG_NS avx512_kernels
+#include "ops/sgru_step/cpu/winograd_f32_kernels.inc"
+#define PM_WG_ISA Avx2
+#define PM_WG_TARGET PM_AVX2_TARGET
+#define PM_WG_INLINE PM_AVX2_INLINE
+#define PM_WG_NS avx2_kernels
+#include "ops/sgru_step/cpu/winograd_f32_kernels.inc"
 
 #pragma GCC diagnostic pop
 }  // namespace
 
 bool step(const StepArgs& a) {
   TORCH_CHECK(eligible_hid(a.hid), "sgru_step: Winograd path called with hid = ", a.hid);
-  return a.tile == Tile::k4 ? step_with<F4>(a) : step_with<F2>(a);
+  if (a.isa == Width::kAvx512)
+    return a.tile == Tile::k4 ? avx512_kernels::step_with<F4>(a) : avx512_kernels::step_with<F2>(a);
+  return a.tile == Tile::k4 ? avx2_kernels::step_with<F4>(a) : avx2_kernels::step_with<F2>(a);
 }
 #endif  // __x86_64__
 

@@ -1,7 +1,8 @@
 // SPDX-License-Identifier: Apache-2.0
 // The fp32 SGRU step with both 3x3 convolutions as Winograd F(4x4, 3x3) (winograd_f32.cpp explains
-// the method, the blocking and the error). x86-64 with AVX-512 only: the caller (sgru_step_kernel.cpp)
-// decides eligibility (eligible() below, plus its own CPU check) and falls back to the direct path.
+// the method, the blocking and the error). x86-64 with AVX-512 or AVX2: the caller
+// (sgru_step_kernel.cpp) decides eligibility (eligible_hid() below, plus its own CPU checks, which
+// pick the width) and falls back to the direct path.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -19,6 +20,10 @@ inline bool eligible_hid(int64_t hid) { return hid % 16 == 0 && hid >= 16 && hid
 // Output tile side: F(2x2, 3x3) (2.25x fewer multiplies than direct, about its rounding error) or
 // F(4x4, 3x3) (4x fewer, several times its error).
 enum class Tile { k2 = 2, k4 = 4 };
+
+// The vector width the kernels run in: 16 lanes (AVX-512 F/BW/VL/DQ and FMA) or 8 (AVX2, FMA). The
+// caller checks that the CPU has it.
+enum class Width { kAvx512, kAvx2 };
 
 // w (Cout, Cin_total, 3, 3) float32, input channels [c0, c1) -> U (F, c1 - c0, Cout) float32 with
 // F = (tile + 2)^2 frequencies: U[f][k][n] = (G w[n][c0+k] G^T)[f], computed in float64 and rounded
@@ -44,6 +49,7 @@ struct StepArgs {
   float* out;
   sgru_step_detail::Candidate act;
   Tile tile;
+  Width isa;  // the vector width to run (not the image width above)
 };
 bool step(const StepArgs& a);
 
