@@ -18,7 +18,8 @@ from priormotion_rt.frozen.conv import widens
 from priormotion_rt.models import MotionNet
 from priormotion_rt.models.priormotion import build_priormotion
 
-from conftest import CPU_AVX2, CPU_AVX512, DEVICES, assert_frames_repeat, randomise_bn
+from conftest import (CPU_AVX2, CPU_AVX512, DEVICES, REPO, assert_frames_repeat, randomise_bn,
+                      run_under_capability)
 
 pytestmark = pytest.mark.skipif(
     not _native.available() or not hasattr(_native._C, "PriorMotionEngine")
@@ -588,6 +589,20 @@ def test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops(model, path, precision, m
     _assert_as_exact_as(ours, aten, ref, _tolerances(model, bev, ref, precision, "cuda"))
 
 
+@pytest.mark.skipif(not CPU_AVX512 or not CPU_AVX2,
+                    reason="on a CPU without AVX-512 the default run already takes the AVX2 passes")
+def test_cpu_engine_passes_in_avx2_on_an_avx512_cpu():
+    """The engine's own CPU passes (M0, the TSA tokens and mean) in their AVX2 width, which an
+    AVX-512 CPU reaches only with ATEN_CPU_CAPABILITY=avx2 (a fresh process)."""
+    run_under_capability("avx2", f"""
+        import pytest
+        rc = pytest.main(["-q", "-p", "no:cacheprovider", {str(REPO / "tests" / "test_engine_priormotion.py")!r},
+                          "-k", "tsa_passes_agree or (m0_pass and cpu)"])
+        assert rc == 0, rc
+        print("ok")
+    """, timeout=300)
+
+
 def test_cpu_tsa_passes_agree_with_atens_ops(model, path, monkeypatch):
     """The CPU engine's token embedding and mean over time (engine/tsa_tokens.h: one pass each,
     float32 math rounded once) against ATen's linear + add and mean (PRIORMOTION_TSA_ATEN=1): fp32
@@ -597,8 +612,12 @@ def test_cpu_tsa_passes_agree_with_atens_ops(model, path, monkeypatch):
 
     def frame(aten, precision):
         monkeypatch.setenv("PRIORMOTION_TSA_ATEN", aten)
+        eng = _engine(path, precision)
+        # The report says which route ran (on a CPU without AVX-512 or AVX2 both are ATen's).
+        fused = "TSA mean over time: one vector pass each" in "\n".join(eng.report())
+        assert fused == (aten == "0" and (CPU_AVX512 or CPU_AVX2))
         with torch.inference_mode():
-            return _engine(path, precision).run_frame(bev)
+            return eng.run_frame(bev)
 
     for a, b in zip(frame("1", "fp32")[2:], frame("0", "fp32")[2:]):
         assert (a - b).abs().max() <= 1e-6 * a.abs().max(), (a - b).abs().max()

@@ -100,7 +100,7 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // the frame is measured (session 19: CUDA tests and memcheck pass on an H100).
   topk_aten_ = !env_is("PRIORMOTION_TOPK_ATEN", "0");
   fused_mlp_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_ATTENTION_MLP", "0");
-  // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512);
+  // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512/AVX2);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
   tsa_fused_ = !env_is("PRIORMOTION_TSA_ATEN", "1") &&
                tsa_tokens_supported(t.device, t.dtype, cfg.pattern_channels);
@@ -393,7 +393,7 @@ std::vector<std::string> RVpE::describe() const {
                                 : "one CUDA pass (engine/cumulative_motion_cuda.cu, ATen's bits)")
                          : "at::cumsum (float64 accumulation on the CPU) + cast") +
               "; motion tokens and TSA mean over time: " +
-              (tsa_fused_ ? "one AVX-512 pass each (engine/tsa_tokens.h)"
+              (tsa_fused_ ? "one vector pass each (engine/tsa_tokens.h: AVX-512 or AVX2)"
                : tsa_cuda_ ? "tokens + TSA's first LayerNorm in one CUDA pass "
                              "(engine/tsa_tokens_cuda.cu), at::mean"
                : tokens_in_float32() ? "at::linear + add in float32, rounded once, at::mean"

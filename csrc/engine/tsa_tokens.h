@@ -1,5 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
-// The two memory passes around the PriorMotion engine's TSA on the CPU, each one loop with AVX-512:
+// The two memory passes around the PriorMotion engine's TSA on the CPU, each one loop with AVX-512
+// (or AVX2 on CPUs without it: the same operations per lane, the same bits):
 // the motion-token embedding before it and the mean over time after it. Both compute in float32
 // and round once into the engine dtype (ATen's route rounds the bf16 product, then the bf16 sum
 // with the bias; its mean first casts the whole (N, T, D) map to a float32 copy).
@@ -12,7 +13,7 @@
 
 namespace priormotion::engine {
 
-// Whether the two passes below run (a CPU with AVX-512 F/BW/VL, D a multiple of 16 up to 256,
+// Whether the two passes below run (a CPU with AVX-512 F/BW/VL or AVX2, D a multiple of 16 up to 256,
 // float32/bfloat16/float16); otherwise the engine keeps ATen's ops.
 bool tsa_tokens_supported(c10::Device device, at::ScalarType dtype, int64_t d);
 
