@@ -15,13 +15,13 @@ Shapes (B batch, hid hidden channels, latent Z0 channels, H x W grid; design: 1,
     c      = act(cand_z + conv3x3(r * h, cand_weight))               act = tanh or relu
     h_next = (1 - u) * h + u * c
 
-Native kernel (CPU): float32 with hid a multiple of 16 in [16, 128] on an AVX-512 CPU runs both
+Native kernel (CPU): float32 with hid a multiple of 16 in [16, 128] on an AVX-512 or AVX2 CPU runs both
 convolutions as Winograd F(4x4, 3x3) (4x fewer multiplies; the transforms, GEMMs, z terms and gate
 math fused per block of tiles; error vs float64 ~7e-7 a step on model-like inputs, within the
 tests' 2e-5; PRIORMOTION_SGRU_CONV=direct selects the path below, =winograd2 F(2x2, 3x3)).
 Otherwise both convolutions run in oneDNN on channels-last activations with weights
 reordered once per weight tensor and cached, the z terms added inside the convolution, and the gate
-math in two fused fp32 passes (AVX-512 sigmoid/tanh within 3 ulp of float64 for float32/float16
+math in two fused fp32 passes (AVX-512 / AVX2 sigmoid/tanh within 3 ulp of float64 for float32/float16
 data; ~1e-4 relative for bfloat16 data, far below its 2^-9 rounding). float32, bfloat16 (AMX
 through oneDNN where the CPU has it) and float16. Inference only: inputs that require grad
 (with grad mode on) are refused; backend="reference" is the differentiable plain PyTorch version.

@@ -16,7 +16,7 @@
 // reference). Error vs float64 at the design shape with model-like inputs: 7e-7 (direct: 3e-7);
 // see tests/test_sgru_step.py for more.
 //
-// Direct (everything else: bf16, fp16, other hid, no AVX-512, PRIORMOTION_SGRU_CONV=direct|aten):
+// Direct (everything else: bf16, fp16, other hid, neither AVX-512 nor AVX2, PRIORMOTION_SGRU_CONV=direct|aten):
 //   G  = gate_z + conv3x3(h, gate_weight)    oneDNN, the add fused as a binary post-op  (P, 2*hid)
 //   rh = sigmoid(G[:, hid:]) * h              gate pass (ours)                           (P, hid)
 //   C  = cand_z + conv3x3(rh, cand_weight)    oneDNN, add fused                          (P, hid)
