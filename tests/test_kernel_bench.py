@@ -202,3 +202,16 @@ def test_suite_wiring(tmp_path, capsys):
     text = md.read_text()
     assert "torch_compile | - |" in text and "skipped (--quick" in text
     assert "goal >= 3x best SDPA path" in capsys.readouterr().out
+
+
+def test_bench_sgru_step_refuses_an_unknown_dtype(monkeypatch, capsys):
+    """bench_sgru_step.py --dtypes names the bad entry instead of failing later with a KeyError."""
+    import sys
+    from pathlib import Path
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "bench"))
+    import bench_sgru_step
+    monkeypatch.setattr(sys, "argv", ["bench_sgru_step.py", "--dtypes", "fp32,fp64"])
+    with pytest.raises(SystemExit) as e:
+        bench_sgru_step.main()
+    assert e.value.code == 2
+    assert "--dtypes: 'fp32,fp64': each must be one of fp32, bf16" in capsys.readouterr().err
