@@ -17,6 +17,7 @@
 #include "python/frame_bindings.h"
 
 void bind_priormotion_engine(pybind11::module_& m);  // priormotion_binding.cpp
+void bind_engine_passes(pybind11::module_& m);       // engine_pass_bindings.cpp (test hooks)
 
 namespace {
 
@@ -120,4 +121,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       });
   priormotion::python::def_frame_entries<MotionNetEngine>(engine);
   bind_priormotion_engine(m);
+  bind_engine_passes(m);
 }

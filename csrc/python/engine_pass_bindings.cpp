@@ -1,0 +1,36 @@
+// SPDX-License-Identifier: Apache-2.0
+// Test hooks: the PriorMotion engine's TSA passes (engine/tsa_tokens.h) callable on their own, so
+// tests/test_engine_tsa_tokens.py can check them against a float64 reference and bad inputs at
+// the op level, and compute-sanitizer's racecheck can run over one pass in seconds instead of
+// over whole frames (session 22: no frame case finished in 330 s). Private (underscore) names:
+// these are not ops and not part of the runtime's interface.
+#include <torch/extension.h>
+
+#include "engine/tsa_tokens.h"
+
+void bind_engine_passes(pybind11::module_& m) {
+  using namespace priormotion::engine;
+  m.def("_engine_tsa_tokens_supported",
+        [](const at::Tensor& like, int64_t d) {
+#if PRIORMOTION_WITH_CUDA
+          if (like.is_cuda()) return tsa_tokens_cuda_supported(like.device(), like.scalar_type(), d);
+#endif
+          return tsa_tokens_supported(like.device(), like.scalar_type(), d);
+        },
+        pybind11::arg("like"), pybind11::arg("d"),
+        "Whether the engine's TSA token pass runs for like's device and dtype and width D.");
+  m.def("_engine_motion_tokens_cpu", &motion_tokens_cpu, pybind11::arg("seq"), pybind11::arg("weight"),
+        pybind11::arg("bias"), "engine/tsa_tokens.h: motion_tokens_cpu (a test hook).");
+  m.def("_engine_time_mean_cpu", &time_mean_cpu, pybind11::arg("tokens"),
+        "engine/tsa_tokens.h: time_mean_cpu (a test hook).");
+#if PRIORMOTION_WITH_CUDA
+  m.def("_engine_motion_tokens_ln_cuda",
+        [](const at::Tensor& seq, const at::Tensor& weight_t, const at::Tensor& bias,
+           const at::Tensor& norm_weight, const at::Tensor& norm_bias, double eps) {
+          return motion_tokens_ln_cuda(seq, weight_t, bias, norm_weight, norm_bias, eps, seq.scalar_type());
+        },
+        pybind11::arg("seq"), pybind11::arg("weight_t"), pybind11::arg("bias"), pybind11::arg("norm_weight"),
+        pybind11::arg("norm_bias"), pybind11::arg("eps"),
+        "engine/tsa_tokens.h: motion_tokens_ln_cuda in seq's dtype (a test hook).");
+#endif
+}
