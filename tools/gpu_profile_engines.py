@@ -56,6 +56,9 @@ def main() -> None:
                          "time no stream had a kernel running (the graph's own gaps)")
     ap.add_argument("--sequence", action="store_true",
                     help="also list every GPU activity of the frame in launch order (which layer is which)")
+    ap.add_argument("--report", default="",
+                    help="also print the graphed engine's report lines containing this text "
+                         "(e.g. conv3x3: which convolutions PRIORMOTION_CONV3X3=auto timed and took)")
     a = ap.parse_args()
     bev = (torch.rand(1, 5, 256, 256, 13, generator=torch.Generator().manual_seed(0)) < 0.01).cuda()
     print(f"{torch.cuda.get_device_name()}, torch {torch.__version__}, {a.precision}, batch 1, 256 x 256")
@@ -81,6 +84,10 @@ def main() -> None:
                     n, total = n + 1, total + d
             print(f"\n== {name}: graph replay median {med / 1e3:.3f} ms (p90 {p90 / 1e3:.3f}); "
                   f"{n} GPU activities (kernels, memsets, copies) summing to {total:.3f} ms")
+            if a.report:
+                for line in graphed.report():
+                    if a.report in line:
+                        print(f"report: {line}")
             print(f"{'ms':>8} {'%':>5} {'count':>5}  kernel")
             for k, (c, d) in sorted(by.items(), key=lambda kv: -kv[1][1])[:a.top]:
                 print(f"{d:8.3f} {100 * d / max(total, 1e-9):5.1f} {c:5d}  {k[:110]}")

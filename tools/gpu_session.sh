@@ -124,7 +124,7 @@ json.dump(merged, open(os.path.join(out, "ab.json"), "w"), indent=1)
 PY
 fi
 if [[ " $MODE " == *" profile "* ]]; then
-  timeout ${PROFILE_TIMEOUT:-120} python tools/gpu_profile_engines.py ${PROFILE_ARGS:-} 2>&1 | tee "$OUT/profile.txt" | grep -E "^==|^ +[0-9.]+ +[0-9.]+ +[0-9]+ " | head -${PROFILE_TAIL:-40}
+  timeout ${PROFILE_TIMEOUT:-120} python tools/gpu_profile_engines.py ${PROFILE_ARGS:-} 2>&1 | tee "$OUT/profile.txt" | grep -E "^==|^report|^ +[0-9.]+ +[0-9.]+ +[0-9]+ " | head -${PROFILE_TAIL:-40}
 fi
 if [[ " $MODE " == *" breakdown "* ]]; then
   for m in ${BREAKDOWN_MODELS:-motionnet priormotion}; do

@@ -212,7 +212,10 @@ void launch_shape(const at::Tensor& x, const at::Tensor& w, const std::optional<
 template <typename T>
 void launch(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Tensor>& bias,
             const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
-  const bool wide = w.size(0) % 64 == 0;
+  // 64-channel N tiles where C_out allows, unless $PRIORMOTION_CONV3X3_BN=32 (tests, benchmarks:
+  // twice the CTAs of half the warps, for maps whose 64-channel tiles leave SMs idle).
+  const char* bn = std::getenv("PRIORMOTION_CONV3X3_BN");
+  const bool wide = w.size(0) % 64 == 0 && !(bn && std::strcmp(bn, "32") == 0);
   const int rows = tile_rows(x.size(0), x.size(2), x.size(3), w.size(0) / (wide ? 64 : 32),
                              x.device().index());
   if (wide)
