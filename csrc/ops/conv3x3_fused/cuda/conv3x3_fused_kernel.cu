@@ -13,7 +13,8 @@
 // Every shared row is 64 bytes whose four 16-byte parts are XOR-swizzled by bits 1-2 of the row:
 // the 8 consecutive rows an ldmatrix reads then fall in 8 distinct bank groups, whatever row they
 // start at (the taps shift the start by 0-2 and 34-70 rows).
-// Warp w computes tile row w % kRows (two m16 halves of 16 pixels) x 32 channels (four n8 tiles).
+// Warp w computes tile row w % kRows (two m16 halves of 16 pixels) x kWN = 32 channels (four n8
+// tiles) or 64 (eight).
 // Epilogue: + bias + add (widened) in float32, ReLU keeping NaN, one rounding, the channel pairs
 // stored as 32-bit words.
 #include <ATen/core/Tensor.h>
@@ -62,19 +63,24 @@ struct Params {
   bool relu;
 };
 
-template <int kRows, int BN>
+// kWN = output channels a warp computes (32: four n8 tiles; 64: eight, which halves the A
+// fragments' shared-memory reads an mma at twice the accumulators).
+template <int kRows, int BN, int kWN>
 struct Shape {
-  static constexpr int kWarps = kRows * (BN / 32), kThreads = 32 * kWarps;
+  static_assert(BN % kWN == 0 && (kWN == 32 || kWN == 64), "a warp takes 32 or 64 of BN channels");
+  static constexpr int kWarps = kRows * (BN / kWN), kThreads = 32 * kWarps;
+  static constexpr int kNT = kWN / 8;  // n8 tiles a warp
   static constexpr int kHaloRows = (kRows + 2) * kHW;
   static constexpr int kWRows = 9 * BN;
   static constexpr int kStageElems = (kHaloRows + kWRows) * kChunk;
   static constexpr int kSmemBytes = 2 * kStageElems * 2;  // two stages of 16-bit elements
 };
 
-template <typename T, int kRows, int BN>
-__global__ void __launch_bounds__(Shape<kRows, BN>::kThreads)
+template <typename T, int kRows, int BN, int kWN>
+__global__ void __launch_bounds__(Shape<kRows, BN, kWN>::kThreads)
     conv3x3_fused_kernel(Params p) {
-  using S = Shape<kRows, BN>;
+  using S = Shape<kRows, BN, kWN>;
+  constexpr int kNT = S::kNT;
   extern __shared__ __align__(16) unsigned char smem[];
   T* const stages = reinterpret_cast<T*>(smem);
   const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
@@ -105,11 +111,11 @@ __global__ void __launch_bounds__(Shape<kRows, BN>::kThreads)
     }
   };
 
-  float acc[2][4][4];
+  float acc[2][kNT][4];
 #pragma unroll
   for (int m = 0; m < 2; ++m)
 #pragma unroll
-    for (int n = 0; n < 4; ++n)
+    for (int n = 0; n < kNT; ++n)
 #pragma unroll
       for (int e = 0; e < 4; ++e) acc[m][n][e] = 0.0f;
   // ldmatrix roles (cuda_mma.cuh's fragment layouts): A matrices (rows 0-7 | 8-15) x (k 0-7 | 8-15),
@@ -131,17 +137,17 @@ __global__ void __launch_bounds__(Shape<kRows, BN>::kThreads)
       const int dy = tap / 3, dx = tap % 3;
 #pragma unroll
       for (int ks = 0; ks < 2; ++ks) {  // the chunk's two k16 steps: parts 2ks, 2ks + 1
-        uint32_t a[2][4], b[2][4];
+        uint32_t a[2][4], b[kNT / 2][4];
 #pragma unroll
         for (int mh = 0; mh < 2; ++mh)
           ldmatrix_x4(a[mh], sh + swz((ty + dy) * kHW + 16 * mh + a_row + dx, 2 * ks + a_part));
 #pragma unroll
-        for (int nh = 0; nh < 2; ++nh)
-          ldmatrix_x4(b[nh], sw + swz(tap * BN + 32 * wn + 16 * nh + b_row, 2 * ks + b_part));
+        for (int nh = 0; nh < kNT / 2; ++nh)
+          ldmatrix_x4(b[nh], sw + swz(tap * BN + kWN * wn + 16 * nh + b_row, 2 * ks + b_part));
 #pragma unroll
         for (int mh = 0; mh < 2; ++mh)
 #pragma unroll
-          for (int n = 0; n < 4; ++n)
+          for (int n = 0; n < kNT; ++n)
             mma_16816<T>(acc[mh][n], a[mh], b[n / 2][2 * (n % 2)], b[n / 2][2 * (n % 2) + 1]);
       }
     }
@@ -154,8 +160,8 @@ __global__ void __launch_bounds__(Shape<kRows, BN>::kThreads)
   T* out = static_cast<T*>(p.out);
   const T* add = static_cast<const T*>(p.add);
 #pragma unroll
-  for (int n = 0; n < 4; ++n) {
-    const int ch = n0 + 32 * wn + 8 * n + 2 * q;
+  for (int n = 0; n < kNT; ++n) {
+    const int ch = n0 + kWN * wn + 8 * n + 2 * q;
     const float bl = p.bias ? p.bias[ch] : 0.0f, bh = p.bias ? p.bias[ch + 1] : 0.0f;
 #pragma unroll
     for (int mh = 0; mh < 2; ++mh)
@@ -191,20 +197,20 @@ int tile_rows(int64_t images, int64_t H, int64_t W, int64_t n_tiles, int device)
   return tiles4 >= 2 * int64_t(sms) ? 4 : 2;
 }
 
-template <typename T, int kRows, int BN>
+template <typename T, int kRows, int BN, int kWN>
 void launch_shape(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Tensor>& bias,
                   const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
-  using S = Shape<kRows, BN>;
+  using S = Shape<kRows, BN, kWN>;
   const int H = static_cast<int>(x.size(2)), W = static_cast<int>(x.size(3));
   Params p{x.const_data_ptr(), w.const_data_ptr(), cuda_launch::ptr_or_null(bias),
            add ? add->const_data_ptr() : nullptr, out.mutable_data_ptr(), H, W,
            static_cast<int>(x.size(1)), static_cast<int>(w.size(0)), (W + kTW - 1) / kTW,
            (H + kRows - 1) / kRows, relu};
-  const void* kernel = reinterpret_cast<const void*>(conv3x3_fused_kernel<T, kRows, BN>);
+  const void* kernel = reinterpret_cast<const void*>(conv3x3_fused_kernel<T, kRows, BN, kWN>);
   cuda_launch::allow_dynamic_shared_memory(kernel, S::kSmemBytes, x.device().index());
   const dim3 grid(static_cast<unsigned>(x.size(0) * p.tiles_y * p.tiles_x),
                   static_cast<unsigned>(p.Cout / BN));
-  conv3x3_fused_kernel<T, kRows, BN>
+  conv3x3_fused_kernel<T, kRows, BN, kWN>
       <<<grid, S::kThreads, S::kSmemBytes, c10::cuda::getCurrentCUDAStream()>>>(p);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
@@ -214,16 +220,23 @@ void launch(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Te
             const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
   // 64-channel N tiles where C_out allows, unless $PRIORMOTION_CONV3X3_BN=32 (tests, benchmarks:
   // twice the CTAs of half the warps, for maps whose 64-channel tiles leave SMs idle).
+  // $PRIORMOTION_CONV3X3_WARP_N=64: a warp computes all 64 channels of such a tile (half the
+  // warps, half the A reads an mma); default 32 until measured faster.
   const char* bn = std::getenv("PRIORMOTION_CONV3X3_BN");
+  const char* wn = std::getenv("PRIORMOTION_CONV3X3_WARP_N");
   const bool wide = w.size(0) % 64 == 0 && !(bn && std::strcmp(bn, "32") == 0);
+  const bool warp64 = wide && wn && std::strcmp(wn, "64") == 0;
   const int rows = tile_rows(x.size(0), x.size(2), x.size(3), w.size(0) / (wide ? 64 : 32),
                              x.device().index());
-  if (wide)
-    rows == 4 ? launch_shape<T, 4, 64>(x, w, bias, add, relu, out)
-              : launch_shape<T, 2, 64>(x, w, bias, add, relu, out);
+  if (warp64)
+    rows == 4 ? launch_shape<T, 4, 64, 64>(x, w, bias, add, relu, out)
+              : launch_shape<T, 2, 64, 64>(x, w, bias, add, relu, out);
+  else if (wide)
+    rows == 4 ? launch_shape<T, 4, 64, 32>(x, w, bias, add, relu, out)
+              : launch_shape<T, 2, 64, 32>(x, w, bias, add, relu, out);
   else
-    rows == 4 ? launch_shape<T, 4, 32>(x, w, bias, add, relu, out)
-              : launch_shape<T, 2, 32>(x, w, bias, add, relu, out);
+    rows == 4 ? launch_shape<T, 4, 32, 32>(x, w, bias, add, relu, out)
+              : launch_shape<T, 2, 32, 32>(x, w, bias, add, relu, out);
 }
 
 at::Tensor conv3x3_fused_cuda(const at::Tensor& x_in, const at::Tensor& weight,
