@@ -142,19 +142,21 @@ def test_bad_inputs(call, match):
 @pytest.mark.cuda
 @pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device")
 @pytest.mark.parametrize("rows", ["2", "4"])
-@pytest.mark.parametrize("bn,warp_n", [("default", "default"), ("32", "default"), ("default", "64")])
+@pytest.mark.parametrize("bn,warp", [("default", "default"), ("32", "default"), ("default", "64"),
+                                     ("default", "2rows"), ("32", "2rows")])
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("b, cin, cout, h, w", [(1, 32, 32, 7, 70), (2, 64, 128, 6, 32),
                                                 (1, 128, 96, 13, 37), (1, 64, 192, 9, 40)])
-def test_cuda_every_tile_configuration(monkeypatch, rows, bn, warp_n, dtype, b, cin, cout, h, w):
+def test_cuda_every_tile_configuration(monkeypatch, rows, bn, warp, dtype, b, cin, cout, h, w):
     """Tile rows 2 / 4 x N tiles of 64 channels (C_out 128, 192 by default) or 32 (the others,
     and every C_out under PRIORMOTION_CONV3X3_BN=32); 64-channel tiles computed by warps of 32
-    channels (default) or 64 (PRIORMOTION_CONV3X3_WARP_N=64)."""
+    channels of one tile row (default), 64 channels (PRIORMOTION_CONV3X3_WARP=64) or two rows
+    (=2rows, with 2-row tiles one warp row)."""
     monkeypatch.setenv("PRIORMOTION_CONV3X3_ROWS", rows)
     if bn != "default":
         monkeypatch.setenv("PRIORMOTION_CONV3X3_BN", bn)
-    if warp_n != "default":
-        monkeypatch.setenv("PRIORMOTION_CONV3X3_WARP_N", warp_n)
+    if warp != "default":
+        monkeypatch.setenv("PRIORMOTION_CONV3X3_WARP", warp)
     x, wt, bs, ad = _case(b, cin, cout, h, w, dtype, "cuda", seed=int(rows) + cout, add=True)
     out = conv3x3_fused(x, wt, bs, ad, True, backend="native")
     _check(out.cpu(), x.cpu(), wt.cpu(), bs.cpu(), ad.cpu(), True)

@@ -13,8 +13,8 @@
 // Every shared row is 64 bytes whose four 16-byte parts are XOR-swizzled by bits 1-2 of the row:
 // the 8 consecutive rows an ldmatrix reads then fall in 8 distinct bank groups, whatever row they
 // start at (the taps shift the start by 0-2 and 34-70 rows).
-// Warp w computes tile row w % kRows (two m16 halves of 16 pixels) x kWN = 32 channels (four n8
-// tiles) or 64 (eight).
+// A warp computes one or two tile rows (two m16 halves of 16 pixels each) x 32 or 64 channels
+// (four or eight n8 tiles): Shape.
 // Epilogue: + bias + add (widened) in float32, ReLU keeping NaN, one rounding, the channel pairs
 // stored as 32-bit words.
 #include <ATen/core/Tensor.h>
@@ -63,28 +63,32 @@ struct Params {
   bool relu;
 };
 
-// kWN = output channels a warp computes (32: four n8 tiles; 64: eight, which halves the A
-// fragments' shared-memory reads an mma at twice the accumulators).
-template <int kRows, int BN, int kWN>
+// A warp computes kWR tile rows x 32 pixels x kWN output channels: (1, 32) is four n8 tiles of
+// one row; (1, 64) eight, which halves the A fragments' shared-memory reads an mma; (2, 32) two
+// rows, which halves the B fragments' (each at twice the accumulators).
+template <int kRows, int BN, int kWN, int kWR>
 struct Shape {
   static_assert(BN % kWN == 0 && (kWN == 32 || kWN == 64), "a warp takes 32 or 64 of BN channels");
-  static constexpr int kWarps = kRows * (BN / kWN), kThreads = 32 * kWarps;
-  static constexpr int kNT = kWN / 8;  // n8 tiles a warp
+  static_assert(kRows % kWR == 0 && (kWR == 1 || kWR == 2), "a warp takes 1 or 2 of kRows rows");
+  static constexpr int kRowWarps = kRows / kWR;  // warps along the tile's rows
+  static constexpr int kWarps = kRowWarps * (BN / kWN), kThreads = 32 * kWarps;
+  static constexpr int kNT = kWN / 8;            // n8 tiles a warp
+  static constexpr int kMT = 2 * kWR;            // m16 tiles a warp
   static constexpr int kHaloRows = (kRows + 2) * kHW;
   static constexpr int kWRows = 9 * BN;
   static constexpr int kStageElems = (kHaloRows + kWRows) * kChunk;
   static constexpr int kSmemBytes = 2 * kStageElems * 2;  // two stages of 16-bit elements
 };
 
-template <typename T, int kRows, int BN, int kWN>
-__global__ void __launch_bounds__(Shape<kRows, BN, kWN>::kThreads)
+template <typename T, int kRows, int BN, int kWN, int kWR>
+__global__ void __launch_bounds__(Shape<kRows, BN, kWN, kWR>::kThreads)
     conv3x3_fused_kernel(Params p) {
-  using S = Shape<kRows, BN, kWN>;
-  constexpr int kNT = S::kNT;
+  using S = Shape<kRows, BN, kWN, kWR>;
+  constexpr int kNT = S::kNT, kMT = S::kMT;
   extern __shared__ __align__(16) unsigned char smem[];
   T* const stages = reinterpret_cast<T*>(smem);
   const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5;
-  const int ty = warp % kRows, wn = warp / kRows;
+  const int ty = (warp % S::kRowWarps) * kWR, wn = warp / S::kRowWarps;  // first tile row, N part
   int t = blockIdx.x;
   const int tx = t % p.tiles_x;
   t /= p.tiles_x;
@@ -111,9 +115,9 @@ __global__ void __launch_bounds__(Shape<kRows, BN, kWN>::kThreads)
     }
   };
 
-  float acc[2][kNT][4];
+  float acc[kMT][kNT][4];  // m16 tile 2r + h: row ty + r, pixels 16h..16h + 15
 #pragma unroll
-  for (int m = 0; m < 2; ++m)
+  for (int m = 0; m < kMT; ++m)
 #pragma unroll
     for (int n = 0; n < kNT; ++n)
 #pragma unroll
@@ -137,51 +141,55 @@ __global__ void __launch_bounds__(Shape<kRows, BN, kWN>::kThreads)
       const int dy = tap / 3, dx = tap % 3;
 #pragma unroll
       for (int ks = 0; ks < 2; ++ks) {  // the chunk's two k16 steps: parts 2ks, 2ks + 1
-        uint32_t a[2][4], b[kNT / 2][4];
+        uint32_t a[kMT][4], b[kNT / 2][4];
 #pragma unroll
-        for (int mh = 0; mh < 2; ++mh)
-          ldmatrix_x4(a[mh], sh + swz((ty + dy) * kHW + 16 * mh + a_row + dx, 2 * ks + a_part));
+        for (int mt = 0; mt < kMT; ++mt)
+          ldmatrix_x4(a[mt], sh + swz((ty + mt / 2 + dy) * kHW + 16 * (mt % 2) + a_row + dx, 2 * ks + a_part));
 #pragma unroll
         for (int nh = 0; nh < kNT / 2; ++nh)
           ldmatrix_x4(b[nh], sw + swz(tap * BN + kWN * wn + 16 * nh + b_row, 2 * ks + b_part));
 #pragma unroll
-        for (int mh = 0; mh < 2; ++mh)
+        for (int mt = 0; mt < kMT; ++mt)
 #pragma unroll
           for (int n = 0; n < kNT; ++n)
-            mma_16816<T>(acc[mh][n], a[mh], b[n / 2][2 * (n % 2)], b[n / 2][2 * (n % 2) + 1]);
+            mma_16816<T>(acc[mt][n], a[mt], b[n / 2][2 * (n % 2)], b[n / 2][2 * (n % 2) + 1]);
       }
     }
     __syncthreads();  // every warp is done with this slot before the next load refills it
   }
 
-  const int y = y0 + ty;
-  if (y >= p.H) return;
   const int g = lane >> 2, q = lane & 3;
   T* out = static_cast<T*>(p.out);
   const T* add = static_cast<const T*>(p.add);
 #pragma unroll
-  for (int n = 0; n < kNT; ++n) {
-    const int ch = n0 + kWN * wn + 8 * n + 2 * q;
-    const float bl = p.bias ? p.bias[ch] : 0.0f, bh = p.bias ? p.bias[ch + 1] : 0.0f;
+  for (int r = 0; r < kWR; ++r) {
+    const int y = y0 + ty + r;
+    if (y >= p.H) break;
 #pragma unroll
-    for (int mh = 0; mh < 2; ++mh)
+    for (int n = 0; n < kNT; ++n) {
+      const int ch = n0 + kWN * wn + 8 * n + 2 * q;
+      const float bl = p.bias ? p.bias[ch] : 0.0f, bh = p.bias ? p.bias[ch + 1] : 0.0f;
 #pragma unroll
-      for (int h = 0; h < 2; ++h) {  // fragment rows g and g + 8
-        const int xx = x0 + 16 * mh + g + 8 * h;
-        if (xx >= p.W) continue;
-        const int64_t o = (img + int64_t(y) * p.W + xx) * p.Cout + ch;
-        float v0 = acc[mh][n][2 * h] + bl, v1 = acc[mh][n][2 * h + 1] + bh;
-        if (add) {
-          const float2 r = unpack2<T>(*reinterpret_cast<const uint32_t*>(add + o));
-          v0 += r.x;
-          v1 += r.y;
+      for (int mh = 0; mh < 2; ++mh)
+#pragma unroll
+        for (int h = 0; h < 2; ++h) {  // fragment rows g and g + 8
+          const int xx = x0 + 16 * mh + g + 8 * h;
+          if (xx >= p.W) continue;
+          const int64_t o = (img + int64_t(y) * p.W + xx) * p.Cout + ch;
+          const float* a = acc[2 * r + mh][n];
+          float v0 = a[2 * h] + bl, v1 = a[2 * h + 1] + bh;
+          if (add) {
+            const float2 s = unpack2<T>(*reinterpret_cast<const uint32_t*>(add + o));
+            v0 += s.x;
+            v1 += s.y;
+          }
+          if (p.relu) {
+            v0 = relu_keep_nan(v0);
+            v1 = relu_keep_nan(v1);
+          }
+          *reinterpret_cast<uint32_t*>(out + o) = pack2<T>(v0, v1);
         }
-        if (p.relu) {
-          v0 = relu_keep_nan(v0);
-          v1 = relu_keep_nan(v1);
-        }
-        *reinterpret_cast<uint32_t*>(out + o) = pack2<T>(v0, v1);
-      }
+    }
   }
 }
 
@@ -197,22 +205,30 @@ int tile_rows(int64_t images, int64_t H, int64_t W, int64_t n_tiles, int device)
   return tiles4 >= 2 * int64_t(sms) ? 4 : 2;
 }
 
-template <typename T, int kRows, int BN, int kWN>
+template <typename T, int kRows, int BN, int kWN, int kWR>
 void launch_shape(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Tensor>& bias,
                   const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
-  using S = Shape<kRows, BN, kWN>;
+  using S = Shape<kRows, BN, kWN, kWR>;
   const int H = static_cast<int>(x.size(2)), W = static_cast<int>(x.size(3));
   Params p{x.const_data_ptr(), w.const_data_ptr(), cuda_launch::ptr_or_null(bias),
            add ? add->const_data_ptr() : nullptr, out.mutable_data_ptr(), H, W,
            static_cast<int>(x.size(1)), static_cast<int>(w.size(0)), (W + kTW - 1) / kTW,
            (H + kRows - 1) / kRows, relu};
-  const void* kernel = reinterpret_cast<const void*>(conv3x3_fused_kernel<T, kRows, BN, kWN>);
+  const void* kernel = reinterpret_cast<const void*>(conv3x3_fused_kernel<T, kRows, BN, kWN, kWR>);
   cuda_launch::allow_dynamic_shared_memory(kernel, S::kSmemBytes, x.device().index());
   const dim3 grid(static_cast<unsigned>(x.size(0) * p.tiles_y * p.tiles_x),
                   static_cast<unsigned>(p.Cout / BN));
-  conv3x3_fused_kernel<T, kRows, BN, kWN>
+  conv3x3_fused_kernel<T, kRows, BN, kWN, kWR>
       <<<grid, S::kThreads, S::kSmemBytes, c10::cuda::getCurrentCUDAStream()>>>(p);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// One tile configuration's launch for dtype T: tile rows 2 / 4, then the warp shape.
+template <typename T, int BN, int kWN, int kWR>
+void launch_rows(int rows, const at::Tensor& x, const at::Tensor& w, const std::optional<at::Tensor>& bias,
+                 const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
+  rows == 4 ? launch_shape<T, 4, BN, kWN, kWR>(x, w, bias, add, relu, out)
+            : launch_shape<T, 2, BN, kWN, kWR>(x, w, bias, add, relu, out);
 }
 
 template <typename T>
@@ -220,23 +236,25 @@ void launch(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Te
             const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
   // 64-channel N tiles where C_out allows, unless $PRIORMOTION_CONV3X3_BN=32 (tests, benchmarks:
   // twice the CTAs of half the warps, for maps whose 64-channel tiles leave SMs idle).
-  // $PRIORMOTION_CONV3X3_WARP_N=64: a warp computes all 64 channels of such a tile (half the
-  // warps, half the A reads an mma); default 32 until measured faster.
+  // The warp shape (Shape): $PRIORMOTION_CONV3X3_WARP=64 (all 64 channels of such a tile, one
+  // row) or =2rows (two rows, 32 channels); otherwise one row x 32 channels, until measured.
   const char* bn = std::getenv("PRIORMOTION_CONV3X3_BN");
-  const char* wn = std::getenv("PRIORMOTION_CONV3X3_WARP_N");
+  const char* wv = std::getenv("PRIORMOTION_CONV3X3_WARP");
   const bool wide = w.size(0) % 64 == 0 && !(bn && std::strcmp(bn, "32") == 0);
-  const bool warp64 = wide && wn && std::strcmp(wn, "64") == 0;
+  const bool warp64 = wide && wv && std::strcmp(wv, "64") == 0;
+  const bool two_rows = wv && std::strcmp(wv, "2rows") == 0;
   const int rows = tile_rows(x.size(0), x.size(2), x.size(3), w.size(0) / (wide ? 64 : 32),
                              x.device().index());
   if (warp64)
-    rows == 4 ? launch_shape<T, 4, 64, 64>(x, w, bias, add, relu, out)
-              : launch_shape<T, 2, 64, 64>(x, w, bias, add, relu, out);
+    launch_rows<T, 64, 64, 1>(rows, x, w, bias, add, relu, out);
+  else if (two_rows && wide)
+    launch_rows<T, 64, 32, 2>(rows, x, w, bias, add, relu, out);
+  else if (two_rows)
+    launch_rows<T, 32, 32, 2>(rows, x, w, bias, add, relu, out);
   else if (wide)
-    rows == 4 ? launch_shape<T, 4, 64, 32>(x, w, bias, add, relu, out)
-              : launch_shape<T, 2, 64, 32>(x, w, bias, add, relu, out);
+    launch_rows<T, 64, 32, 1>(rows, x, w, bias, add, relu, out);
   else
-    rows == 4 ? launch_shape<T, 4, 32, 32>(x, w, bias, add, relu, out)
-              : launch_shape<T, 2, 32, 32>(x, w, bias, add, relu, out);
+    launch_rows<T, 32, 32, 1>(rows, x, w, bias, add, relu, out);
 }
 
 at::Tensor conv3x3_fused_cuda(const at::Tensor& x_in, const at::Tensor& weight,
