@@ -164,6 +164,46 @@ def test_cuda_every_tile_configuration(monkeypatch, rows, bn, warp, dtype, b, ci
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device")
+@pytest.mark.parametrize("split", ["1", "2", "3", "4", "8"])
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("b, cin, cout, h, w, rows", [(1, 256, 64, 9, 40, "2"), (2, 384, 128, 7, 33, "4"),
+                                                      (1, 64, 32, 5, 33, "2")])
+def test_cuda_split_over_c_in(monkeypatch, split, dtype, b, cin, cout, h, w, rows):
+    """C_in split over a cluster of 1-8 CTAs (PRIORMOTION_CONV3X3_SPLIT): within the table of float64
+    and twice plain PyTorch's error, the same bits on a second run; 64 -> 32 channels has 2 chunks,
+    so ranks past them add nothing."""
+    monkeypatch.setenv("PRIORMOTION_CONV3X3_SPLIT", split)
+    monkeypatch.setenv("PRIORMOTION_CONV3X3_ROWS", rows)
+    x, wt, bs, ad = _case(b, cin, cout, h, w, dtype, "cuda", seed=int(split) + cin, add=True)
+    out = conv3x3_fused(x, wt, bs, ad, True, backend="native")
+    _check(out.cpu(), x.cpu(), wt.cpu(), bs.cpu(), ad.cpu(), True)
+    assert torch.equal(out, conv3x3_fused(x, wt, bs, ad, True, backend="native"))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device")
+def test_cuda_split_is_chosen_for_few_tiles_and_graphs_replay(monkeypatch):
+    """The default split (MotionNet conv5_1's shape, 768 -> 256 at 32 x 32: 64 CTAs of 2-row tiles
+    and 24 chunks, so a cluster of 4 on a 132-SM card) equals the forced one bit for bit, and
+    replays in a CUDA graph."""
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
+    expected = next((s for s in (4, 2) if 64 * s <= 2 * sms), 1)
+    x, wt, bs, _ = _case(1, 768, 256, 32, 32, torch.float16, "cuda", seed=5)
+    auto = conv3x3_fused(x, wt, bs, None, True, backend="native")
+    _check(auto.cpu(), x.cpu(), wt.cpu(), bs.cpu(), None, True)
+    g, replayed = capture_cuda_graph(lambda: conv3x3_fused(x, wt, bs, None, True, backend="native"))
+    g.replay()
+    torch.cuda.synchronize()
+    assert torch.equal(replayed, auto)
+    monkeypatch.setenv("PRIORMOTION_CONV3X3_SPLIT", str(expected))
+    assert torch.equal(conv3x3_fused(x, wt, bs, None, True, backend="native"), auto)
+    monkeypatch.setenv("PRIORMOTION_CONV3X3_SPLIT", "1")
+    one = conv3x3_fused(x, wt, bs, None, True, backend="native")
+    _check(one.cpu(), x.cpu(), wt.cpu(), bs.cpu(), None, True)
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device")
 def test_cuda_graph_replays_equal_eager():
     x, wt, bs, ad = _case(1, 64, 64, 32, 64, torch.float16, "cuda", add=True)
     g, out = capture_cuda_graph(lambda: conv3x3_fused(x, wt, bs, ad, True, backend="native"))

@@ -15,6 +15,8 @@
 // start at (the taps shift the start by 0-2 and 34-70 rows).
 // A warp computes one or two tile rows (two m16 halves of 16 pixels each) x 32 or 64 channels
 // (four or eight n8 tiles): Shape.
+// Split over C_in (few output tiles, long reductions): the CTAs of a cluster take contiguous
+// shares of the chunks, and rank 0 adds the others' float32 sums from their shared memory.
 // Epilogue: + bias + add (widened) in float32, ReLU keeping NaN, one rounding, the channel pairs
 // stored as 32-bit words.
 #include <ATen/core/Tensor.h>
@@ -22,6 +24,7 @@
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
+#include <cooperative_groups.h>
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
 #include <torch/library.h>
@@ -60,6 +63,7 @@ struct Params {
   const void* add;     // (B, H, W, C_out) or nullptr
   void* out;           // (B, H, W, C_out)
   int H, W, Cin, Cout, tiles_x, tiles_y;
+  int split;           // CTAs of a cluster (blockIdx.z) sharing one tile's C_in chunks (1: none)
   bool relu;
 };
 
@@ -78,6 +82,8 @@ struct Shape {
   static constexpr int kWRows = 9 * BN;
   static constexpr int kStageElems = (kHaloRows + kWRows) * kChunk;
   static constexpr int kSmemBytes = 2 * kStageElems * 2;  // two stages of 16-bit elements
+  // A split CTA's float32 partial sums reuse the stages: kMT x kNT x 4 a thread.
+  static_assert(kThreads * kMT * kNT * 4 * 4 <= kSmemBytes, "the partial sums fit the stages");
 };
 
 template <typename T, int kRows, int BN, int kWN, int kWR>
@@ -96,7 +102,10 @@ __global__ void __launch_bounds__(Shape<kRows, BN, kWN, kWR>::kThreads)
   const int64_t img = int64_t(t / p.tiles_y) * p.H * p.W;  // the image's first pixel
   const T* x = static_cast<const T*>(p.x);
   const T* w = static_cast<const T*>(p.w);
-  const int chunks = p.Cin / kChunk;
+  // This CTA's C_in chunks [lo, hi): all of them, or with a split over a cluster (rank =
+  // blockIdx.z) a contiguous share; a rank past the end has none (its partial sums are zero).
+  const int chunks = p.Cin / kChunk, per = (chunks + p.split - 1) / p.split;
+  const int lo = min(chunks, int(blockIdx.z) * per), hi = min(chunks, lo + per);
 
   const auto load = [&](int slot, int kc) {
     T* sh = stages + slot * S::kStageElems;
@@ -127,14 +136,14 @@ __global__ void __launch_bounds__(Shape<kRows, BN, kWN, kWR>::kThreads)
   const int a_row = (lane & 7) + 8 * ((lane >> 3) & 1), a_part = lane >> 4;
   const int b_row = (lane & 7) + 8 * (lane >> 4), b_part = (lane >> 3) & 1;
 
-  load(0, 0);
+  if (lo < hi) load(0, lo);
   cp_async_commit();
-  for (int kc = 0; kc < chunks; ++kc) {
-    if (kc + 1 < chunks) load((kc + 1) & 1, kc + 1);
+  for (int kc = lo; kc < hi; ++kc) {
+    if (kc + 1 < hi) load((kc + 1 - lo) & 1, kc + 1);
     cp_async_commit();  // (an empty group on the last chunk keeps the count uniform)
     cp_async_wait<1>();  // chunk kc has landed (only kc + 1 may still be in flight)
     __syncthreads();
-    const T* sh = stages + (kc & 1) * S::kStageElems;
+    const T* sh = stages + ((kc - lo) & 1) * S::kStageElems;
     const T* sw = sh + S::kHaloRows * kChunk;
 #pragma unroll
     for (int tap = 0; tap < 9; ++tap) {
@@ -158,6 +167,37 @@ __global__ void __launch_bounds__(Shape<kRows, BN, kWN, kWR>::kThreads)
     __syncthreads();  // every warp is done with this slot before the next load refills it
   }
 
+  if (p.split > 1) {
+    // Rank 0 adds the other ranks' partial sums, read from their shared memory (DSMEM), in rank
+    // order (the same bits every run), then alone runs the epilogue. The second cluster barrier
+    // keeps every rank's shared memory alive until rank 0 has read it.
+    namespace cg = cooperative_groups;
+    cg::cluster_group cluster = cg::this_cluster();
+    cp_async_wait<0>();
+    float* part = reinterpret_cast<float*>(smem);  // [(mt * kNT + n) * 4 + e][thread]
+    const unsigned rank = cluster.block_rank();
+    if (rank != 0) {
+#pragma unroll
+      for (int m = 0; m < kMT; ++m)
+#pragma unroll
+        for (int n = 0; n < kNT; ++n)
+#pragma unroll
+          for (int e = 0; e < 4; ++e) part[((m * kNT + n) * 4 + e) * S::kThreads + tid] = acc[m][n][e];
+    }
+    cluster.sync();
+    if (rank == 0)
+      for (int r = 1; r < p.split; ++r) {
+        const float* rp = cluster.map_shared_rank(part, r);
+#pragma unroll
+        for (int m = 0; m < kMT; ++m)
+#pragma unroll
+          for (int n = 0; n < kNT; ++n)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) acc[m][n][e] += rp[((m * kNT + n) * 4 + e) * S::kThreads + tid];
+      }
+    cluster.sync();
+    if (rank != 0) return;
+  }
   const int g = lane >> 2, q = lane & 3;
   T* out = static_cast<T*>(p.out);
   const T* add = static_cast<const T*>(p.add);
@@ -205,6 +245,22 @@ int tile_rows(int64_t images, int64_t H, int64_t W, int64_t n_tiles, int device)
   return tiles4 >= 2 * int64_t(sms) ? 4 : 2;
 }
 
+// C_in split over a cluster of CTAs where a layer has few output tiles and a long reduction
+// (MotionNet's conv5_1: 64 tiles of 2 x 32 pixels x 64 channels and 24 chunks of C_in): the
+// largest of 2 and 4 that keeps tiles x split within two CTAs an SM and 3+ chunks a rank, else 1.
+// $PRIORMOTION_CONV3X3_SPLIT = 1-8 fixes it (tests, benchmarks).
+int split_of(int64_t ctas, int chunks, int device) {
+  if (const char* v = std::getenv("PRIORMOTION_CONV3X3_SPLIT")) {
+    const int n = std::atoi(v);
+    if (n >= 1 && n <= 8) return n;
+  }
+  int sms = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
+  for (int s : {4, 2})
+    if (ctas * s <= 2 * int64_t(sms) && chunks >= 3 * s) return s;
+  return 1;
+}
+
 template <typename T, int kRows, int BN, int kWN, int kWR>
 void launch_shape(const at::Tensor& x, const at::Tensor& w, const std::optional<at::Tensor>& bias,
                   const std::optional<at::Tensor>& add, bool relu, at::Tensor& out) {
@@ -213,14 +269,26 @@ void launch_shape(const at::Tensor& x, const at::Tensor& w, const std::optional<
   Params p{x.const_data_ptr(), w.const_data_ptr(), cuda_launch::ptr_or_null(bias),
            add ? add->const_data_ptr() : nullptr, out.mutable_data_ptr(), H, W,
            static_cast<int>(x.size(1)), static_cast<int>(w.size(0)), (W + kTW - 1) / kTW,
-           (H + kRows - 1) / kRows, relu};
-  const void* kernel = reinterpret_cast<const void*>(conv3x3_fused_kernel<T, kRows, BN, kWN, kWR>);
-  cuda_launch::allow_dynamic_shared_memory(kernel, S::kSmemBytes, x.device().index());
-  const dim3 grid(static_cast<unsigned>(x.size(0) * p.tiles_y * p.tiles_x),
-                  static_cast<unsigned>(p.Cout / BN));
-  conv3x3_fused_kernel<T, kRows, BN, kWN, kWR>
-      <<<grid, S::kThreads, S::kSmemBytes, c10::cuda::getCurrentCUDAStream()>>>(p);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+           (H + kRows - 1) / kRows, 1, relu};
+  const auto kernel = conv3x3_fused_kernel<T, kRows, BN, kWN, kWR>;
+  const int device = x.device().index();
+  cuda_launch::allow_dynamic_shared_memory(reinterpret_cast<const void*>(kernel), S::kSmemBytes, device);
+  const int64_t ctas = x.size(0) * p.tiles_y * p.tiles_x * (p.Cout / BN);
+  p.split = split_of(ctas, p.Cin / kChunk, device);
+  cudaLaunchConfig_t cfg = {};
+  cfg.gridDim = dim3(static_cast<unsigned>(x.size(0) * p.tiles_y * p.tiles_x),
+                     static_cast<unsigned>(p.Cout / BN), static_cast<unsigned>(p.split));
+  cfg.blockDim = dim3(S::kThreads);
+  cfg.dynamicSmemBytes = S::kSmemBytes;
+  cfg.stream = c10::cuda::getCurrentCUDAStream();
+  cudaLaunchAttribute cluster[1];
+  cluster[0].id = cudaLaunchAttributeClusterDimension;
+  cluster[0].val.clusterDim.x = 1;
+  cluster[0].val.clusterDim.y = 1;
+  cluster[0].val.clusterDim.z = static_cast<unsigned>(p.split);
+  cfg.attrs = cluster;
+  cfg.numAttrs = p.split > 1 ? 1 : 0;
+  C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, p));
 }
 
 // One tile configuration's launch for dtype T: tile rows 2 / 4, then the warp shape.
