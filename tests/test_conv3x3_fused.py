@@ -182,12 +182,13 @@ def test_cuda_split_over_c_in(monkeypatch, split, dtype, b, cin, cout, h, w, row
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not HAS_CUDA, reason="no CUDA device")
-def test_cuda_split_is_chosen_for_few_tiles_and_graphs_replay(monkeypatch):
-    """The default split (MotionNet conv5_1's shape, 768 -> 256 at 32 x 32: 64 CTAs of 2-row tiles
-    and 24 chunks, so a cluster of 4 on a 132-SM card) equals the forced one bit for bit, and
-    replays in a CUDA graph."""
+def test_cuda_auto_split_is_chosen_for_few_tiles_and_graphs_replay(monkeypatch):
+    """PRIORMOTION_CONV3X3_SPLIT=auto's split (MotionNet conv5_1's shape, 768 -> 256 at 32 x 32: 64
+    CTAs of 2-row tiles and 24 chunks, so a cluster of 4 on a 132-SM card) equals the forced one
+    bit for bit, and replays in a CUDA graph."""
     sms = torch.cuda.get_device_properties(0).multi_processor_count
     expected = next((s for s in (4, 2) if 64 * s <= 2 * sms), 1)
+    monkeypatch.setenv("PRIORMOTION_CONV3X3_SPLIT", "auto")
     x, wt, bs, _ = _case(1, 768, 256, 32, 32, torch.float16, "cuda", seed=5)
     auto = conv3x3_fused(x, wt, bs, None, True, backend="native")
     _check(auto.cpu(), x.cpu(), wt.cpu(), bs.cpu(), None, True)

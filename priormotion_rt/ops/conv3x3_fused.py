@@ -12,8 +12,8 @@ DSpG's 3x3 convolutions with their bias / residual / ReLU.
 
 CUDA, fp16/bf16 with C_in and C_out multiples of 32: one implicit-GEMM kernel on tensor cores
 (mma.sync, fp32 accumulators) whose CTAs keep a tile's input halo in shared memory for all 9 taps
-(for few tiles and a long C_in, a cluster of CTAs splits C_in and one adds their float32 sums in a
-fixed order: the same bits every run); everything else (float32, other channel counts, the CPU) runs the composite: a float32 library
+(with $PRIORMOTION_CONV3X3_SPLIT=auto, for few tiles and a long C_in, a cluster of CTAs splits
+C_in and one adds their float32 sums in a fixed order: the same bits every run); everything else (float32, other channel counts, the CPU) runs the composite: a float32 library
 convolution with TF32 off, then the epilogue. The reference below computes the same function in
 float64 (the oracle: the kernel differs from it by float32 summation and the final rounding).
 """

@@ -246,14 +246,16 @@ int tile_rows(int64_t images, int64_t H, int64_t W, int64_t n_tiles, int device)
 }
 
 // C_in split over a cluster of CTAs where a layer has few output tiles and a long reduction
-// (MotionNet's conv5_1: 64 tiles of 2 x 32 pixels x 64 channels and 24 chunks of C_in): the
-// largest of 2 and 4 that keeps tiles x split within two CTAs an SM and 3+ chunks a rank, else 1.
-// $PRIORMOTION_CONV3X3_SPLIT = 1-8 fixes it (tests, benchmarks).
+// (MotionNet's conv5_1: 64 tiles of 2 x 32 pixels x 64 channels and 24 chunks of C_in).
+// $PRIORMOTION_CONV3X3_SPLIT = 1-8 fixes it (tests, benchmarks); =auto takes the largest of 2 and
+// 4 that keeps tiles x split within two CTAs an SM and 3+ chunks a rank, else 1. Unset: 1 (no
+// split) until the split has run on a GPU (written in session 23, compile-checked only).
 int split_of(int64_t ctas, int chunks, int device) {
-  if (const char* v = std::getenv("PRIORMOTION_CONV3X3_SPLIT")) {
-    const int n = std::atoi(v);
-    if (n >= 1 && n <= 8) return n;
-  }
+  const char* v = std::getenv("PRIORMOTION_CONV3X3_SPLIT");
+  if (!v) return 1;
+  const int n = std::atoi(v);
+  if (n >= 1 && n <= 8) return n;
+  if (std::strcmp(v, "auto") != 0) return 1;
   int sms = 0;
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
   for (int s : {4, 2})
