@@ -20,6 +20,7 @@
 // Epilogue: + bias + add (widened) in float32, ReLU keeping NaN, one rounding, the channel pairs
 // stored as 32-bit words.
 #include <ATen/core/Tensor.h>
+#include <ATen/cuda/CUDAContext.h>
 #include <ATen/ops/empty.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
@@ -233,14 +234,17 @@ __global__ void __launch_bounds__(Shape<kRows, BN, kWN, kWR>::kThreads)
   }
 }
 
+// The device's SM count, from ATen's cached properties (the tile-rows and split choices of every
+// launch read it; a driver query each time cost two calls a launch).
+int sm_count(int device) { return at::cuda::getDeviceProperties(device)->multiProcessorCount; }
+
 // $PRIORMOTION_CONV3X3_ROWS = 2 or 4 fixes the tile rows (tests, benchmarks); otherwise 4 where
 // that still gives two CTAs a multiprocessor, else 2 (more, smaller tiles for small maps).
 int tile_rows(int64_t images, int64_t H, int64_t W, int64_t n_tiles, int device) {
   const char* v = std::getenv("PRIORMOTION_CONV3X3_ROWS");
   if (v && std::strcmp(v, "2") == 0) return 2;
   if (v && std::strcmp(v, "4") == 0) return 4;
-  int sms = 0;
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
+  const int sms = sm_count(device);
   const int64_t tiles4 = images * ((H + 3) / 4) * ((W + kTW - 1) / kTW) * n_tiles;
   return tiles4 >= 2 * int64_t(sms) ? 4 : 2;
 }
@@ -256,8 +260,7 @@ int split_of(int64_t ctas, int chunks, int device) {
   const int n = std::atoi(v);
   if (n >= 1 && n <= 8) return n;
   if (std::strcmp(v, "auto") != 0) return 1;
-  int sms = 0;
-  C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, device));
+  const int sms = sm_count(device);
   for (int s : {4, 2})
     if (ctas * s <= 2 * int64_t(sms) && chunks >= 3 * s) return s;
   return 1;
