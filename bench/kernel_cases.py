@@ -53,7 +53,9 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "fsd_corner_decode": "fsd_corner_decode", "stable_topk_b1": "stable_topk",
          "stable_topk_b8": "stable_topk", "conv3x3_conv8_1": "conv3x3_fused",
          "conv3x3_conv7_2": "conv3x3_fused", "conv3x3_dspg_body": "conv3x3_fused",
-         "conv3x3_conv5_1": "conv3x3_fused", "conv3x3_conv6_1": "conv3x3_fused"}
+         "conv3x3_conv5_1": "conv3x3_fused", "conv3x3_conv6_1": "conv3x3_fused",
+         "conv3x3_conv3_2": "conv3x3_fused", "conv3x3_conv4_2": "conv3x3_fused",
+         "conv3x3_conv6_2": "conv3x3_fused", "conv3x3_conv7_1": "conv3x3_fused"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",),  # ops with fewer dtypes than the suite's
                "stable_topk_b1": ("fp32",), "stable_topk_b8": ("fp32",),
@@ -641,12 +643,19 @@ def build_motion_heads(dtype: str, dev: torch.device) -> Case:
 # MotionNet's conv8_1 (96 -> 32 at 256^2) and conv7_2 (64 -> 64 at 128^2), and DSpG's second
 # 192-channel body convolution at 64^2 (with the residual add), all with ReLU; and two long-K
 # MotionNet layers with few output tiles, where C_in is split over a cluster: conv5_1 (768 -> 256
-# at 32^2, cuDNN 22-24 us on an H100) and conv6_1 (384 -> 128 at 64^2, 21 us).
+# at 32^2, cuDNN 22-24 us on an H100) and conv6_1 (384 -> 128 at 64^2, 21 us); and the short
+# layers where cuDNN does not go below 6-8 us whatever the FLOPs (H100, session 8): conv3_2 (= conv5_2's
+# shape, 256 -> 256 at 32^2), conv4_2 (512 -> 512 at 16^2), conv6_2 (128 -> 128 at 64^2) and conv7_1
+# (192 -> 64 at 128^2).
 CONV3X3_SHAPES = {"conv3x3_conv8_1": (1, 96, 32, 256, 256, False),
                   "conv3x3_conv7_2": (1, 64, 64, 128, 128, False),
                   "conv3x3_dspg_body": (1, 192, 192, 64, 64, True),
                   "conv3x3_conv5_1": (1, 768, 256, 32, 32, False),
-                  "conv3x3_conv6_1": (1, 384, 128, 64, 64, False)}
+                  "conv3x3_conv6_1": (1, 384, 128, 64, 64, False),
+                  "conv3x3_conv3_2": (1, 256, 256, 32, 32, False),
+                  "conv3x3_conv4_2": (1, 512, 512, 16, 16, False),
+                  "conv3x3_conv6_2": (1, 128, 128, 64, 64, False),
+                  "conv3x3_conv7_1": (1, 192, 64, 128, 128, False)}
 
 
 def conv3x3_cost(b: int, cin: int, cout: int, h: int, w: int, add: bool, elem: int) -> tuple[int, int]:
