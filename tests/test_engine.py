@@ -516,13 +516,16 @@ def test_cuda_conv_epilogue_changes_no_bit(net, precision, monkeypatch):
 @pytest.mark.parametrize("mode", ["1", "auto"])
 def test_cuda_conv3x3_fused_route_matches_the_reference(net, precision, mode, monkeypatch):
     """PRIORMOTION_CONV3X3=1 (every 3x3 stride-1 conv conv3x3_fused's kernel takes) and =auto (the
-    faster of it and cuDNN, timed per shape): frames within the table, graph and eager alike, and
-    the report says where it ran (=1 always; =auto only if it won somewhere)."""
+    faster of it and cuDNN, timed per shape in CUDA graphs): frames within the table, graph and eager
+    alike, and the report says where it ran (=1 always; =auto only if it won somewhere) and, under
+    =auto, what it timed."""
     monkeypatch.setenv("PRIORMOTION_CONV3X3", mode)
     eng = _engine(net.state_dict(), precision, "cuda")
     _check_run_frame(net, eng, precision, "cuda")
     rep = "\n".join(eng.report())
     if mode == "1":
         assert "conv3x3_fused" in rep, rep
+    else:  # every shape was timed, both routes in CUDA graphs as the frame runs them
+        assert "us, cuDNN" in rep and "capture failed" not in rep, rep
     monkeypatch.setenv("PRIORMOTION_CONV3X3", "0")
     assert "conv3x3_fused" not in "\n".join(_engine(net.state_dict(), precision, "cuda").report())

@@ -16,10 +16,12 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <memory>
 #include <string>
 
 #include "common/onednn.h"
 #include "engine/conv_epilogue.h"
+#include "engine/cuda_graph.h"
 #include "ops/conv3x3_fused/conv3x3_fused.h"
 #include "ops/ops.h"
 
@@ -132,28 +134,48 @@ bool PackedConv::takes_fused3x3(const at::Tensor& x, bool relu, const std::optio
   cudaStreamCaptureStatus status = cudaStreamCaptureStatusNone;
   C10_CUDA_CHECK(cudaStreamIsCapturing(stream, &status));
   if (status != cudaStreamCaptureStatusNone) return false;  // no timing inside a capture: cuDNN
-  // GPU time a call, in ms: the best of 3 batches of `reps` back-to-back calls, after one warm-up
-  // (which also runs cuDNN's algorithm search in benchmark mode). The device is idle first: during
-  // an engine's warm-up frame its side streams may still be running kernels, and events on this
-  // stream would count the time those hold the SMs against whichever route ran beside them (the
-  // first H200 run of this route, session 22, made frames slower, which timing under contention
-  // would explain).
+  // GPU time a call, in ms, as the frame's graph runs it: `reps` back-to-back calls captured in one
+  // CUDA graph (after one eager warm-up batch, which also runs cuDNN's algorithm search in benchmark
+  // mode), the best of 3 replays. A graph, because eager calls measure the host as well where a
+  // call's launch overhead exceeds its GPU time: cuDNN's short layers (6-8 us) would then look
+  // slower than they are in the frame. The device is idle first: during an engine's warm-up frame
+  // its side streams may still be running kernels, and events on this stream would count the time
+  // those hold the SMs against whichever route ran beside them (the first H200 run of this route,
+  // session 22, made frames slower, which timing under contention would explain). Where the
+  // capture fails, the same best of 3 over eager batches.
   const auto gpu_ms = [&](auto&& fn) {
     constexpr int reps = 10;
-    fn();
+    const auto batch = [&] {
+      at::Tensor y;
+      for (int i = 0; i < reps; ++i) y = fn();
+      return std::vector<at::Tensor>{y};
+    };
+    std::unique_ptr<CudaGraphRunner> graph;
+    try {
+      graph = std::make_unique<CudaGraphRunner>(batch, x.device(), /*warmup=*/1);
+      timed_in_graphs_ = true;
+    } catch (const c10::Error&) {
+      graph.reset();
+      (void)cudaGetLastError();  // a failed capture's error is not sticky; do not let it surface later
+      timed_in_graphs_ = false;
+      fn();  // the warm-up the runner would have done
+    }
     C10_CUDA_CHECK(cudaDeviceSynchronize());
     cudaEvent_t e0, e1;
     C10_CUDA_CHECK(cudaEventCreate(&e0));
     C10_CUDA_CHECK(cudaEventCreate(&e1));
     float best = 0.0f;
-    for (int batch = 0; batch < 3; ++batch) {
+    for (int round = 0; round < 3; ++round) {
       C10_CUDA_CHECK(cudaEventRecord(e0, stream));
-      for (int i = 0; i < reps; ++i) fn();
+      if (graph)
+        graph->replay();
+      else
+        batch();
       C10_CUDA_CHECK(cudaEventRecord(e1, stream));
       C10_CUDA_CHECK(cudaEventSynchronize(e1));
       float ms = 0.0f;
       C10_CUDA_CHECK(cudaEventElapsedTime(&ms, e0, e1));
-      if (batch == 0 || ms < best) best = ms;
+      if (round == 0 || ms < best) best = ms;
     }
     C10_CUDA_CHECK(cudaEventDestroy(e0));
     C10_CUDA_CHECK(cudaEventDestroy(e1));
@@ -164,12 +186,12 @@ bool PackedConv::takes_fused3x3(const at::Tensor& x, bool relu, const std::optio
   const bool pick = ours < lib;
   fused3x3_pick_.emplace(key, pick);
   // Every timed shape, picked or not, for describe() (and so for the engine's report).
-  char buf[160];
-  std::snprintf(buf, sizeof buf, "%s%lldx%lld %lld->%lld: %.1f us, cuDNN %.1f us%s",
+  char buf[176];
+  std::snprintf(buf, sizeof buf, "%s%lldx%lld %lld->%lld: %.1f us, cuDNN %.1f us%s%s",
                 fused3x3_times_.empty() ? "" : "; ", static_cast<long long>(x.size(2)),
                 static_cast<long long>(x.size(3)), static_cast<long long>(x.size(1)),
                 static_cast<long long>(weight_.size(0)), 1e3 * ours, 1e3 * lib,
-                pick ? " (taken)" : "");
+                timed_in_graphs_ ? "" : " (eager: the capture failed)", pick ? " (taken)" : "");
   fused3x3_times_ += buf;
   return pick;
 #else

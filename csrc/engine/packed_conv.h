@@ -67,6 +67,7 @@ class PackedConv {
   std::optional<at::Tensor> bias_f32_;                 // bias_ widened, for conv3x3_fused
   std::map<std::vector<int64_t>, bool> fused3x3_pick_;  // kTimed: the faster, per input shape
   std::string fused3x3_times_;                          // kTimed: every shape's timing, for describe()
+  bool timed_in_graphs_ = true;                         // kTimed: the last timing ran in a CUDA graph
 };
 
 // cuDNN benchmark mode for the duration of an engine call on CUDA: cuDNN times the candidate
