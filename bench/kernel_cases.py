@@ -103,6 +103,8 @@ def impl_names(key: str) -> tuple[str, ...]:
         return base + ("unfused",)
     if key == "fsd_decode":
         return base + ("per_step",)
+    if key in CONV3X3_SHAPES:
+        return base + ("cudnn_fused",)
     return base + (SDPA if NAMES[key].startswith("window_attention.") else ())
 
 
@@ -685,9 +687,21 @@ def build_conv3x3(key: str, dtype: str, dev: torch.device) -> Case:
         _need_kernel("conv3x3_fused", dev)
         return lambda: conv3x3_fused(x, wt, bias, add, True, backend="native")
 
+    def cudnn_fused():
+        """What the engines' PackedConv runs where conv3x3_fused is off: cuDNN's fused conv + bias
+        (+ add) + ReLU in one call. (torch_eager is F.conv2d, then the add and ReLU as more
+        kernels: a weaker baseline than the engine's own.)"""
+        if dev.type != "cuda" or dt == torch.float32:
+            raise Unavailable("cuDNN's fused conv + bias + ReLU: the engines use it for CUDA fp16/bf16")
+        bt = bias.to(dt)
+        if add is not None:
+            return lambda: torch.cudnn_convolution_add_relu(x, wt, add, 1.0, bt, (1, 1), (1, 1), (1, 1), 1)
+        return lambda: torch.cudnn_convolution_relu(x, wt, bt, (1, 1), (1, 1), (1, 1), 1)
+
     nbytes, flops = conv3x3_cost(b, cin, cout, h, w, with_add, _elem(dtype))
     return Case(key, f"{cin}->{cout} 3x3 at {h}x{w}{' + residual' if with_add else ''}, ReLU",
-                nbytes, flops, (conv3x3_library, (x, wt, bias, add)), {"ours": ours},
+                nbytes, flops, (conv3x3_library, (x, wt, bias, add)),
+                {"ours": ours, "cudnn_fused": cudnn_fused},
                 tol={"fp32": 2e-3, "fp16": 2e-2, "bf16": 1e-1}[dtype])
 
 
