@@ -908,3 +908,62 @@ def test_cuda_fused_rollouts_on_two_streams_at_once():
         torch.cuda.synchronize()
     for i in range(2):
         assert all(torch.equal(o, serial[i]) for o in outs[i])
+
+
+@cuda_only
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("shape", [(1, 64, 64, 20), (2, 13, 21, 6), (3, 40, 72, 3), (1, 8, 8, 4),
+                                   (1, 9, 200, 5)],
+                         ids=["design", "partial-tiles", "more-tiles-than-ctas", "one-tile", "one-row"])
+def test_cuda_fused_rollout_neighbour_sync_equals_grid_barriers(dtype, shape, monkeypatch):
+    """PRIORMOTION_SGRU_SYNC=neighbors (per-tile flags: a phase waits only for the 3 x 3 neighbour
+    tiles it reads or overwrites) changes only when CTAs wait, not what they compute: the same bits
+    as the grid barriers, for one tile, one row of tiles, partial tiles, several images and more
+    tiles than co-resident CTAs (several tiles a CTA); a second run repeats them. A missing wait
+    would read a neighbour's stale h or rh and differ; a deadlock ends in the watchdog's trap."""
+    b, hh, ww, steps = shape
+    m, _, z, h0 = _fused_inputs(dtype, b, hh, ww, steps, "tanh", seed=3)
+    with torch.no_grad():
+        grid = _rollout(m, z, h0, "tanh")
+        monkeypatch.setenv("PRIORMOTION_SGRU_SYNC", "neighbors")
+        names, flags = _kernels_run(lambda: _rollout(m, z, h0, "tanh"))
+        again = _rollout(m, z, h0, "tanh")
+    assert any(FUSED_KERNEL in n for n in names), names
+    assert torch.equal(flags, grid) and torch.equal(again, grid)
+
+
+@cuda_only
+def test_cuda_fused_rollout_neighbour_sync_in_a_graph_and_on_two_streams(monkeypatch):
+    """Neighbour sync captured (the memset clears every flag at each replay: a stale flag would let
+    the second replay's phases run early) and two rollouts on two streams at once."""
+    monkeypatch.setenv("PRIORMOTION_SGRU_SYNC", "neighbors")
+    m, _, z, h0 = _fused_inputs(torch.float16, 2, 64, 64, 20, "tanh")
+    roll = lambda: _rollout(m, z, h0, "tanh")  # noqa: E731
+    with torch.no_grad():
+        s = torch.cuda.Stream()
+        s.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(s):
+            roll()
+        torch.cuda.current_stream().wait_stream(s)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph):
+            out = roll()
+        for seed in (5, 6):
+            g = torch.Generator().manual_seed(seed)
+            h0.copy_(torch.randn(h0.shape, generator=g).to(h0))
+            graph.replay()
+            torch.cuda.synchronize()
+            assert torch.equal(out, roll())
+        runs = [_fused_inputs(torch.float16, 1, 64, 64, 20, "tanh", seed=s) for s in (7, 8)]
+        serial = [_rollout(mm, zz, hh, "tanh") for mm, _, zz, hh in runs]
+        streams = [torch.cuda.Stream(), torch.cuda.Stream()]
+        for st in streams:
+            st.wait_stream(torch.cuda.current_stream())
+        outs = [[], []]
+        for _ in range(3):
+            for i, (st, (mm, _, zz, hh)) in enumerate(zip(streams, runs)):
+                with torch.cuda.stream(st):
+                    outs[i].append(_rollout(mm, zz, hh, "tanh"))
+        torch.cuda.synchronize()
+    for i in range(2):
+        assert all(torch.equal(o, serial[i]) for o in outs[i])

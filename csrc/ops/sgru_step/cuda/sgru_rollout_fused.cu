@@ -12,6 +12,11 @@
 //      h' = h + u * (act(C) - h) into the step's slice of out.
 // Data written inside the kernel (h of step >= 1, rh, u) is read with ld.global.cg: L1 is not
 // coherent across SMs, and these buffers are rewritten every step.
+// With a.flags (PRIORMOTION_SGRU_SYNC=neighbors), the grid barriers are replaced by per-tile
+// flags: after each phase of a tile, each half publishes how many phases it has done, and a phase
+// waits only for the tiles whose data it reads (or whose reads it overwrites), see wait_tiles.
+// A grid barrier waits for the slowest of all CTAs and funnels every arrival through one counter;
+// a tile's 3 x 3 neighbourhood is all that a step's 3 x 3 convolutions couple.
 #include <c10/cuda/CUDAException.h>
 #include <cuda_bf16.h>
 #include <cuda_fp16.h>
@@ -82,6 +87,43 @@ __device__ __forceinline__ void grid_barrier(unsigned* counter, unsigned target)
     __threadfence();
   }
   __syncthreads();
+}
+
+// Waits (every thread of the CTA, like grid_barrier) until the flags this phase of tile `tile`
+// (tile coordinates tx, ty of a tiles_x x tiles_y image) depends on reach `target` phases done.
+// Flags are [tile][half]. Phase A of step s (target 2s) reads h of step s - 1 on the 3 x 3
+// neighbour tiles (both halves wrote it: their candidate channels) and overwrites u and rh, which
+// phase B of step s - 1 read there: both halves of all 9 tiles. Phase B (target 2s + 1) reads rh
+// on the neighbours (half 1 wrote it) and u of its own tile (half 0). One thread polls each flag.
+__device__ __forceinline__ void wait_tiles(const unsigned* flags, int tile, int tx, int ty,
+                                           int tiles_x, int tiles_y, unsigned target, bool phase_b) {
+  const int i = threadIdx.x;
+  if (i < 18) {
+    const int n = i >> 1, h = i & 1, dy = n / 3 - 1, dx = n % 3 - 1;
+    const int y = ty + dy, x = tx + dx;
+    if (y >= 0 && y < tiles_y && x >= 0 && x < tiles_x && (!phase_b || h == 1 || n == 4)) {
+      const unsigned* f = flags + 2 * (tile + dy * tiles_x + dx) + h;
+      const uint64_t start = global_ns();
+      for (unsigned polls = 1;; ++polls) {
+        unsigned seen;
+        asm volatile("ld.acquire.gpu.global.u32 %0, [%1];" : "=r"(seen) : "l"(f) : "memory");
+        if (seen >= target) break;
+        __nanosleep(20);
+        if (polls % 1024 == 0 && global_ns() - start > 60ull * 1000 * 1000 * 1000) __trap();
+      }
+      __threadfence();
+    }
+  }
+  __syncthreads();
+}
+
+// After every thread's stores of this tile's phase (the caller's __syncthreads): the half's flag
+// says `done` phases are complete (fence, then a release store, as grid_barrier's arrival).
+__device__ __forceinline__ void publish_tile(unsigned* flag, unsigned done) {
+  if (threadIdx.x == 0) {
+    __threadfence();
+    asm volatile("st.release.gpu.global.u32 [%0], %1;" : : "l"(flag), "r"(done) : "memory");
+  }
 }
 
 // The tile's 10 x 10 input halo (zero outside the image), all 64 channels, into shared memory.
@@ -201,6 +243,8 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
           z[nt][hr] = pix < 0 ? 0u : __ldg(reinterpret_cast<const unsigned*>(gz + pix * 2 * kC + ch));
         }
       }
+      if (a.flags && step > 0)
+        wait_tiles(a.flags, tile, t.x0 / kTile, t.y0 / kTile, tiles_x, tiles_y, 2u * step, false);
       load_halo(halo, h, t, H, W);
       __syncthreads();
       float acc[4][4];
@@ -226,14 +270,27 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
         }
       }
       __syncthreads();  // the halo is reloaded by the next tile
+      if (a.flags) publish_tile(a.flags + 2 * tile + half, 2u * step + 1);
     }
-    grid_barrier(a.barrier, ++arrivals * gridDim.x);
+    if (!a.flags) grid_barrier(a.barrier, ++arrivals * gridDim.x);
 
     // Phase B: this half's candidate channels and the state update.
     for (int tile = slot; tile < tiles; tile += slots) {
       const Tile t = tile_at(tile, tiles_x, tiles_per_image);
       uint32_t zc[2][2], hh[2][2];
       float2 uu[2][2];
+#pragma unroll
+      for (int hr = 0; hr < 2; ++hr) {  // the read-only z term first: its latency hides behind the wait
+        int py, px;
+        const int64_t pix = lane_pixel(t, wm, g, hr, H, W, py, px);
+#pragma unroll
+        for (int nt = 0; nt < 2; ++nt) {
+          const int ch = half * kCandN + wn * 16 + nt * 8 + 2 * q;
+          zc[nt][hr] = pix < 0 ? 0u : __ldg(reinterpret_cast<const unsigned*>(cz + pix * kC + ch));
+        }
+      }
+      if (a.flags)
+        wait_tiles(a.flags, tile, t.x0 / kTile, t.y0 / kTile, tiles_x, tiles_y, 2u * step + 1, true);
 #pragma unroll
       for (int hr = 0; hr < 2; ++hr) {
         int py, px;
@@ -242,11 +299,10 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
         for (int nt = 0; nt < 2; ++nt) {
           const int ch = half * kCandN + wn * 16 + nt * 8 + 2 * q;
           if (pix < 0) {
-            zc[nt][hr] = hh[nt][hr] = 0u;
+            hh[nt][hr] = 0u;
             uu[nt][hr] = make_float2(0.0f, 0.0f);
             continue;
           }
-          zc[nt][hr] = __ldg(reinterpret_cast<const unsigned*>(cz + pix * kC + ch));
           hh[nt][hr] = __ldcg(reinterpret_cast<const unsigned*>(h + pix * kC + ch));
           uu[nt][hr] = __ldcg(reinterpret_cast<const float2*>(a.u + pix * kC + ch));
         }
@@ -271,8 +327,9 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
         }
       }
       __syncthreads();
+      if (a.flags) publish_tile(a.flags + 2 * tile + half, 2u * step + 2);
     }
-    if (step + 1 < a.steps) grid_barrier(a.barrier, ++arrivals * gridDim.x);
+    if (!a.flags && step + 1 < a.steps) grid_barrier(a.barrier, ++arrivals * gridDim.x);
   }
 }
 
@@ -294,6 +351,11 @@ bool configure(K kernel) {
 }
 
 }  // namespace
+
+bool neighbour_sync_requested() {
+  const char* v = std::getenv("PRIORMOTION_SGRU_SYNC");
+  return v != nullptr && std::string(v) == "neighbors";
+}
 
 bool fused_rollout_requested() {
   const char* v = std::getenv("PRIORMOTION_SGRU_FUSED");
@@ -325,7 +387,11 @@ int fused_rollout_grid(bool bf16, int device, int64_t batch, int64_t height, int
 
 void launch_fused_rollout(const FusedRolloutArgs& a, bool bf16, Candidate act, int grid,
                           cudaStream_t stream) {
-  C10_CUDA_CHECK(cudaMemsetAsync(a.barrier, 0, sizeof(unsigned), stream));
+  const int64_t tiles = static_cast<int64_t>(a.batch) * ((a.height + kTile - 1) / kTile) *
+                       ((a.width + kTile - 1) / kTile);
+  TORCH_CHECK(!a.flags || a.flags == a.barrier + 1, "sgru_rollout: the tile flags follow the counter");
+  C10_CUDA_CHECK(cudaMemsetAsync(a.barrier, 0, sizeof(unsigned) * (a.flags ? 1 + 2 * tiles : 1),
+                                 stream));
   cudaLaunchConfig_t cfg = {};
   cfg.gridDim = dim3(static_cast<unsigned>(grid));
   cfg.blockDim = dim3(kBlockThreads);

@@ -31,8 +31,16 @@ struct FusedRolloutArgs {
   void* rh;            // scratch (B, H, W, 64): reset * h of the current step
   float* u;            // scratch (B, H, W, 64): the update gate of the current step
   unsigned* barrier;   // one counter, zero at launch (the launcher clears it on the stream)
+  // nullptr: grid barriers between the phases; else barrier + 1, 2 per 8 x 8 tile ([tile][half],
+  // cleared with the counter): phases wait only for the neighbour tiles they depend on.
+  unsigned* flags;
   int batch, height, width, steps;
 };
+
+// $PRIORMOTION_SGRU_SYNC=neighbors (read at each launch): per-tile flags instead of grid barriers
+// (FusedRolloutArgs::flags). Unset or anything else: grid barriers. Opt-in until it has run on a
+// GPU (written in session 24, compile-checked only).
+bool neighbour_sync_requested();
 
 // $PRIORMOTION_SGRU_FUSED=0 turns the fused path off (the per-step path runs instead).
 bool fused_rollout_requested();
@@ -42,7 +50,7 @@ bool fused_rollout_requested();
 // little shared memory, compute capability below 8.0).
 int fused_rollout_grid(bool bf16, int device, int64_t batch, int64_t height, int64_t width);
 
-// Clears a.barrier and launches on `stream` (capturable: a memset node and a cooperative kernel
+// Clears a.barrier (and a.flags) and launches on `stream` (capturable: a memset node and a cooperative kernel
 // node).
 void launch_fused_rollout(const FusedRolloutArgs& a, bool bf16, sgru_step_detail::Candidate act,
                           int grid, cudaStream_t stream);

@@ -177,11 +177,15 @@ bool run_fused(const at::Tensor& zc, const at::Tensor& h0, const at::Tensor& gz,
   const auto opts = h0.options();
   at::Tensor rh = at::empty({B, H, W, sgru_cuda::kFusedHid}, opts);
   at::Tensor u = at::empty({B, H, W, sgru_cuda::kFusedHid}, opts.dtype(at::kFloat));
-  at::Tensor barrier = at::empty({1}, opts.dtype(at::kInt));
+  // The grid barrier's counter, then with neighbour sync 2 flags a tile (cleared by the launch).
+  const bool neighbours = sgru_cuda::neighbour_sync_requested();
+  const int64_t tiles = B * ((H + 7) / 8) * ((W + 7) / 8);
+  at::Tensor barrier = at::empty({neighbours ? 1 + 2 * tiles : 1}, opts.dtype(at::kInt));
+  auto* counter = reinterpret_cast<unsigned*>(barrier.mutable_data_ptr<int>());
   sgru_cuda::FusedRolloutArgs a{hc.const_data_ptr(), gz.const_data_ptr(), cz.const_data_ptr(),
                                 wg.const_data_ptr(), wc.const_data_ptr(), out5.mutable_data_ptr(),
-                                rh.mutable_data_ptr(), u.mutable_data_ptr<float>(),
-                                reinterpret_cast<unsigned*>(barrier.mutable_data_ptr<int>()),
+                                rh.mutable_data_ptr(), u.mutable_data_ptr<float>(), counter,
+                                neighbours ? counter + 1 : nullptr,
                                 static_cast<int>(B), static_cast<int>(H), static_cast<int>(W),
                                 static_cast<int>(steps)};
   sgru_cuda::launch_fused_rollout(a, dtype == at::kBFloat16, act, grid, stream);
