@@ -795,6 +795,14 @@ def _kernels_run(fn):
     return [e.key for e in prof.key_averages()], out
 
 
+def _under_sanitizer() -> bool:
+    """Whether compute-sanitizer runs this process (it sets NV_SANITIZER_* variables and injects
+    libsanitizer-collection.so)."""
+    import os
+    return any(k.startswith("NV_SANITIZER") for k in os.environ) or \
+        "sanitizer" in os.environ.get("NVTX_INJECTION64_PATH", "")
+
+
 def _rollout(m, z, h0, candidate):
     return sgru_rollout(z, h0, m.gates.weight, m.gates.bias, m.candidate.weight,
                         m.candidate.bias, m.steps, candidate, backend="native")
@@ -928,7 +936,8 @@ def test_cuda_fused_rollout_neighbour_sync_equals_grid_barriers(dtype, shape, mo
         monkeypatch.setenv("PRIORMOTION_SGRU_SYNC", "neighbors")
         names, flags = _kernels_run(lambda: _rollout(m, z, h0, "tanh"))
         again = _rollout(m, z, h0, "tanh")
-    assert any(FUSED_KERNEL in n for n in names), names
+    # (Under compute-sanitizer the profiler sees no kernels: CUPTI takes one subscriber.)
+    assert any(FUSED_KERNEL in n for n in names) or (not names and _under_sanitizer()), names
     assert torch.equal(flags, grid) and torch.equal(again, grid)
 
 

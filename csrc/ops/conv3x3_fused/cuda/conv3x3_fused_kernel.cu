@@ -253,7 +253,8 @@ int tile_rows(int64_t images, int64_t H, int64_t W, int64_t n_tiles, int device)
 // (MotionNet's conv5_1: 64 tiles of 2 x 32 pixels x 64 channels and 24 chunks of C_in).
 // $PRIORMOTION_CONV3X3_SPLIT = 1-8 fixes it (tests, benchmarks); =auto takes the largest of 2 and
 // 4 that keeps tiles x split within two CTAs an SM and 3+ chunks a rank, else 1. Unset: 1 (no
-// split) until the split has run on a GPU (written in session 23, compile-checked only).
+// split): its tests pass on an H200 and memcheck is clean (session 24), but even split the kernel
+// is slower than cuDNN's fused conv on these layers (bench/results/nvidia-h200.md, session 24).
 int split_of(int64_t ctas, int chunks, int device) {
   const char* v = std::getenv("PRIORMOTION_CONV3X3_SPLIT");
   if (!v) return 1;

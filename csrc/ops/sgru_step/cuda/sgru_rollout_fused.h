@@ -38,8 +38,9 @@ struct FusedRolloutArgs {
 };
 
 // $PRIORMOTION_SGRU_SYNC=neighbors (read at each launch): per-tile flags instead of grid barriers
-// (FusedRolloutArgs::flags). Unset or anything else: grid barriers. Opt-in until it has run on a
-// GPU (written in session 24, compile-checked only).
+// (FusedRolloutArgs::flags). Unset or anything else: grid barriers. The same bits, tests pass and
+// compute-sanitizer is clean, but slower on an H200 (252.6 against 242.8 us for 20 steps at 64 x 64,
+// session 24): the phases stay latency-bound, so the waiting moved rather than shrank. Opt-in.
 bool neighbour_sync_requested();
 
 // $PRIORMOTION_SGRU_FUSED=0 turns the fused path off (the per-step path runs instead).
