@@ -309,6 +309,49 @@ def test_non_exact_reciprocals_at_every_boundary(native, columns):
     assert torch.equal(cells([torch.from_numpy(p)], None, 1, None, vs, ex), want)
 
 
+def _specials(n, seed):
+    """(n, 5) float32 rows inside the default crop except for -0.0, +-subnormals, +-tiny, NaN, +-Inf
+    and the crop's float32 edges on random axes."""
+    g = np.random.default_rng(seed)
+    p = cloud(n, seed, awkward=False)[:n]
+    tiny = np.finfo(F32).smallest_subnormal
+    vals = np.array([-0.0, 0.0, tiny, -tiny, 1e-30, -1e-30, np.nan, np.inf, -np.inf], F32)
+    rows = g.integers(0, n, n // 2)
+    p[rows, g.integers(0, 3, rows.size)] = g.choice(vals, rows.size)
+    return p
+
+
+@pytest.mark.parametrize("columns", [5, 4, 3])
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("storage", ["contiguous", "strided"])
+def test_int32_list_form_eight_lane_path(native, columns, layout, storage):
+    """The list form's int32 cells without poses on the default grid take an 8-lane AVX2 path
+    (x and y in float32, exact for v = 0.25: voxel_binning.h, bin_rows_avx2_f32xy), with 16-byte
+    row loads where rows hold 4+ contiguous floats. Against the reference and the 4-lane float64
+    path (int64 offsets, which never take it), bit for bit: every float32 voxel boundary and its
+    neighbours on each axis, the crop's edges, -0.0, subnormals, NaN and +-Inf, sweep lengths
+    that are not multiples of 8 (the tail), 3-, 4- and 5-float rows and strided columns."""
+    sweeps = [np.concatenate([awkward_rows(s), _specials(997 + 13 * s, s)]) for s in range(3)]
+    sweeps.append(_specials(8, 9))  # exactly one 8-row step
+    sweeps.append(_specials(5, 10))  # tail only
+    pts = []
+    for q in sweeps:
+        t = torch.from_numpy(np.ascontiguousarray(q[:, :columns]))
+        if storage == "strided":  # columns 2 apart: not 16-byte rows
+            w = torch.zeros(t.shape[0], 2 * columns)
+            w[:, ::2] = t
+            t = w[:, ::2]
+        pts.append(t)
+    n = len(pts)
+    want = voxel_cells_reference(pts, None, n, None, DEFAULT_VOXEL_SIZE, DEFAULT_EXTENTS,
+                                 torch.int64, layout)
+    got32 = cells(pts, None, n, dtype=torch.int32, layout=layout)
+    got64 = cells(pts, None, n, dtype=torch.int64, layout=layout)
+    assert torch.equal(got64, want)
+    assert got32.dtype == torch.int32 and torch.equal(got32.long(), want)
+    assert (want >= 0).sum() > 2000 and (want < 0).sum() > 100
+
+
 SCALAR_CASES = [(form, with_tf, dtype, layout) for form in ("list", "indexed32", "indexed64")
                 for with_tf in (False, True)
                 for dtype, layout in (("int64", "bev"), ("int32", "frames"))]

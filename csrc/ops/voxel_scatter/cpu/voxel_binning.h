@@ -40,6 +40,7 @@ struct Segment {
   int64_t n, s0, s1;
   int64_t sweep;  // the sweep of every row in the list form; unused in the indexed form
   int64_t first;  // index of row 0 in the concatenation of all segments
+  int64_t cols;   // the tensor's columns (>= 3): whether a 16-byte row load stays inside a row
 };
 
 // Everything the per-point loop reads, as plain numbers and pointers.
@@ -55,6 +56,8 @@ struct Params {
   // Every point inside the crop has its indices in [0, D) (checked at both float32 ends of the
   // crop: p -> floor(fl(p / v)) is monotonic), so the vector path's range check is the crop's.
   bool crop_in_range;
+  // x and y can be binned in float32, 8 lanes, bit for bit (bin_rows_avx2_f32xy): see f32_xy_exact.
+  bool f32_xy;
   int64_t out_st, out_s[3];
   int64_t num_sweeps;
   const double* tf;  // (T, 3, 4) row-major: R | t of each sweep; nullptr without transforms
@@ -143,6 +146,25 @@ inline bool crop_implies_range(const Params& P) {
   return true;
 }
 
+// Whether axes x and y (and the cell sums) are exact in float32, so that bin_rows_avx2_f32xy gives
+// the float64 path's cells bit for bit: 1 / v a power of two >= 1 on both axes (p * inv is then
+// exact in float32 as in float64, subnormal p included, and floor of an exact value is the same
+// integer), the crop implying the index ranges, every float32 inside the crop scaled below 2^24,
+// floor(p / v) - off exact (|off| + D < 2^24), and every offset of every sweep (num_sweeps x cells)
+// at most 2^24, so that the float32 sum ix s_x + iy s_y + iz s_z + t cells is exact too.
+inline bool f32_xy_exact(const Params& P) {
+  constexpr double kExact = 16777216.0;  // 2^24
+  if (!P.crop_in_range) return false;
+  for (int a = 0; a < 2; ++a) {
+    if (!P.exact_inv[a] || !(P.inv[a] >= 1.0)) return false;
+    const double lo = std::fabs(static_cast<double>(P.lo32[a])) * P.inv[a];
+    const double hi = std::fabs(static_cast<double>(P.hi32[a])) * P.inv[a];
+    if (!(lo < kExact && hi < kExact && std::fabs(P.off[a]) + P.dim[a] < kExact)) return false;
+  }
+  if (!(std::fabs(P.off[2]) + P.dim[2] < kExact)) return false;
+  return static_cast<double>(P.num_sweeps) * static_cast<double>(P.out_st) <= kExact;
+}
+
 // The Params of a checked grid; tf and sweep_index are set by the caller.
 inline Params params_of(const voxel_scatter_detail::Grid& g) {
   Params P{};
@@ -161,6 +183,7 @@ inline Params params_of(const voxel_scatter_detail::Grid& g) {
   P.out_st = g.out_stride_t;
   P.num_sweeps = g.num_sweeps;
   P.crop_in_range = crop_implies_range(P);
+  P.f32_xy = f32_xy_exact(P) && !force_range_checks();
   return P;
 }
 
@@ -331,6 +354,92 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
   bin_rows<SI, kTransform>(P, s, i, hi, sink);
 }
 
+// int32 cells of the list form without poses, 8 points a step, where Params::f32_xy holds (the
+// default grid: v = 0.25 m on x and y): x and y in float32 (the crop, p * inv, floor, - off: 8
+// lanes instead of 4), z in float64 as in bin_rows_avx2 (v = 0.4 m has no exact reciprocal), the
+// cell sum in float32 (exact: f32_xy_exact). The same cells bit for bit as bin_rows_avx2 with
+// about half its instructions a point (its loop is instruction-bound); the host binning of a CUDA
+// engine's frame is on that frame's critical path. Rows past the last multiple of 8 go to
+// bin_rows_avx2. $PRIORMOTION_VB_F32XY=0 (read once) keeps bin_rows_avx2 for every row.
+inline bool f32xy_allowed() {
+  static const bool yes = [] {
+    const char* v = std::getenv("PRIORMOTION_VB_F32XY");
+    return !(v != nullptr && std::string(v) == "0");
+  }();
+  return yes;
+}
+
+template <typename Sink>
+__attribute__((target("avx2"))) void bin_rows_avx2_f32xy(const Params& P, const Segment& s,
+                                                         int64_t lo, int64_t hi, Sink& sink) {
+  const __m256 lox = _mm256_set1_ps(P.lo32[0]), hix = _mm256_set1_ps(P.hi32[0]);
+  const __m256 loy = _mm256_set1_ps(P.lo32[1]), hiy = _mm256_set1_ps(P.hi32[1]);
+  const __m256 loz = _mm256_set1_ps(P.lo32[2]), hiz = _mm256_set1_ps(P.hi32[2]);
+  // Powers of two and integers below 2^24 (f32_xy_exact): exact in float32.
+  const __m256 inx = _mm256_set1_ps(static_cast<float>(P.inv[0]));
+  const __m256 iny = _mm256_set1_ps(static_cast<float>(P.inv[1]));
+  const __m256 ox = _mm256_set1_ps(static_cast<float>(P.off[0]));
+  const __m256 oy = _mm256_set1_ps(static_cast<float>(P.off[1]));
+  const __m256 sx = _mm256_set1_ps(static_cast<float>(P.out_s[0]));
+  const __m256 sy = _mm256_set1_ps(static_cast<float>(P.out_s[1]));
+  const __m256 sz = _mm256_set1_ps(static_cast<float>(P.out_s[2]));
+  const __m256 at = _mm256_set1_ps(static_cast<float>(sink.base(s.sweep)));
+  const __m256d vz = _mm256_set1_pd(P.exact_inv[2] ? P.inv[2] : P.v[2]);
+  const __m256d oz = _mm256_set1_pd(P.off[2]);
+  const bool mz = P.exact_inv[2];
+  const __m256i dropped = _mm256_set1_epi32(-1);
+  const float* base = s.base;
+  const int64_t s0 = s.s0, s1 = s.s1;
+  int32_t* out = sink.out + s.first;
+  int64_t i = lo;
+  // Rows of at least 4 contiguous floats (x, y, z, then anything: LiDAR arrays are (N, 4) or (N, 5)):
+  // one 16-byte load a row and a transpose, 15 instructions for 8 rows' x, y, z instead of ~27
+  // element loads and inserts. Anything else (3-column tensors, whose last row's 16-byte load
+  // could read past the data; strided columns) loads element by element.
+  const bool rows16 = s1 == 1 && s.cols >= 4;
+  for (; i + 8 <= hi; i += 8) {
+    const float* r = base + i * s0;
+    __m256 x, y, z;
+    if (rows16) {
+      const __m256 a = _mm256_loadu2_m128(r + 4 * s0, r), b = _mm256_loadu2_m128(r + 5 * s0, r + s0);
+      const __m256 c = _mm256_loadu2_m128(r + 6 * s0, r + 2 * s0),
+                   d = _mm256_loadu2_m128(r + 7 * s0, r + 3 * s0);
+      const __m256 ab = _mm256_unpacklo_ps(a, b), cd = _mm256_unpacklo_ps(c, d);  // x x y y
+      const __m256 ab2 = _mm256_unpackhi_ps(a, b), cd2 = _mm256_unpackhi_ps(c, d);  // z z w w
+      x = _mm256_shuffle_ps(ab, cd, _MM_SHUFFLE(1, 0, 1, 0));
+      y = _mm256_shuffle_ps(ab, cd, _MM_SHUFFLE(3, 2, 3, 2));
+      z = _mm256_shuffle_ps(ab2, cd2, _MM_SHUFFLE(1, 0, 1, 0));
+    } else {
+      x = _mm256_setr_ps(r[0], r[s0], r[2 * s0], r[3 * s0], r[4 * s0], r[5 * s0], r[6 * s0], r[7 * s0]);
+      r += s1;
+      y = _mm256_setr_ps(r[0], r[s0], r[2 * s0], r[3 * s0], r[4 * s0], r[5 * s0], r[6 * s0], r[7 * s0]);
+      r += s1;
+      z = _mm256_setr_ps(r[0], r[s0], r[2 * s0], r[3 * s0], r[4 * s0], r[5 * s0], r[6 * s0], r[7 * s0]);
+    }
+    // The scalar path's strict float32 compares: NaN and +-Inf fail them.
+    const __m256 in = _mm256_and_ps(
+        _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(x, lox, _CMP_GT_OQ), _mm256_cmp_ps(x, hix, _CMP_LT_OQ)),
+                      _mm256_and_ps(_mm256_cmp_ps(y, loy, _CMP_GT_OQ), _mm256_cmp_ps(y, hiy, _CMP_LT_OQ))),
+        _mm256_and_ps(_mm256_cmp_ps(z, loz, _CMP_GT_OQ), _mm256_cmp_ps(z, hiz, _CMP_LT_OQ)));
+    const __m256 fx = _mm256_sub_ps(_mm256_floor_ps(_mm256_mul_ps(x, inx)), ox);
+    const __m256 fy = _mm256_sub_ps(_mm256_floor_ps(_mm256_mul_ps(y, iny)), oy);
+    const __m256d z0 = _mm256_cvtps_pd(_mm256_castps256_ps128(z));
+    const __m256d z1 = _mm256_cvtps_pd(_mm256_extractf128_ps(z, 1));
+    const __m256d q0 = mz ? _mm256_mul_pd(z0, vz) : _mm256_div_pd(z0, vz);
+    const __m256d q1 = mz ? _mm256_mul_pd(z1, vz) : _mm256_div_pd(z1, vz);
+    const __m256 fz = _mm256_set_m128(_mm256_cvtpd_ps(_mm256_sub_pd(_mm256_floor_pd(q1), oz)),
+                                      _mm256_cvtpd_ps(_mm256_sub_pd(_mm256_floor_pd(q0), oz)));
+    // Dropped lanes hold garbage (cvtt of a NaN or huge value is 0x80000000): replaced below.
+    const __m256 cell = _mm256_add_ps(
+        _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(fx, sx), _mm256_mul_ps(fy, sy)), _mm256_mul_ps(fz, sz)),
+        at);
+    const __m256i c = _mm256_castps_si256(_mm256_blendv_ps(
+        _mm256_castsi256_ps(dropped), _mm256_castsi256_ps(_mm256_cvttps_epi32(cell)), in));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(out + i), c);
+  }
+  bin_rows_avx2<ListForm, false>(P, s, i, hi, sink);
+}
+
 // ATen's choice (it honours ATEN_CPU_CAPABILITY=default, which the tests use to reach the scalar
 // path) and the CPU's own report.
 inline bool use_avx2() {
@@ -365,6 +474,12 @@ void bin(const Params& P, const std::vector<Segment>& segs, int64_t total, const
       if (lo >= hi) continue;
 #ifdef PRIORMOTION_VB_AVX2
       if (avx2) {
+        if constexpr (std::is_same_v<SI, ListForm> && !kTransform && kCells32<Sink>) {
+          if (P.f32_xy && f32xy_allowed()) {
+            bin_rows_avx2_f32xy(P, *s, lo, hi, local);
+            continue;
+          }
+        }
         bin_rows_avx2<SI, kTransform>(P, *s, lo, hi, local);
         continue;
       }
@@ -421,7 +536,7 @@ inline Prepared prepare(const voxel_scatter_detail::Grid& g, at::TensorList poin
   for (size_t t = 0; t < points.size(); ++t) {
     const auto& p = points[t];
     r.segs.push_back({p.const_data_ptr<float>(), p.size(0), p.stride(0), p.stride(1),
-                      static_cast<int64_t>(t), r.total});
+                      static_cast<int64_t>(t), r.total, p.size(1)});
     r.total += p.size(0);
   }
   return r;
