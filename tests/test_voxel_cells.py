@@ -324,9 +324,10 @@ def _specials(n, seed):
 @pytest.mark.parametrize("columns", [5, 4, 3])
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("storage", ["contiguous", "strided"])
-def test_int32_list_form_eight_lane_path(native, columns, layout, storage):
-    """The list form's int32 cells without poses on the default grid take an 8-lane AVX2 path
-    (x and y in float32, exact for v = 0.25: voxel_binning.h, bin_rows_avx2_f32xy), with 16-byte
+@pytest.mark.parametrize("with_tf", [False, True])
+def test_int32_list_form_eight_lane_path(native, columns, layout, storage, with_tf):
+    """The list form's int32 cells on the default grid take an 8-lane AVX2 path (poses in float64
+    as before, then x and y in float32, exact for v = 0.25: voxel_binning.h, bin_rows_avx2_f32xy), with 16-byte
     row loads where rows hold 4+ contiguous floats. Against the reference and the 4-lane float64
     path (int64 offsets, which never take it), bit for bit: every float32 voxel boundary and its
     neighbours on each axis, the crop's edges, -0.0, subnormals, NaN and +-Inf, sweep lengths
@@ -343,10 +344,15 @@ def test_int32_list_form_eight_lane_path(native, columns, layout, storage):
             t = w[:, ::2]
         pts.append(t)
     n = len(pts)
-    want = voxel_cells_reference(pts, None, n, None, DEFAULT_VOXEL_SIZE, DEFAULT_EXTENTS,
+    # Small motions (as ego poses between sweeps), so that most transformed points stay inside.
+    tf = None
+    if with_tf:
+        tf = torch.from_numpy(random_poses(n, 11))
+        tf[:, :3, 3] *= 0.1
+    want = voxel_cells_reference(pts, None, n, tf, DEFAULT_VOXEL_SIZE, DEFAULT_EXTENTS,
                                  torch.int64, layout)
-    got32 = cells(pts, None, n, dtype=torch.int32, layout=layout)
-    got64 = cells(pts, None, n, dtype=torch.int64, layout=layout)
+    got32 = cells(pts, None, n, tf, dtype=torch.int32, layout=layout)
+    got64 = cells(pts, None, n, tf, dtype=torch.int64, layout=layout)
     assert torch.equal(got64, want)
     assert got32.dtype == torch.int32 and torch.equal(got32.long(), want)
     assert (want >= 0).sum() > 2000 and (want < 0).sum() > 100

@@ -354,10 +354,11 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
   bin_rows<SI, kTransform>(P, s, i, hi, sink);
 }
 
-// int32 cells of the list form without poses, 8 points a step, where Params::f32_xy holds (the
-// default grid: v = 0.25 m on x and y): x and y in float32 (the crop, p * inv, floor, - off: 8
-// lanes instead of 4), z in float64 as in bin_rows_avx2 (v = 0.4 m has no exact reciprocal), the
-// cell sum in float32 (exact: f32_xy_exact). The same cells bit for bit as bin_rows_avx2 with
+// int32 cells of the list form, 8 points a step, where Params::f32_xy holds (the default grid:
+// v = 0.25 m on x and y): poses (if any) in float64 on two halves of 4 as in bin_rows_avx2, then x
+// and y in float32 (the crop, p * inv, floor, - off: 8 lanes instead of 4), z in float64 as in
+// bin_rows_avx2 (v = 0.4 m has no exact reciprocal), the cell sum in float32 (exact:
+// f32_xy_exact). The same cells bit for bit as bin_rows_avx2 with
 // about half its instructions a point (its loop is instruction-bound); the host binning of a CUDA
 // engine's frame is on that frame's critical path. Rows past the last multiple of 8 go to
 // bin_rows_avx2. $PRIORMOTION_VB_F32XY=0 (read once) keeps bin_rows_avx2 for every row.
@@ -369,7 +370,7 @@ inline bool f32xy_allowed() {
   return yes;
 }
 
-template <typename Sink>
+template <bool kTransform, typename Sink>
 __attribute__((target("avx2"))) void bin_rows_avx2_f32xy(const Params& P, const Segment& s,
                                                          int64_t lo, int64_t hi, Sink& sink) {
   const __m256 lox = _mm256_set1_ps(P.lo32[0]), hix = _mm256_set1_ps(P.hi32[0]);
@@ -388,6 +389,27 @@ __attribute__((target("avx2"))) void bin_rows_avx2_f32xy(const Params& P, const 
   const __m256d oz = _mm256_set1_pd(P.off[2]);
   const bool mz = P.exact_inv[2];
   const __m256i dropped = _mm256_set1_epi32(-1);
+  __m256d m[12];  // the segment's sweep pose (list form: one sweep a segment)
+  if constexpr (kTransform)
+    for (int k = 0; k < 12; ++k) m[k] = _mm256_set1_pd(P.tf[12 * s.sweep + k]);
+  // bin_rows_avx2's pose on 4 lanes: ((R0 x + R1 y) + R2 z) + t0 in float64, every product
+  // rounded (no FMA), then rounded to float32.
+  const auto pose4 = [&](__m128 x4, __m128 y4, __m128 z4, __m128& ox4, __m128& oy4, __m128& oz4)
+                         __attribute__((target("avx2"), always_inline)) {
+                           const __m256d xd = _mm256_cvtps_pd(x4), yd = _mm256_cvtps_pd(y4),
+                                         zd = _mm256_cvtps_pd(z4);
+                           __m128 o[3];
+                           for (int r = 0; r < 3; ++r) {
+                             const __m256d a = rounded_pd(_mm256_mul_pd(m[4 * r], xd));
+                             const __m256d b = rounded_pd(_mm256_mul_pd(m[4 * r + 1], yd));
+                             const __m256d c = rounded_pd(_mm256_mul_pd(m[4 * r + 2], zd));
+                             o[r] = _mm256_cvtpd_ps(
+                                 _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(a, b), c), m[4 * r + 3]));
+                           }
+                           ox4 = o[0];
+                           oy4 = o[1];
+                           oz4 = o[2];
+                         };
   const float* base = s.base;
   const int64_t s0 = s.s0, s1 = s.s1;
   int32_t* out = sink.out + s.first;
@@ -416,6 +438,14 @@ __attribute__((target("avx2"))) void bin_rows_avx2_f32xy(const Params& P, const 
       r += s1;
       z = _mm256_setr_ps(r[0], r[s0], r[2 * s0], r[3 * s0], r[4 * s0], r[5 * s0], r[6 * s0], r[7 * s0]);
     }
+    if constexpr (kTransform) {
+      __m128 x0, y0, z0, x1, y1, z1;
+      pose4(_mm256_castps256_ps128(x), _mm256_castps256_ps128(y), _mm256_castps256_ps128(z), x0, y0, z0);
+      pose4(_mm256_extractf128_ps(x, 1), _mm256_extractf128_ps(y, 1), _mm256_extractf128_ps(z, 1), x1, y1, z1);
+      x = _mm256_set_m128(x1, x0);
+      y = _mm256_set_m128(y1, y0);
+      z = _mm256_set_m128(z1, z0);
+    }
     // The scalar path's strict float32 compares: NaN and +-Inf fail them.
     const __m256 in = _mm256_and_ps(
         _mm256_and_ps(_mm256_and_ps(_mm256_cmp_ps(x, lox, _CMP_GT_OQ), _mm256_cmp_ps(x, hix, _CMP_LT_OQ)),
@@ -437,7 +467,7 @@ __attribute__((target("avx2"))) void bin_rows_avx2_f32xy(const Params& P, const 
         _mm256_castsi256_ps(dropped), _mm256_castsi256_ps(_mm256_cvttps_epi32(cell)), in));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(out + i), c);
   }
-  bin_rows_avx2<ListForm, false>(P, s, i, hi, sink);
+  bin_rows_avx2<ListForm, kTransform>(P, s, i, hi, sink);
 }
 
 // ATen's choice (it honours ATEN_CPU_CAPABILITY=default, which the tests use to reach the scalar
@@ -474,9 +504,9 @@ void bin(const Params& P, const std::vector<Segment>& segs, int64_t total, const
       if (lo >= hi) continue;
 #ifdef PRIORMOTION_VB_AVX2
       if (avx2) {
-        if constexpr (std::is_same_v<SI, ListForm> && !kTransform && kCells32<Sink>) {
+        if constexpr (std::is_same_v<SI, ListForm> && kCells32<Sink>) {
           if (P.f32_xy && f32xy_allowed()) {
-            bin_rows_avx2_f32xy(P, *s, lo, hi, local);
+            bin_rows_avx2_f32xy<kTransform>(P, *s, lo, hi, local);
             continue;
           }
         }
