@@ -902,6 +902,12 @@ def test_cuda_fused_rollouts_on_two_streams_at_once():
     launch guarantees each grid its co-residency (a grid barrier inside one cannot wait on CTAs
     the other keeps out), so both finish and equal their serial results. A deadlock would end in
     the barrier's watchdog trap after a minute, failing this test."""
+    _two_streams_equal_serial(repeats=5)
+
+
+def _two_streams_equal_serial(repeats: int) -> None:
+    """Two design-shape rollouts queued `repeats` times on two streams each equal their serial
+    result."""
     runs = [_fused_inputs(torch.float16, 1, 64, 64, 20, "tanh", seed=s) for s in (7, 8)]
     with torch.no_grad():
         serial = [_rollout(m, z, h0, "tanh") for m, _, z, h0 in runs]
@@ -909,7 +915,7 @@ def test_cuda_fused_rollouts_on_two_streams_at_once():
         for s in streams:
             s.wait_stream(torch.cuda.current_stream())
         outs = [[], []]
-        for _ in range(5):
+        for _ in range(repeats):
             for i, (s, (m, _, z, h0)) in enumerate(zip(streams, runs)):
                 with torch.cuda.stream(s):
                     outs[i].append(_rollout(m, z, h0, "tanh"))
@@ -963,16 +969,4 @@ def test_cuda_fused_rollout_neighbour_sync_in_a_graph_and_on_two_streams(monkeyp
             graph.replay()
             torch.cuda.synchronize()
             assert torch.equal(out, roll())
-        runs = [_fused_inputs(torch.float16, 1, 64, 64, 20, "tanh", seed=s) for s in (7, 8)]
-        serial = [_rollout(mm, zz, hh, "tanh") for mm, _, zz, hh in runs]
-        streams = [torch.cuda.Stream(), torch.cuda.Stream()]
-        for st in streams:
-            st.wait_stream(torch.cuda.current_stream())
-        outs = [[], []]
-        for _ in range(3):
-            for i, (st, (mm, _, zz, hh)) in enumerate(zip(streams, runs)):
-                with torch.cuda.stream(st):
-                    outs[i].append(_rollout(mm, zz, hh, "tanh"))
-        torch.cuda.synchronize()
-    for i in range(2):
-        assert all(torch.equal(o, serial[i]) for o in outs[i])
+    _two_streams_equal_serial(repeats=3)
