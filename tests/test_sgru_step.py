@@ -858,13 +858,20 @@ def test_cuda_fused_rollout_in_a_cuda_graph(dtype):
     """Captured (a memset of the barrier counter and one cooperative kernel node), refilled and
     replayed twice: each replay equals the eager rollout of the new inputs bit for bit, so the
     barrier is cleared on every replay."""
+    _graph_replays_equal_eager(dtype, warmups=2, refill_z=True)
+
+
+def _graph_replays_equal_eager(dtype, warmups: int, refill_z: bool) -> None:
+    """A design-shape rollout (2 images) captured after `warmups` side-stream runs, its inputs
+    refilled (h0, and z where refill_z) and replayed twice: each replay equals the eager rollout of
+    the new inputs bit for bit."""
     m, _, z, h0 = _fused_inputs(dtype, 2, 64, 64, 20, "tanh")
     roll = lambda: _rollout(m, z, h0, "tanh")  # noqa: E731
     with torch.no_grad():
         s = torch.cuda.Stream()
         s.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(s):
-            for _ in range(2):
+            for _ in range(warmups):
                 roll()
         torch.cuda.current_stream().wait_stream(s)
         graph = torch.cuda.CUDAGraph()
@@ -872,7 +879,8 @@ def test_cuda_fused_rollout_in_a_cuda_graph(dtype):
             out = roll()
         for seed in (5, 6):
             g = torch.Generator().manual_seed(seed)
-            z.copy_(torch.randn(z.shape, generator=g).to(z))
+            if refill_z:
+                z.copy_(torch.randn(z.shape, generator=g).to(z))
             h0.copy_(torch.randn(h0.shape, generator=g).to(h0))
             graph.replay()
             torch.cuda.synchronize()
@@ -952,21 +960,5 @@ def test_cuda_fused_rollout_neighbour_sync_in_a_graph_and_on_two_streams(monkeyp
     """Neighbour sync captured (the memset clears every flag at each replay: a stale flag would let
     the second replay's phases run early) and two rollouts on two streams at once."""
     monkeypatch.setenv("PRIORMOTION_SGRU_SYNC", "neighbors")
-    m, _, z, h0 = _fused_inputs(torch.float16, 2, 64, 64, 20, "tanh")
-    roll = lambda: _rollout(m, z, h0, "tanh")  # noqa: E731
-    with torch.no_grad():
-        s = torch.cuda.Stream()
-        s.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(s):
-            roll()
-        torch.cuda.current_stream().wait_stream(s)
-        graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph):
-            out = roll()
-        for seed in (5, 6):
-            g = torch.Generator().manual_seed(seed)
-            h0.copy_(torch.randn(h0.shape, generator=g).to(h0))
-            graph.replay()
-            torch.cuda.synchronize()
-            assert torch.equal(out, roll())
+    _graph_replays_equal_eager(torch.float16, warmups=1, refill_z=False)
     _two_streams_equal_serial(repeats=3)

@@ -183,7 +183,7 @@ inline Params params_of(const voxel_scatter_detail::Grid& g) {
   P.out_st = g.out_stride_t;
   P.num_sweeps = g.num_sweeps;
   P.crop_in_range = crop_implies_range(P);
-  P.f32_xy = f32_xy_exact(P) && !force_range_checks();
+  P.f32_xy = f32_xy_exact(P);  // (false under PRIORMOTION_VB_RANGE_CHECKS=1: needs crop_in_range)
   return P;
 }
 
@@ -229,6 +229,23 @@ constexpr bool kCells32 = Cells32<Sink>::value;
 __attribute__((target("avx2"), always_inline)) inline __m256d rounded_pd(__m256d v) {
   asm("" : "+x"(v));  // as rounded(): keeps the product out of an FMA
   return v;
+}
+
+// cell_of's pose on 4 lanes (m: per lane R | t of its sweep, row-major): ((R0 x + R1 y) + R2 z) + t0
+// in float64, every product rounded (no FMA), then rounded to float32, in place.
+__attribute__((target("avx2"), always_inline)) inline void pose_ps(const __m256d (&m)[12], __m128& x,
+                                                                   __m128& y, __m128& z) {
+  const __m256d xd = _mm256_cvtps_pd(x), yd = _mm256_cvtps_pd(y), zd = _mm256_cvtps_pd(z);
+  __m128 o[3];
+  for (int r = 0; r < 3; ++r) {
+    const __m256d a = rounded_pd(_mm256_mul_pd(m[4 * r], xd));
+    const __m256d b = rounded_pd(_mm256_mul_pd(m[4 * r + 1], yd));
+    const __m256d c = rounded_pd(_mm256_mul_pd(m[4 * r + 2], zd));
+    o[r] = _mm256_cvtpd_ps(_mm256_add_pd(_mm256_add_pd(_mm256_add_pd(a, b), c), m[4 * r + 3]));
+  }
+  x = o[0];
+  y = o[1];
+  z = o[2];
 }
 
 // The same per-point arithmetic on 4 points per step: every operation is an IEEE-exact packed
@@ -306,19 +323,7 @@ __attribute__((target("avx2"))) void bin_rows_avx2(const Params& P, const Segmen
           for (int k = 0; k < 12; ++k) m[k] = _mm256_setr_pd(a[k], b[k], c[k], d[k]);
       }
     }
-    if constexpr (kTransform) {
-      const __m256d xd = _mm256_cvtps_pd(x), yd = _mm256_cvtps_pd(y), zd = _mm256_cvtps_pd(z);
-      __m256d p[3];
-      for (int r = 0; r < 3; ++r) {
-        const __m256d a = rounded_pd(_mm256_mul_pd(m[4 * r], xd));
-        const __m256d b = rounded_pd(_mm256_mul_pd(m[4 * r + 1], yd));
-        const __m256d c = rounded_pd(_mm256_mul_pd(m[4 * r + 2], zd));
-        p[r] = _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(a, b), c), m[4 * r + 3]);
-      }
-      x = _mm256_cvtpd_ps(p[0]);
-      y = _mm256_cvtpd_ps(p[1]);
-      z = _mm256_cvtpd_ps(p[2]);
-    }
+    if constexpr (kTransform) pose_ps(m, x, y, z);
     const __m128 in = _mm_and_ps(
         _mm_and_ps(_mm_and_ps(_mm_cmpgt_ps(x, lox), _mm_cmplt_ps(x, hix)),
                    _mm_and_ps(_mm_cmpgt_ps(y, loy), _mm_cmplt_ps(y, hiy))),
@@ -392,24 +397,6 @@ __attribute__((target("avx2"))) void bin_rows_avx2_f32xy(const Params& P, const 
   __m256d m[12];  // the segment's sweep pose (list form: one sweep a segment)
   if constexpr (kTransform)
     for (int k = 0; k < 12; ++k) m[k] = _mm256_set1_pd(P.tf[12 * s.sweep + k]);
-  // bin_rows_avx2's pose on 4 lanes: ((R0 x + R1 y) + R2 z) + t0 in float64, every product
-  // rounded (no FMA), then rounded to float32.
-  const auto pose4 = [&](__m128 x4, __m128 y4, __m128 z4, __m128& ox4, __m128& oy4, __m128& oz4)
-                         __attribute__((target("avx2"), always_inline)) {
-                           const __m256d xd = _mm256_cvtps_pd(x4), yd = _mm256_cvtps_pd(y4),
-                                         zd = _mm256_cvtps_pd(z4);
-                           __m128 o[3];
-                           for (int r = 0; r < 3; ++r) {
-                             const __m256d a = rounded_pd(_mm256_mul_pd(m[4 * r], xd));
-                             const __m256d b = rounded_pd(_mm256_mul_pd(m[4 * r + 1], yd));
-                             const __m256d c = rounded_pd(_mm256_mul_pd(m[4 * r + 2], zd));
-                             o[r] = _mm256_cvtpd_ps(
-                                 _mm256_add_pd(_mm256_add_pd(_mm256_add_pd(a, b), c), m[4 * r + 3]));
-                           }
-                           ox4 = o[0];
-                           oy4 = o[1];
-                           oz4 = o[2];
-                         };
   const float* base = s.base;
   const int64_t s0 = s.s0, s1 = s.s1;
   int32_t* out = sink.out + s.first;
@@ -438,10 +425,11 @@ __attribute__((target("avx2"))) void bin_rows_avx2_f32xy(const Params& P, const 
       r += s1;
       z = _mm256_setr_ps(r[0], r[s0], r[2 * s0], r[3 * s0], r[4 * s0], r[5 * s0], r[6 * s0], r[7 * s0]);
     }
-    if constexpr (kTransform) {
-      __m128 x0, y0, z0, x1, y1, z1;
-      pose4(_mm256_castps256_ps128(x), _mm256_castps256_ps128(y), _mm256_castps256_ps128(z), x0, y0, z0);
-      pose4(_mm256_extractf128_ps(x, 1), _mm256_extractf128_ps(y, 1), _mm256_extractf128_ps(z, 1), x1, y1, z1);
+    if constexpr (kTransform) {  // bin_rows_avx2's pose, on each half of 4
+      __m128 x0 = _mm256_castps256_ps128(x), y0 = _mm256_castps256_ps128(y), z0 = _mm256_castps256_ps128(z);
+      __m128 x1 = _mm256_extractf128_ps(x, 1), y1 = _mm256_extractf128_ps(y, 1), z1 = _mm256_extractf128_ps(z, 1);
+      pose_ps(m, x0, y0, z0);
+      pose_ps(m, x1, y1, z1);
       x = _mm256_set_m128(x1, x0);
       y = _mm256_set_m128(y1, y0);
       z = _mm256_set_m128(z1, z0);
