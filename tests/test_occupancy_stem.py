@@ -84,6 +84,36 @@ def test_listed_x1_equals_the_dense_pass(monkeypatch, dtype, b, t, h, w, density
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("b, t, h, w, z, density, x1", [
+    (1, 5, 64, 96, 13, 0.02, "listed"),  # a LiDAR-like frame, MotionNet's 13 bins
+    (2, 3, 21, 45, 13, 0.3, "listed"),   # partial tiles; the grid's size is not a multiple of 16
+    (2, 3, 21, 45, 13, 0.3, "dense"),    # (its last chunk is read in part)
+    (1, 2, 40, 40, 16, 1.0, "listed"),   # 16 bins: the widest rows
+    (1, 3, 33, 17, 7, 0.2, "listed"),    # 7 bins: rows of every 16-byte phase
+    (1, 1, 16, 16, 13, 0.0, "listed"),   # one tile, nothing set
+])
+def test_prefetched_rows_equal_the_direct_loads(monkeypatch, dtype, b, t, h, w, z, density, x1):
+    """$PRIORMOTION_STEM_PREFETCH=1 stages each tile's cell rows by cp.async (16-byte chunks from
+    any phase, zero-filled past the grid's ends) and builds the masks from shared memory: the
+    same masks, so the same bits as the direct byte loads; a grid view at an odd address takes the
+    direct loads."""
+    bev, w1, b1, w2, b2 = (x.cuda() for x in _case(b, t, h, w, z, 32, 32, density, seed=8))
+    monkeypatch.setenv("PRIORMOTION_STEM_X1", x1)
+    run = lambda grid: occupancy_stem(grid, w1, b1, w2, b2, dtype, backend="native")  # noqa: E731
+    monkeypatch.setenv("PRIORMOTION_STEM_PREFETCH", "0")
+    direct = run(bev)
+    monkeypatch.setenv("PRIORMOTION_STEM_PREFETCH", "1")
+    prefetched = run(bev)
+    assert torch.equal(prefetched.view(torch.int16), direct.view(torch.int16))
+    odd = torch.empty(bev.numel() + 1, dtype=torch.uint8, device="cuda")[1:].view(bev.shape)
+    odd.copy_(bev)  # contiguous, at an odd address
+    assert torch.equal(run(odd).view(torch.int16), direct.view(torch.int16))
+    assert _err(prefetched, occupancy_stem_reference(bev.cpu(), w1.cpu(), b1.cpu(), w2.cpu(), b2.cpu(),
+                                                     torch.float64)) <= 2 * TOL[dtype]
+
+
+@pytest.mark.cuda
 def test_fused_no_bias_nan_and_uint8():
     """No biases; a NaN weight gives NaN exactly where it is read (the ReLU keeps NaN); uint8
     values > 1 count as occupied."""
@@ -99,7 +129,9 @@ def test_fused_no_bias_nan_and_uint8():
 
 
 @pytest.mark.cuda
-def test_fused_in_a_cuda_graph():
+@pytest.mark.parametrize("prefetch", ["0", "1"])
+def test_fused_in_a_cuda_graph(monkeypatch, prefetch):
+    monkeypatch.setenv("PRIORMOTION_STEM_PREFETCH", prefetch)
     bev, w1, b1, w2, b2 = (x.cuda() for x in _case(1, 5, 32, 32, 13, 32, 32, 0.05, seed=5))
     eager = occupancy_stem(bev, w1, b1, w2, b2, torch.float16, backend="native")
     g = torch.cuda.CUDAGraph()

@@ -58,6 +58,14 @@ __device__ __forceinline__ void cp_async_16_or_zero(void* smem_dst, const void* 
                "r"(valid ? 16 : 0)
                : "memory");
 }
+// The same with the first src_bytes (0..16) bytes read and the rest zero-filled: a 16-byte chunk
+// that ends past a buffer's end. gmem_src must be a mapped address even where src_bytes is 0.
+__device__ __forceinline__ void cp_async_16_partial(void* smem_dst, const void* gmem_src, int src_bytes) {
+  const auto addr = static_cast<uint32_t>(__cvta_generic_to_shared(smem_dst));
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(addr), "l"(gmem_src),
+               "r"(src_bytes)
+               : "memory");
+}
 __device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::: "memory"); }
 template <int N>
 __device__ __forceinline__ void cp_async_wait() {

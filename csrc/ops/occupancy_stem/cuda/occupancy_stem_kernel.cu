@@ -4,7 +4,13 @@
 //
 // A CTA loops over 16 x 16 output tiles of one frame (persistent: the weights are staged once):
 //   1. the 16-bit height mask of each of the tile's (16+4)^2 cells (the bytes of a grid row are
-//      contiguous, so the loads coalesce);
+//      contiguous, so the loads coalesce). With kPrefetch ($PRIORMOTION_STEM_PREFETCH=1, on a
+//      16-byte aligned grid) the tile's 20 cell rows arrive as raw 16-byte chunks by cp.async,
+//      issued while the previous tile is computed (the first tile's before the weight staging),
+//      and the masks are built from shared memory: the global latency leaves the tile's chain, and
+//      the 13 strided byte loads a cell become ~1.4 chunk copies a thread. Measured (H200, session
+//      25, in a graph): 51.8-52.0 us against 50.5-50.6 with the byte loads, so the mask loads were
+//      not what the kernel waits on, and it stays opt-in;
 //   2. x1 = conv_pre_1 on the (16+2)^2 halo pixels, exactly as occupancy_conv (bias, then the set
 //      voxels' weights tap-major and bin-ascending, fp32, ReLU, one rounding to T), zero outside
 //      the image (conv_pre_2's padding), into shared memory [pixel][32 + 8] (the +8: the 8 rows an
@@ -58,12 +64,16 @@ constexpr int kMaxBins = 16;
 
 struct Geometry {
   int frames, H, W, Z, tiles_x, tiles_y;
+  int64_t bytes;  // of the whole grid: kPrefetch's chunks past its end are zero-filled
 };
+
+// kPrefetch: 16-byte chunks a raw cell row (20 cells of Z bytes from any 16-byte phase).
+__host__ __device__ constexpr int raw_chunks(int Z) { return (15 + kCells * Z + 15) / 16; }
 
 // Shared memory, in bytes from the start (all offsets 16-byte aligned).
 struct Layout {
-  int table, b1, b2, empty, w2, x1, mask, list, count, total;
-  __host__ __device__ explicit Layout(int Z) {
+  int table, b1, b2, empty, w2, x1, mask, list, count, raw, total;
+  __host__ __device__ Layout(int Z, bool prefetch) {
     table = 0;                                   // float [9][Z][kC]
     b1 = table + 9 * Z * kC * 4;                 // float [kC]
     b2 = b1 + kC * 4;                            // float [kC]
@@ -73,11 +83,47 @@ struct Layout {
     mask = x1 + kHalo * kHalo * kXS * 2;         // uint16 [kCells * kCells]
     list = mask + kCells * kCells * 2;           // uint16 [kHalo * kHalo]: pixels to sum
     count = list + kHalo * kHalo * 2;            // int: listed pixels
-    total = (count + 4 + 15) / 16 * 16;
+    raw = (count + 4 + 15) / 16 * 16;            // kPrefetch: uint8 [kCells][raw_chunks(Z) * 16]
+    total = raw + (prefetch ? kCells * raw_chunks(Z) * 16 : 0);
   }
 };
 
 
+
+// The frame and origin of tile `tile` (frame-major, then tile rows).
+__device__ __forceinline__ void tile_origin(const Geometry& g, int tile, int& f, int& y0, int& x0) {
+  f = tile / (g.tiles_y * g.tiles_x);
+  const int rem = tile % (g.tiles_y * g.tiles_x);
+  y0 = (rem / g.tiles_x) * kTile;
+  x0 = (rem % g.tiles_x) * kTile;
+}
+
+// Byte offset in the grid of cell (y, x0 - 2) of frame f: the start of a tile's cell row r =
+// y - y0 + 2. Negative only for the first frame's first row at x0 = 0 (the cells left of the
+// image); such bytes are never used.
+__device__ __forceinline__ int64_t row_start(const Geometry& g, int f, int y, int x0) {
+  return ((static_cast<int64_t>(f) * g.H + y) * g.W + (x0 - 2)) * g.Z;
+}
+
+// kPrefetch: tile `tile`'s cell rows inside the image as raw chunks into s_raw (one cp.async group
+// a thread): row r holds the 16-byte chunks from row_start rounded down to 16, so cell c of it is
+// at byte (row_start & 15) + c * Z. Chunks outside the grid are zero-filled (the bytes that are
+// used always lie inside it).
+__device__ __forceinline__ void issue_raw_rows(const uint8_t* bev, const Geometry& g, int tile,
+                                               uint8_t* s_raw, int tid) {
+  int f, y0, x0;
+  tile_origin(g, tile, f, y0, x0);
+  const int chunks = raw_chunks(g.Z);
+  for (int i = tid; i < kCells * chunks; i += kThreads) {
+    const int r = i / chunks, k = i % chunks, y = y0 - 2 + r;
+    if (y < 0 || y >= g.H) continue;  // the row's masks are 0: nothing read
+    const int64_t a = (row_start(g, f, y, x0) & ~int64_t{15}) + 16 * k;
+    const int64_t left = g.bytes - a;
+    const int valid = a < 0 ? 0 : static_cast<int>(left < 0 ? 0 : (left < 16 ? left : 16));
+    cuda_mma::cp_async_16_partial(s_raw + (r * chunks + k) * 16, valid > 0 ? bev + a : bev, valid);
+  }
+  cuda_mma::cp_async_commit();
+}
 
 // x1 at halo pixel p = (r, c) of the tile, channels c0 .. c0 + 7, inside the image: bias, then the
 // set voxels' weights tap-major and bin-ascending (occupancy_conv's order), ReLU, rounded to T.
@@ -110,13 +156,13 @@ __device__ __forceinline__ uint4 x1_sum(const float* s_table, const float* s_b1,
 // CTA lays them out in shared memory (b2 rounded to T) once, so a call launches nothing but this
 // kernel (the engines replay it in a CUDA graph).
 // 3 CTAs an SM (shared memory allows 3): at most 85 registers a thread (the listed pass took 86).
-template <typename T, bool kListed>  // T: __half or __nv_bfloat16
+template <typename T, bool kListed, bool kPrefetch>  // T: __half or __nv_bfloat16
 __global__ void __launch_bounds__(kThreads, 3)
     occupancy_stem_kernel(const uint8_t* __restrict__ bev, const float* __restrict__ w1,
                           const float* __restrict__ b1, const T* __restrict__ w2,
                           const float* __restrict__ b2, T* __restrict__ out, Geometry g) {
   extern __shared__ __align__(16) unsigned char smem[];
-  const Layout L(g.Z);
+  const Layout L(g.Z, kPrefetch);
   float* s_table = reinterpret_cast<float*>(smem + L.table);
   float* s_b1 = reinterpret_cast<float*>(smem + L.b1);
   float* s_b2 = reinterpret_cast<float*>(smem + L.b2);
@@ -126,7 +172,11 @@ __global__ void __launch_bounds__(kThreads, 3)
   uint16_t* s_mask = reinterpret_cast<uint16_t*>(smem + L.mask);
   uint16_t* s_list = reinterpret_cast<uint16_t*>(smem + L.list);
   int* s_count = reinterpret_cast<int*>(smem + L.count);
+  uint8_t* s_raw = smem + L.raw;
   const int tid = threadIdx.x, lane = tid % 32, warp = tid / 32;
+  const int tiles = g.frames * g.tiles_y * g.tiles_x;
+  // The first tile's cell rows travel while the weights are staged.
+  if (kPrefetch && static_cast<int>(blockIdx.x) < tiles) issue_raw_rows(bev, g, blockIdx.x, s_raw, tid);
 
   // w1[c][z][tap] -> [(tap*Z + z)*C + c], in the table's order: consecutive threads store
   // consecutive words (conflict-free; in w1's order every thread of a warp hit one bank, and the
@@ -152,12 +202,13 @@ __global__ void __launch_bounds__(kThreads, 3)
         *reinterpret_cast<const uint4*>(w2 + n * kK + 8 * k8);
   }
 
-  const int tiles = g.frames * g.tiles_y * g.tiles_x;
   for (int tile = blockIdx.x; tile < tiles; tile += gridDim.x) {
-    const int f = tile / (g.tiles_y * g.tiles_x), rem = tile % (g.tiles_y * g.tiles_x);
-    const int y0 = (rem / g.tiles_x) * kTile, x0 = (rem % g.tiles_x) * kTile;
+    int f, y0, x0;
+    tile_origin(g, tile, f, y0, x0);
     const uint8_t* frame = bev + static_cast<int64_t>(f) * g.H * g.W * g.Z;
-    __syncthreads();  // the weights are staged; the previous tile's x1 and output are consumed
+    if constexpr (kPrefetch) cuda_mma::cp_async_wait<0>();  // this thread's chunks of this tile
+    __syncthreads();  // the weights are staged; the previous tile's x1 and output are consumed;
+                      // (kPrefetch) every thread's chunks of this tile have landed
     // 1. masks of cells (y0 - 2 + r, x0 - 2 + c)
     if (kListed && tid == 0) *s_count = 0;  // read after 2a's barrier below
     #pragma unroll 4  // several loads in flight: each iteration waits on its global load
@@ -165,7 +216,12 @@ __global__ void __launch_bounds__(kThreads, 3)
       const int y = y0 - 2 + i / kCells, x = x0 - 2 + i % kCells;
       uint32_t m = 0;
       if (y >= 0 && y < g.H && x >= 0 && x < g.W) {
-        const uint8_t* cell = frame + (static_cast<int64_t>(y) * g.W + x) * g.Z;
+        const uint8_t* cell;
+        if constexpr (kPrefetch)
+          cell = s_raw + (i / kCells) * raw_chunks(g.Z) * 16 +
+                 static_cast<int>(row_start(g, f, y, x0) & 15) + (i % kCells) * g.Z;
+        else
+          cell = frame + (static_cast<int64_t>(y) * g.W + x) * g.Z;
         #pragma unroll  // the (up to 16) byte loads issued together, not one latency each
         for (int z = 0; z < kMaxBins; ++z)
           if (z < g.Z) m |= uint32_t(cell[z] != 0) << z;
@@ -173,6 +229,9 @@ __global__ void __launch_bounds__(kThreads, 3)
       s_mask[i] = static_cast<uint16_t>(m);
     }
     __syncthreads();
+    // The raw rows are consumed: the next tile's travel while this one is computed.
+    if (kPrefetch && tile + static_cast<int>(gridDim.x) < tiles)
+      issue_raw_rows(bev, g, tile + gridDim.x, s_raw, tid);
     // 2. x1 at halo pixels (y0 - 1 + r, x0 - 1 + c), 8 channels per item
     if constexpr (kListed) {
       // 2a. a pixel per thread: padding (zero) and voxel-free pixels (relu(b1)) are written here;
@@ -296,19 +355,29 @@ bool listed_x1() {
   return v == nullptr || std::strcmp(v, "dense") != 0;
 }
 
-template <typename T, bool kListed, typename Out>
+// $PRIORMOTION_STEM_PREFETCH (read at each launch, like $PRIORMOTION_STEM_X1): "1" stages each
+// tile's cell rows by cp.async while the previous tile is computed (kPrefetch); anything else
+// keeps the direct byte loads. Either way the same bits. A grid whose data is not 16-byte aligned
+// (a view at an odd offset) always takes the direct loads: cp.async reads aligned chunks.
+bool prefetch_rows(const at::Tensor& bev) {
+  const char* v = std::getenv("PRIORMOTION_STEM_PREFETCH");
+  return v != nullptr && std::strcmp(v, "1") == 0 &&
+         reinterpret_cast<uintptr_t>(bev.const_data_ptr()) % 16 == 0;
+}
+
+template <typename T, bool kListed, bool kPrefetch, typename Out>
 void launch_pass(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
                  const at::Tensor& w2, const std::optional<at::Tensor>& b2, at::Tensor& out) {
   const int H = static_cast<int>(bev.size(2)), W = static_cast<int>(bev.size(3));
   Geometry g{static_cast<int>(bev.size(0) * bev.size(1)), H, W, static_cast<int>(bev.size(4)),
-             (W + kTile - 1) / kTile, (H + kTile - 1) / kTile};
-  const Layout L(g.Z);
-  const void* kernel = reinterpret_cast<const void*>(occupancy_stem_kernel<T, kListed>);
+             (W + kTile - 1) / kTile, (H + kTile - 1) / kTile, bev.numel()};
+  const Layout L(g.Z, kPrefetch);
+  const void* kernel = reinterpret_cast<const void*>(occupancy_stem_kernel<T, kListed, kPrefetch>);
   const int dev = bev.device().index();
-  cuda_launch::allow_dynamic_shared_memory(kernel, Layout(kMaxBins).total, dev);
+  cuda_launch::allow_dynamic_shared_memory(kernel, Layout(kMaxBins, kPrefetch).total, dev);
   const int blocks = cuda_launch::persistent_blocks(kernel, kThreads, L.total, dev,
                                                     int64_t(g.frames) * g.tiles_x * g.tiles_y);
-  occupancy_stem_kernel<T, kListed><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
+  occupancy_stem_kernel<T, kListed, kPrefetch><<<blocks, kThreads, L.total, c10::cuda::getCurrentCUDAStream()>>>(
       reinterpret_cast<const uint8_t*>(bev.const_data_ptr()), w1.const_data_ptr<float>(),
       cuda_launch::ptr_or_null(b1), reinterpret_cast<const T*>(w2.const_data_ptr()), cuda_launch::ptr_or_null(b2),
       reinterpret_cast<T*>(out.mutable_data_ptr<Out>()), g);
@@ -318,10 +387,15 @@ void launch_pass(const at::Tensor& bev, const at::Tensor& w1, const std::optiona
 template <typename T, typename Out>
 void launch(const at::Tensor& bev, const at::Tensor& w1, const std::optional<at::Tensor>& b1,
             const at::Tensor& w2, const std::optional<at::Tensor>& b2, at::Tensor& out) {
-  if (listed_x1())
-    launch_pass<T, true, Out>(bev, w1, b1, w2, b2, out);
+  const bool listed = listed_x1(), prefetch = prefetch_rows(bev);
+  if (listed && prefetch)
+    launch_pass<T, true, true, Out>(bev, w1, b1, w2, b2, out);
+  else if (listed)
+    launch_pass<T, true, false, Out>(bev, w1, b1, w2, b2, out);
+  else if (prefetch)
+    launch_pass<T, false, true, Out>(bev, w1, b1, w2, b2, out);
   else
-    launch_pass<T, false, Out>(bev, w1, b1, w2, b2, out);
+    launch_pass<T, false, false, Out>(bev, w1, b1, w2, b2, out);
 }
 
 at::Tensor occupancy_stem_cuda(const at::Tensor& bev_in, const at::Tensor& w1_in,
