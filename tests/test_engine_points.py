@@ -175,8 +175,56 @@ def test_priormotion_run_points_equals_run_frame_of_the_grid(device):
         assert torch.equal(g, w)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("model", ["motionnet", "priormotion"])
+def test_cuda_points_graph_frames_back_to_back(mn_engine, monkeypatch, model):
+    """On CUDA with graphs, run_points bins into mapped page-locked memory that the frame's graph
+    reads in its first kernel (FrameRunner::run_points): frames queued back to back without a
+    sync (the host waits for the last frame's prologue before it bins again), clouds of different
+    sizes (one beyond the buffer's first 65,536 cells: reallocated, the graph captured again),
+    poses, a batch of 2, fresh and reused outputs, a device sweep (the old path): each equals
+    run_frame of its own grid, and the old path (the default until racecheck has run over the
+    new one: $PRIORMOTION_POINTS_GRAPH=1 asks for it)."""
+    monkeypatch.setenv("PRIORMOTION_POINTS_GRAPH", "1")
+    if model == "motionnet":
+        eng = mn_engine("cuda", "fp16")
+    else:
+        if not hasattr(_native._C, "PriorMotionEngine"):
+            pytest.skip("extension without the C++ PriorMotion engine")
+        m = build_priormotion(seed=3).eval()
+        sd = {k: v.detach() for k, v in m.state_dict().items()}
+        eng = _native._C.PriorMotionEngine(m.config.to_dict(), sd, "fp16", "cuda")
+    sizes = [(3000, 2500, 0, 4000, 3500), (200, 0, 0, 0, 10), (30000, 20000, 10000, 15000, 5000),
+             (9000, 100, 4000, 0, 7000), (1, 1, 1, 1, 1)]
+    clouds = [_sweeps(70 + i, n=n) for i, n in enumerate(sizes)]
+    tfs = [None, torch.from_numpy(_poses(11)), None, torch.from_numpy(_poses(12)), None]
+    got = [eng.run_points([_t(c)], tf) for c, tf in zip(clouds, tfs)]  # no sync between frames
+    torch.cuda.synchronize()
+    assert any("raw points" in line for line in eng.report())
+    grids = [pm.voxelize(c, None if tf is None else tf.numpy()) for c, tf in zip(clouds, tfs)]
+    for i, (frame, grid) in enumerate(zip(got, grids)):
+        want = eng.run_frame(grid[None].bool())
+        for g, w in zip(frame, want):
+            assert torch.equal(g, w), i
+    # Reused outputs (the graph's buffers), then a batch of 2 (its own graph).
+    reused = [t.clone() for t in eng.run_points([_t(clouds[0])], None, False)]
+    for g, w in zip(reused, eng.run_frame(grids[0][None].bool())):
+        assert torch.equal(g, w)
+    pair = eng.run_points([_t(clouds[3]), _t(clouds[1])], torch.stack([tfs[3], tfs[1]]))
+    for g, w in zip(pair, eng.run_frame(torch.stack([grids[3], grids[1]]).bool())):
+        assert torch.equal(g, w)
+    # A device-resident sweep takes the old path; so does every frame with the switch off.
+    mixed = _t(clouds[2])
+    mixed[1] = mixed[1].cuda()
+    for g, w in zip(eng.run_points([mixed]), eng.run_frame(grids[2][None].bool())):
+        assert torch.equal(g, w)
+    monkeypatch.delenv("PRIORMOTION_POINTS_GRAPH")
+    for g, w in zip(eng.run_points([_t(clouds[3])], tfs[3]), got[3]):
+        assert torch.equal(g, w)
+
+
 @pytest.mark.parametrize("device", DEVICES)
-def test_bad_points_name_the_sample_and_sweep(mn_engine, device):
+def test_bad_points_name_the_sample_and_sweep(mn_engine, monkeypatch, device):
     eng = mn_engine(device)
     a = _t(_sweeps(7))
     bad = [
@@ -197,3 +245,8 @@ def test_bad_points_name_the_sample_and_sweep(mn_engine, device):
             eng.voxelize(samples, tf)
         with pytest.raises(RuntimeError, match=match):
             eng.run_points(samples, tf)
+        if device == "cuda":  # the staged-in-the-graph path checks the same way
+            monkeypatch.setenv("PRIORMOTION_POINTS_GRAPH", "1")
+            with pytest.raises(RuntimeError, match=match):
+                eng.run_points(samples, tf)
+            monkeypatch.delenv("PRIORMOTION_POINTS_GRAPH")

@@ -3,7 +3,8 @@
 #   test      every cuda-marked test in tests/, then the GPU proof scripts (CUDA == CPU, opcheck,
 #             compile, CUDA graph, timings)
 #   sanitize  compute-sanitizer memcheck and racecheck over the proof scripts' --sanitize mode
-#   santests  compute-sanitizer ($SAN_TOOLS, default memcheck racecheck) over the CUDA cases of $SAN_TESTS (else
+#   santests  compute-sanitizer ($SAN_TOOLS, default memcheck racecheck; more flags in $SAN_ARGS, e.g.
+#             "--kernel-name kns=mark_mapped" to check one kernel of a whole frame) over the CUDA cases of $SAN_TESTS (else
 #             $TESTS; -k $SAN_K,
 #             default "not bad_inputs and not opcheck": those cases raise or trace, no kernels)
 #   bench     the kernel benchmark suite and the frame benchmarks
@@ -157,7 +158,7 @@ if [[ " $MODE " == *" sanitize "* ]]; then
 fi
 if [[ " $MODE " == *" santests "* ]]; then
   for tool in ${SAN_TOOLS:-memcheck racecheck}; do
-    timeout ${SAN_TIMEOUT:-150} compute-sanitizer --tool $tool --error-exitcode 3 python -m pytest -q -m cuda \
+    timeout ${SAN_TIMEOUT:-150} compute-sanitizer --tool $tool --error-exitcode 3 ${SAN_ARGS:-} python -m pytest -q -m cuda \
       -p no:cacheprovider ${SAN_TESTS:-${TESTS:-tests}} -k "${SAN_K:-not bad_inputs and not opcheck}" > /tmp/san.log 2>&1
     echo "compute-sanitizer $tool over ${SAN_TESTS:-${TESTS:-tests}}: exit $? ($(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' /tmp/san.log | tail -1); $(tail -1 /tmp/san.log))"
     grep -E "Invalid|Race|hazard" /tmp/san.log | head -20

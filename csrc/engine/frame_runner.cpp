@@ -28,6 +28,13 @@ void enter_callers_stream(std::optional<c10::StreamGuard>& guard, const EngineOp
   guard.emplace(*stream);
 }
 
+// The engines' raw-point entries take MotionNet's 5 sweeps a sample.
+void check_five_sweeps(const std::vector<Sweeps>& samples) {
+  for (size_t b = 0; b < samples.size(); ++b)
+    TORCH_CHECK(samples[b].size() == 5, "each sample must hold 5 sweeps (oldest first), samples[",
+                b, "] holds ", samples[b].size());
+}
+
 // The graphs_ key of an input.
 std::string key_of(at::IntArrayRef sizes, at::ScalarType dtype) {
   std::ostringstream k;
@@ -107,9 +114,7 @@ void FrameRunner::to_device(at::Tensor& dst, const at::Tensor& src) {
 at::Tensor FrameRunner::voxelize(const EngineOptions& opt, const std::vector<Sweeps>& samples,
                                  const std::optional<at::Tensor>& transforms,
                                  std::optional<c10::Stream> stream, bool for_run) {
-  for (size_t b = 0; b < samples.size(); ++b)
-    TORCH_CHECK(samples[b].size() == 5, "each sample must hold 5 sweeps (oldest first), samples[",
-                b, "] holds ", samples[b].size());
+  check_five_sweeps(samples);
   std::optional<c10::StreamGuard> on_stream;
   enter_callers_stream(on_stream, opt, stream);
   std::optional<StreamHandoff::Scope> ordered;
@@ -146,36 +151,11 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
   const std::string key = key_of(bev.sizes(), bev.scalar_type());
   auto it = graphs_.find(key);
   if (it == graphs_.end()) {
-    Graphed g;
-    g.input = at::empty(bev.sizes(), bev.options().device(opt.device));
-    to_device(g.input, bev);
-    std::optional<motion_heads_detail::CaptureOutputsScope> table_scope;
-    if (heads_write_fresh()) {  // allocated outside the capture: the graph's pool never frees it
-      g.output_table = at::empty({5}, bev.options().device(opt.device).dtype(at::kLong));
-      g.heads = std::make_shared<motion_heads_detail::CapturedOutputs>();
-      g.heads->table = g.output_table.data_ptr();
-      table_scope.emplace(g.heads.get());
-    }
-    CudnnBenchmarkScope benchmark(opt.cudnn_benchmark);  // each shape searched before the capture
-    g.graph = std::make_unique<CudaGraphRunner>(
-        [body, input = g.input] {
-          Frame f = body(input);
-          return std::vector<at::Tensor>{f.displacement, f.keep_mask, f.increments,
-                                         f.class_logits, f.state_logits};
-        },
-        opt.device, /*warmup=*/2);
-    table_scope.reset();
-    // The captured launch reads the table at every replay: it must hold the graph's own buffers
-    // before the first (stream-ordered after the capture on the caller's stream, as replays are).
-    if (g.heads && g.heads->launches > 0)
-      motion_heads_detail::point_outputs(g.heads->table, g.heads->captured);
-    g.fresh_by_heads = g.heads && writes_fresh(*g.graph, *g.heads);
-    log_.push_back("CUDA graph captured for bev " + key + " (run_frame: bev copy -> " + pipeline +
-                   ", one replay per frame" +
-                   (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up" : "") +
-                   (g.fresh_by_heads ? "; fresh outputs written by its last kernel itself, pointed "
-                                       "at new tensors by a 40-byte table copy before each replay)"
-                                     : "; fresh outputs are clones of the graph's buffers)"));
+    Graphed g = capture(opt, bev.sizes(), bev.options().device(opt.device), body,
+                        [&](at::Tensor& input) { to_device(input, bev); }, nullptr,
+                        "bev " + key + " (run_frame: bev copy -> " + pipeline);
+    log_.back() += g.fresh_by_heads ? ", pointed at new tensors by a 40-byte table copy before each replay)"
+                                    : ")";
     it = graphs_.emplace(key, std::move(g)).first;
   } else if (!(bev.data_ptr() == it->second.input.data_ptr() && bev.sizes() == it->second.input.sizes())) {
     to_device(it->second.input, bev);  // else voxelize(for_run) wrote the graph's input in place
@@ -183,8 +163,113 @@ Frame FrameRunner::run(const EngineOptions& opt, const at::Tensor& bev,
   return replay(it->second, copy_outputs);
 }
 
-Frame FrameRunner::replay(Graphed& g, bool copy_outputs) {
+FrameRunner::Graphed FrameRunner::capture(const EngineOptions& opt, at::IntArrayRef sizes,
+                                          const at::TensorOptions& options, const Body& body,
+                                          const std::function<void(at::Tensor&)>& fill,
+                                          const std::function<void(const at::Tensor&, void*)>& prologue,
+                                          const std::string& what) {
+  Graphed g;
+  g.input = at::empty(sizes, options);
+  if (fill) fill(g.input);
+  std::optional<motion_heads_detail::CaptureOutputsScope> table_scope;
+  if (heads_write_fresh()) {  // allocated outside the capture: the graph's pool never frees it
+    g.output_table = at::empty({5}, options.dtype(at::kLong));
+    g.heads = std::make_shared<motion_heads_detail::CapturedOutputs>();
+    g.heads->table = g.output_table.data_ptr();
+    table_scope.emplace(g.heads.get());
+  }
+  CudnnBenchmarkScope benchmark(opt.cudnn_benchmark);  // each shape searched before the capture
+  void* table = g.heads ? g.heads->table : nullptr;
+  g.graph = std::make_unique<CudaGraphRunner>(
+      [body, prologue, table, input = g.input] {
+        if (prologue) prologue(input, table);
+        Frame f = body(prologue ? input.view(at::kBool) : input);
+        return std::vector<at::Tensor>{f.displacement, f.keep_mask, f.increments,
+                                       f.class_logits, f.state_logits};
+      },
+      opt.device, /*warmup=*/2);
+  table_scope.reset();
+  // The captured launch reads the table at every replay: it must hold the graph's own buffers
+  // before the first (stream-ordered after the capture on the caller's stream, as replays are).
+  // (A prologue's graph has its table written by the prologue itself, from the staged one.)
+  if (!prologue && g.heads && g.heads->launches > 0)
+    motion_heads_detail::point_outputs(g.heads->table, g.heads->captured);
+  g.fresh_by_heads = g.heads && writes_fresh(*g.graph, *g.heads);
+  log_.push_back("CUDA graph captured for " + what + ", one replay per frame" +
+                 (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up" : "") +
+                 (g.fresh_by_heads ? "; fresh outputs written by its last kernel itself"
+                                   : "; fresh outputs are clones of the graph's buffers"));
+  return g;
+}
+
+namespace {
+// $PRIORMOTION_POINTS_GRAPH (read at each call): "1" takes the staged-in-the-graph path; unset or
+// anything else keeps run_points on voxelize(for_run) + run. Opt-in: it passes its tests and
+// memcheck on an H100 and made MotionNet's frame faster in 4 of 5 rounds (session 25: medians
+// 0.530 against 0.560 ms), but racecheck over it has not finished yet.
+bool points_graph_on() {
+  const char* v = std::getenv("PRIORMOTION_POINTS_GRAPH");
+  return v != nullptr && std::strcmp(v, "1") == 0;
+}
+}  // namespace
+
+std::optional<Frame> FrameRunner::run_points(const EngineOptions& opt,
+                                             const std::vector<Sweeps>& samples,
+                                             const std::optional<at::Tensor>& transforms,
+                                             std::optional<c10::Stream> stream, bool copy_outputs,
+                                             const Body& body, const std::string& pipeline) {
+  if (!opt.device.is_cuda() || !opt.cuda_graph || !points_graph_on()) return std::nullopt;
+  check_five_sweeps(samples);
+  std::optional<c10::StreamGuard> on_stream;
+  enter_callers_stream(on_stream, opt, stream);
+  std::optional<StreamHandoff::Scope> ordered;
+  ordered.emplace(handoff_, opt.device);
+  if (!points_) points_ = std::make_unique<PointStaging>();
+  if (!points_->stage_mapped(samples, transforms, opt.device)) return std::nullopt;
+  const std::vector<int64_t> shape = grid_shape(static_cast<int64_t>(samples.size()), 5, VoxelGrid{});
+  const std::string key = "points " + key_of(shape, at::kBool);
+  auto it = graphs_.find(key);
+  if (it != graphs_.end() && it->second.generation != points_->mapped_generation()) {
+    graphs_.erase(it);  // it reads a buffer that is gone
+    it = graphs_.end();
+  }
+  if (it == graphs_.end()) {
+    PointStaging* staging = points_.get();
+    Graphed g = capture(opt, shape, at::TensorOptions().dtype(at::kByte).device(opt.device), body,
+                        nullptr,
+                        [staging](const at::Tensor& grid, void* table) {
+                          staging->enqueue_prologue(grid, table);
+                        },
+                        "raw points, bev " + key_of(shape, at::kBool) +
+                            " (run_points: the cells binned on the host, read by the graph's first "
+                            "kernel from mapped page-locked memory -> " + pipeline);
+    log_.back() += g.fresh_by_heads ? ", pointed at new tensors by the staged table)" : ")";
+    g.generation = points_->mapped_generation();
+    it = graphs_.emplace(key, std::move(g)).first;
+  }
+  Frame f = replay(it->second, copy_outputs, /*staged_table=*/true);
+  points_->launched();
+  return f;
+}
+
+Frame FrameRunner::replay(Graphed& g, bool copy_outputs, bool staged_table) {
   const std::vector<at::Tensor>& o = g.graph->outputs();
+  if (staged_table && g.heads) {  // every frame names its table's pointers
+    motion_heads_detail::OutputPointers to = g.heads->captured;
+    std::vector<at::Tensor> fresh;
+    if (g.fresh_by_heads && copy_outputs) {
+      fresh.resize(o.size());
+      for (size_t i = 0; i < o.size(); ++i) {
+        fresh[i] = at::empty(o[i].sizes(), o[i].options());  // on the current stream, as the replay
+        to[kHeadsSlot[i]] = fresh[i].data_ptr();
+      }
+    }
+    points_->set_table(to);
+    g.graph->replay();
+    if (!fresh.empty()) return Frame{fresh[0], fresh[1], fresh[2], fresh[3], fresh[4]};
+    auto out = [&](size_t i) { return copy_outputs ? o[i].clone() : o[i]; };
+    return Frame{out(0), out(1), out(2), out(3), out(4)};
+  }
   if (g.fresh_by_heads && copy_outputs) {
     std::vector<at::Tensor> fresh(o.size());
     motion_heads_detail::OutputPointers to{};

@@ -378,6 +378,13 @@ Frame MotionNetEngine::run_points(const std::vector<Sweeps>& samples,
                                   const std::optional<at::Tensor>& transforms,
                                   std::optional<c10::Stream> stream, bool copy_outputs) {
   std::lock_guard<std::mutex> lock(mutex_);
+  {  // CUDA graphs: the staging inside the frame's graph (FrameRunner::run_points)
+    CudnnBenchmarkScope bench(opt_.device.is_cuda() && opt_.cudnn_benchmark);
+    std::optional<Frame> f = frames_.run_points(
+        opt_, samples, transforms, stream, copy_outputs,
+        [this](const at::Tensor& x) { return frame_locked(x); }, "STPN -> heads -> post-processing");
+    if (f) return std::move(*f);
+  }
   // voxel_scatter's uint8 grid holds 0/1 only: as bool it takes occupancy_conv on every device.
   return run_frame_locked(
       frames_.voxelize(opt_, samples, transforms, stream, /*for_run=*/true).view(at::kBool), stream,

@@ -100,6 +100,17 @@ class FrameRunner {
   at::Tensor voxelize(const EngineOptions& opt, const std::vector<Sweeps>& samples,
                       const std::optional<at::Tensor>& transforms, std::optional<c10::Stream> stream,
                       bool for_run = false);
+  // Raw points on CUDA with options.cuda_graph: the frame's staging is part of its graph. The host
+  // bins the sweeps into mapped page-locked memory (PointStaging::stage_mapped) and launches one
+  // graph, whose first kernel clears the grid, marks the cells read over the bus and sets the
+  // output table (enqueue_prologue): no copy, memset, mark or table-copy calls a frame. The same
+  // bits as voxelize(for_run) + run. nullopt (nothing done) where it does not apply (the CPU, no
+  // graphs, sweeps or poses on the device) or is not asked for (opt-in: $PRIORMOTION_POINTS_GRAPH=1
+  // until racecheck has run over it): the caller then takes that way.
+  std::optional<Frame> run_points(const EngineOptions& opt, const std::vector<Sweeps>& samples,
+                                  const std::optional<at::Tensor>& transforms,
+                                  std::optional<c10::Stream> stream, bool copy_outputs,
+                                  const Body& body, const std::string& pipeline);
   const std::vector<std::string>& log() const { return log_; }
 
  private:
@@ -116,8 +127,17 @@ class FrameRunner {
     std::shared_ptr<motion_heads_detail::CapturedOutputs> heads;  // set when the table is used
     bool fresh_by_heads = false;            // fresh frames are written by motion_heads itself
     bool table_fresh = false;               // the table holds the last fresh frame's tensors
+    uint64_t generation = 0;                // run_points' graphs: the mapped buffer they read
   };
-  Frame replay(Graphed& g, bool copy_outputs);
+  // staged_table: the table goes with the staged cells (run_points' graphs), not by a copy.
+  Frame replay(Graphed& g, bool copy_outputs, bool staged_table = false);
+  // A graph of `body` on a fresh input buffer of `sizes`/`dtype` (run and run_points share it);
+  // prologue: run first inside it (run_points' staging), given the input and the output table.
+  // fill: writes the first input into the buffer before the warm-ups (run's copy of its bev).
+  Graphed capture(const EngineOptions& opt, at::IntArrayRef sizes, const at::TensorOptions& options,
+                  const Body& body, const std::function<void(at::Tensor&)>& fill,
+                  const std::function<void(const at::Tensor&, void*)>& prologue,
+                  const std::string& what);
   std::map<std::string, Graphed> graphs_;  // by input shape and dtype
   std::unique_ptr<PinnedStaging> staging_;
   std::unique_ptr<PointStaging> points_;

@@ -3,11 +3,14 @@
 
 #include <ATen/Parallel.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
 #include <ATen/ops/isfinite.h>
 #include <c10/util/Exception.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <limits>
@@ -118,6 +121,56 @@ constexpr int64_t kOneChunkRows = 262144;
   return yes;
 }
 
+// $PRIORMOTION_STAGING_TRACE=1 (read once), for measurements (tools/gpu_e2e_breakdown.py): the host
+// time of each phase of the host-cells path, summed over calls and printed as a mean a call to
+// stderr when the process exits. Where the pack's fixed cost goes (~40 us on the GPU hosts' 16
+// threads beyond what its 1-thread time predicts). Unset: one branch a phase.
+struct StagingTrace {
+  static constexpr int kPhases = 6;
+  static constexpr const char* kNames[kPhases] = {
+      "argument checks", "grid checks (check_inputs)", "acquire the pinned buffer",
+      "bin (cells_cpu: the fork-join)", "device buffer + copy enqueue", "mark enqueue (memset + kernel)"};
+  double sum_us[kPhases] = {};
+  int64_t calls = 0;
+  ~StagingTrace() {
+    if (calls == 0) return;
+    std::fprintf(stderr, "staging trace: %lld calls of the host-cells path, mean host us a call:\n",
+                 static_cast<long long>(calls));
+    double total = 0;
+    for (int i = 0; i < kPhases; ++i) {
+      std::fprintf(stderr, "  %-34s %8.2f\n", kNames[i], sum_us[i] / calls);
+      total += sum_us[i] / calls;
+    }
+    std::fprintf(stderr, "  %-34s %8.2f\n", "total", total);
+  }
+};
+[[maybe_unused]] bool trace_on() {
+  static const bool on = [] {
+    const char* v = std::getenv("PRIORMOTION_STAGING_TRACE");
+    return v != nullptr && std::string(v) == "1";
+  }();
+  return on;
+}
+[[maybe_unused]] StagingTrace& trace() {
+  static StagingTrace t;
+  return t;
+}
+// Phase boundaries of one call: mark(i) adds the time since the previous mark to phase i.
+class TraceClock {
+ public:
+  TraceClock() : on_(trace_on()) { if (on_) last_ = std::chrono::steady_clock::now(); }
+  void mark(int phase) {
+    if (!on_) return;
+    const auto now = std::chrono::steady_clock::now();
+    trace().sum_us[phase] += std::chrono::duration<double, std::micro>(now - last_).count();
+    last_ = now;
+  }
+  void done() { if (on_) ++trace().calls; }
+ private:
+  bool on_;
+  std::chrono::steady_clock::time_point last_;
+};
+
 }  // namespace
 
 std::vector<int64_t> grid_shape(int64_t B, int64_t T, const VoxelGrid& grid) {
@@ -146,9 +199,74 @@ struct PointStaging::Impl {
     if (!copied) copied.emplace();
     copied->record(stream);
   }
+
+  // The raw-points graph path (point_staging.h: stage_mapped): one mapped page-locked buffer, a
+  // MappedCellsHeader then `capacity` int32 cells, read by the graph's prologue in place; and a
+  // mapped word the prologue sets to the header's seq once it has read them.
+  using Header = voxel_cells_detail::MappedCellsHeader;
+  Header* mapped = nullptr;        // host address
+  Header* mapped_dev = nullptr;    // the same memory, as the device sees it
+  int64_t capacity = 0;            // cells it holds
+  uint64_t generation = 0;         // bumped at each reallocation
+  uint64_t* consumed = nullptr;    // host address of the prologue's flag
+  uint64_t* consumed_dev = nullptr;
+  at::Tensor done_blocks;          // the prologue's device counter (uint32)
+  uint64_t seq = 0, launched_seq = 0;
+  std::optional<at::cuda::CUDAEvent> launch_done;  // recorded after the last launch
+
+  // Until the last launch's prologue has read the buffer: the flag, polled ~0.2 ms (in a frame
+  // loop it is set long before), then the event after that launch (which also surfaces errors).
+  void wait_consumed() {
+    if (launched_seq == 0) return;
+    const volatile uint64_t* flag = consumed;
+    const auto t0 = std::chrono::steady_clock::now();
+    while (*flag < launched_seq) {
+      if (std::chrono::steady_clock::now() - t0 > std::chrono::microseconds(200)) {
+        launch_done->synchronize();
+        break;
+      }
+    }
+  }
+  // Room for `rows` cells (reallocated, with headroom, once the last launch is done with it).
+  void reserve(int64_t rows, c10::Device device) {
+    if (!done_blocks.defined())
+      done_blocks = at::zeros({1}, at::TensorOptions().dtype(at::kInt).device(device));
+    if (consumed == nullptr) {
+      void* p = nullptr;
+      C10_CUDA_CHECK(cudaHostAlloc(&p, 64, cudaHostAllocMapped));
+      consumed = static_cast<uint64_t*>(p);
+      *consumed = 0;
+      void* d = nullptr;
+      C10_CUDA_CHECK(cudaHostGetDevicePointer(&d, p, 0));
+      consumed_dev = static_cast<uint64_t*>(d);
+    }
+    if (mapped != nullptr && rows <= capacity) return;
+    wait_consumed();
+    if (launch_done) launch_done->synchronize();  // nothing may still read the old buffer
+    free_mapped();
+    capacity = std::max<int64_t>(65536, rows + rows / 4);  // headroom: clouds vary
+    void* p = nullptr;
+    C10_CUDA_CHECK(cudaHostAlloc(&p, sizeof(Header) + static_cast<size_t>(capacity) * sizeof(int32_t),
+                                 cudaHostAllocMapped));
+    mapped = static_cast<Header*>(p);
+    std::memset(mapped, 0, sizeof(Header));
+    void* d = nullptr;
+    C10_CUDA_CHECK(cudaHostGetDevicePointer(&d, p, 0));
+    mapped_dev = static_cast<Header*>(d);
+    ++generation;
+  }
+  void free_mapped() {
+    if (mapped != nullptr) (void)cudaFreeHost(mapped);
+    mapped = mapped_dev = nullptr;
+    capacity = 0;
+  }
 };
 PointStaging::~PointStaging() {
-  if (impl_ && impl_->copied) impl_->copied->synchronize();  // the DMA may still read the buffer
+  if (!impl_) return;
+  if (impl_->copied) impl_->copied->synchronize();  // the DMA may still read the buffer
+  if (impl_->launch_done) impl_->launch_done->synchronize();  // the prologue may still read its own
+  impl_->free_mapped();
+  if (impl_->consumed != nullptr) (void)cudaFreeHost(impl_->consumed);
 }
 #else
 struct PointStaging::Impl {};
@@ -157,9 +275,10 @@ PointStaging::~PointStaging() = default;
 
 PointStaging::PointStaging() : impl_(std::make_unique<Impl>()) {}
 
-at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
-                                  const std::optional<at::Tensor>& transforms, c10::Device device,
-                                  const VoxelGrid& grid, const at::Tensor& into) {
+namespace {
+
+// voxelize's and stage_mapped's argument checks (one set of messages); returns the host rows.
+int64_t check_samples(const std::vector<Sweeps>& samples, c10::Device device) {
   TORCH_CHECK(!samples.empty(), "samples must hold at least one sample of sweeps, got none");
   const size_t T = samples[0].size();
   TORCH_CHECK(T >= 1, "samples[0] must hold at least one sweep, got none");
@@ -177,6 +296,30 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
       if (p.device().is_cpu()) host_rows += p.size(0);
     }
   }
+  return host_rows;
+}
+
+// Where every sweep and the poses are on the host: the sweeps in order and the (B*T, 4, 4) poses.
+[[maybe_unused]] bool all_on_host(const std::vector<Sweeps>& samples, const std::optional<at::Tensor>& tf,
+                 Sweeps& all, std::optional<at::Tensor>& poses) {
+  if (tf && !tf->device().is_cpu()) return false;
+  for (const Sweeps& s : samples)
+    for (const at::Tensor& p : s)
+      if (!p.device().is_cpu()) return false;
+  all.clear();
+  for (const Sweeps& s : samples) all.insert(all.end(), s.begin(), s.end());
+  poses = tf ? std::optional<at::Tensor>(tf->flatten(0, 1)) : std::nullopt;
+  return true;
+}
+
+}  // namespace
+
+at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
+                                  const std::optional<at::Tensor>& transforms, c10::Device device,
+                                  const VoxelGrid& grid, const at::Tensor& into) {
+  TraceClock clock;
+  [[maybe_unused]] const int64_t host_rows = check_samples(samples, device);
+  const size_t T = samples[0].size();
   const int64_t B = static_cast<int64_t>(samples.size());
   std::optional<at::Tensor> tf = check_transforms(transforms, B, static_cast<int64_t>(T), device);
   // Every sweep of every sample in one voxel_scatter call: sweep b*T + t is frame t of sample b,
@@ -208,17 +351,22 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
     const std::optional<at::Tensor> poses =
         tf ? std::optional<at::Tensor>(tf->flatten(0, 1)) : std::nullopt;
     const int64_t sweeps = static_cast<int64_t>(all.size());
+    clock.mark(0);
     const auto g = voxel_scatter_detail::check_inputs(all, std::nullopt, sweeps, poses,
                                                       grid.voxel_size, grid.extents, at::kByte, "bev");
     host_cells = sweeps * g.cells - 1 <= std::numeric_limits<int32_t>::max();
+    clock.mark(1);
     if (host_cells) {
       const int64_t bytes = host_rows * static_cast<int64_t>(sizeof(int32_t));
       void* host = impl_->acquire(bytes);
+      clock.mark(2);
       voxel_cells_detail::cells_cpu(g, all, std::nullopt, poses, at::kInt, host);
+      clock.mark(3);
       at::Tensor cells = at::empty({host_rows}, at::TensorOptions().dtype(at::kInt).device(device));
       C10_CUDA_CHECK(cudaMemcpyAsync(cells.data_ptr(), host, static_cast<size_t>(bytes),
                                      cudaMemcpyHostToDevice, stream));
       impl_->release(stream);
+      clock.mark(4);
       const std::vector<int64_t> shape{B, static_cast<int64_t>(T), g.dim[0], g.dim[1], g.dim[2]};
       at::Tensor out;
       if (into.defined() && into.device() == device && into.element_size() == 1 &&
@@ -227,6 +375,8 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
       else
         out = at::empty(shape, at::TensorOptions().dtype(at::kByte).device(device));
       voxel_cells_detail::mark_cells_cuda(cells, out);
+      clock.mark(5);
+      clock.done();
       return out;
     }
   }
@@ -283,6 +433,73 @@ at::Tensor PointStaging::voxelize(const std::vector<Sweeps>& samples,
 #else
   TORCH_CHECK(false, "raw points on ", device, ": this priormotion build has no CUDA (rebuild "
               "with PRIORMOTION_CUDA=1)");
+#endif
+}
+
+bool PointStaging::stage_mapped(const std::vector<Sweeps>& samples,
+                                const std::optional<at::Tensor>& transforms, c10::Device device) {
+  const int64_t host_rows = check_samples(samples, device);
+  const int64_t B = static_cast<int64_t>(samples.size()), T = static_cast<int64_t>(samples[0].size());
+  const std::optional<at::Tensor> tf = check_transforms(transforms, B, T, device);
+#if PRIORMOTION_WITH_CUDA
+  Sweeps all;
+  std::optional<at::Tensor> poses;
+  if (!device.is_cuda() || stage_points() || host_rows == 0 || !all_on_host(samples, tf, all, poses))
+    return false;
+  const VoxelGrid grid;
+  const int64_t sweeps = static_cast<int64_t>(all.size());
+  const auto g = voxel_scatter_detail::check_inputs(all, std::nullopt, sweeps, poses,
+                                                    grid.voxel_size, grid.extents, at::kByte, "bev");
+  if (sweeps * g.cells - 1 > std::numeric_limits<int32_t>::max()) return false;
+  c10::cuda::CUDAGuard guard(device);
+  impl_->reserve(host_rows, device);
+  impl_->wait_consumed();
+  voxel_cells_detail::cells_cpu(g, all, std::nullopt, poses, at::kInt, impl_->mapped + 1);
+  impl_->mapped->count = host_rows;
+  impl_->mapped->seq = ++impl_->seq;
+  return true;
+#else
+  (void)host_rows;
+  (void)tf;
+  return false;
+#endif
+}
+
+uint64_t PointStaging::mapped_generation() const {
+#if PRIORMOTION_WITH_CUDA
+  return impl_->generation;
+#else
+  return 0;
+#endif
+}
+
+void PointStaging::enqueue_prologue(const at::Tensor& grid, void* table) {
+#if PRIORMOTION_WITH_CUDA
+  TORCH_CHECK(impl_->mapped != nullptr, "PointStaging: enqueue_prologue before stage_mapped");
+  voxel_cells_detail::mark_mapped_cells_cuda(impl_->mapped_dev, grid, table,
+                                             reinterpret_cast<unsigned int*>(impl_->done_blocks.data_ptr()),
+                                             impl_->consumed_dev);
+#else
+  (void)grid;
+  (void)table;
+  TORCH_CHECK(false, "PointStaging: this priormotion build has no CUDA");
+#endif
+}
+
+void PointStaging::set_table(const std::array<void*, 5>& to) {
+#if PRIORMOTION_WITH_CUDA
+  TORCH_CHECK(impl_->mapped != nullptr, "PointStaging: set_table before stage_mapped");
+  for (int i = 0; i < 5; ++i) impl_->mapped->table[i] = reinterpret_cast<uint64_t>(to[i]);
+#else
+  (void)to;
+#endif
+}
+
+void PointStaging::launched() {
+#if PRIORMOTION_WITH_CUDA
+  if (!impl_->launch_done) impl_->launch_done.emplace();
+  impl_->launch_done->record(at::cuda::getCurrentCUDAStream());
+  impl_->launched_seq = impl_->seq;
 #endif
 }
 

@@ -26,6 +26,7 @@
 #include <ATen/core/Tensor.h>
 #include <c10/core/Device.h>
 
+#include <array>
 #include <memory>
 #include <optional>
 #include <vector>
@@ -62,6 +63,32 @@ class PointStaging {
   at::Tensor voxelize(const std::vector<Sweeps>& samples, const std::optional<at::Tensor>& transforms,
                       c10::Device device, const VoxelGrid& grid = {},
                       const at::Tensor& into = at::Tensor());
+
+  // The raw-points graph path (FrameRunner::run_points, CUDA): the frame's staging as part of its
+  // CUDA graph, so that a frame costs the host the binning and one graph launch. Measured on the
+  // H200 host (session 25, $PRIORMOTION_STAGING_TRACE): of voxelize's ~105 us of host time at 16
+  // threads, the binning was 48 us and the CUDA calls around it (the event wait, the copy, the
+  // memset and the mark launch) ~55 us.
+  // stage_mapped bins the host sweeps into a mapped page-locked buffer (the header and cells of
+  // voxel_cells_detail::MappedCellsHeader) and returns true; false (nothing done) where the
+  // host-cells path of voxelize does not apply: a sweep or the poses on the device, no host rows,
+  // offsets beyond int32, $PRIORMOTION_STAGING=points. The same checks and messages as voxelize.
+  // Before it writes the buffer it waits until the last launch's prologue has read it: a flag the
+  // prologue writes to host memory (no CUDA call), or after ~0.2 ms of polling an event recorded
+  // after that launch.
+  bool stage_mapped(const std::vector<Sweeps>& samples, const std::optional<at::Tensor>& transforms,
+                    c10::Device device);
+  // Changes whenever the mapped buffer is reallocated (a frame with more rows than it holds):
+  // graphs that hold its address must be captured again.
+  uint64_t mapped_generation() const;
+  // Queues on the current stream (capturable: every address is fixed): grid = 0, then the staged
+  // cells marked in it, and table (5 device pointers, or null) = the staged output pointers.
+  void enqueue_prologue(const at::Tensor& grid, void* table);
+  // The output pointers the next prologue copies into its table (host memory: no CUDA call).
+  void set_table(const std::array<void*, 5>& to);
+  // After the launch that runs the prologue, on the current stream: the next stage_mapped waits
+  // for it.
+  void launched();
 
  private:
   struct Impl;

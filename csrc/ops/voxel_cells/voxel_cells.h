@@ -47,4 +47,23 @@ void cells_cpu(const voxel_scatter_detail::Grid& g, at::TensorList points,
 // voxel_cells for the engine's uint8 grid, defined as `grid.view(-1)[cells[cells >= 0]] = 1`.
 void mark_cells_cuda(const at::Tensor& cells, const at::Tensor& grid);
 
+// The head of the engine's mapped page-locked cell buffer (engine/point_staging.h: the raw-points
+// graph path), written by the host before each launch and read by the GPU in place; the int32
+// cells follow it (64 bytes on, so 16-byte aligned).
+struct MappedCellsHeader {
+  int64_t count;        // cells that follow
+  uint64_t seq;         // the staging's frame number: written to *consumed once all are read
+  uint64_t table[5];    // output pointers for the frame's table-reading launch (motion_heads_graph.h)
+  uint64_t reserved;
+};
+static_assert(sizeof(MappedCellsHeader) == 64, "the cells start 64 bytes after the header");
+
+// CUDA, on the current stream and capturable (its arguments are fixed addresses; the count comes
+// from the header when it runs): grid = 0, then 1 at each of the header's `count` cells (read
+// from host memory over the bus: no copy), `table` (5 device pointers, or null) = header.table,
+// and once every block has read its cells, *consumed = header.seq (host memory: the host may
+// then rewrite the buffer). done_blocks: a device counter, zero between launches.
+void mark_mapped_cells_cuda(const MappedCellsHeader* header, const at::Tensor& grid, void* table,
+                            unsigned int* done_blocks, uint64_t* consumed);
+
 }  // namespace priormotion::voxel_cells_detail

@@ -72,7 +72,69 @@ __global__ void mark_cells_kernel(const int32_t* __restrict__ cells, int64_t n,
   }
 }
 
+// mark_mapped_cells_cuda's kernel: the cells four at a time (one 16-byte load each over the bus),
+// then the tail. Offsets outside the grid are skipped (the host binning never writes one).
+__global__ void mark_mapped_cells_kernel(const voxel_cells_detail::MappedCellsHeader* header,
+                                         uint8_t* __restrict__ grid, int64_t numel,
+                                         uint64_t* __restrict__ table,
+                                         unsigned int* done_blocks, uint64_t* consumed) {
+  __shared__ int64_t s_count;
+  __shared__ uint64_t s_seq;
+  if (threadIdx.x == 0) {
+    s_count = header->count;
+    s_seq = header->seq;
+  }
+  if (table != nullptr && blockIdx.x == 0 && threadIdx.x < 5) table[threadIdx.x] = header->table[threadIdx.x];
+  __syncthreads();
+  const int64_t n = s_count;
+  const int32_t* cells = reinterpret_cast<const int32_t*>(header + 1);
+  const auto mark = [&](int32_t c) {
+    if (c >= 0 && c < numel) grid[c] = 1;
+  };
+  const int64_t first = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x;
+  const int64_t stride = static_cast<int64_t>(gridDim.x) * blockDim.x;
+  const int4* quads = reinterpret_cast<const int4*>(cells);
+  for (int64_t i = first; i < n / 4; i += stride) {
+    const int4 q = quads[i];
+    mark(q.x);
+    mark(q.y);
+    mark(q.z);
+    mark(q.w);
+  }
+  for (int64_t i = n / 4 * 4 + first; i < n; i += stride) mark(cells[i]);
+  // Every load of this block has returned (its values were stored above) before the barrier; the
+  // last block to arrive tells the host that the buffer may be rewritten.
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    __threadfence();
+    if (atomicAdd(done_blocks, 1u) == gridDim.x - 1) {
+      *done_blocks = 0;  // for the next launch (stream-ordered after this one)
+      __threadfence_system();
+      *reinterpret_cast<volatile uint64_t*>(consumed) = s_seq;
+    }
+  }
+}
+
 }  // namespace
+
+void voxel_cells_detail::mark_mapped_cells_cuda(const MappedCellsHeader* header, const at::Tensor& grid,
+                                                void* table, unsigned int* done_blocks,
+                                                uint64_t* consumed) {
+  TORCH_CHECK(grid.is_cuda() && grid.element_size() == 1 && grid.is_contiguous() &&
+                  grid.numel() <= std::numeric_limits<int32_t>::max(),
+              "grid must be a contiguous 1-byte CUDA tensor of < 2^31 elements, got ", describe(grid));
+  const c10::cuda::CUDAGuard guard(grid.device());
+  const auto stream = c10::cuda::getCurrentCUDAStream();
+  C10_CUDA_CHECK(cudaMemsetAsync(grid.mutable_data_ptr(), 0, grid.nbytes(), stream));
+  // A fixed grid (the count is known only when the kernel runs): 2 blocks an SM, 16 bytes a
+  // thread a step, so a 140k-point frame's cells are one step of loads in flight at once.
+  constexpr int kThreads = 256;
+  const int blocks = 2 * sm_count(grid.device());
+  mark_mapped_cells_kernel<<<blocks, kThreads, 0, stream>>>(
+      header, static_cast<uint8_t*>(grid.mutable_data_ptr()), grid.numel(),
+      static_cast<uint64_t*>(table), done_blocks, consumed);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
 
 void voxel_cells_detail::mark_cells_cuda(const at::Tensor& cells, const at::Tensor& grid) {
   TORCH_CHECK(cells.is_cuda() && cells.dim() == 1 && cells.scalar_type() == at::kInt &&
