@@ -24,6 +24,8 @@ Cases (bench/kernel_cases.py; the shapes of bench_voxel_scatter / _window_attent
                       + the library conv)
   fsd_decode          PriorMotion's 20 FSD steps over one base, (1, 20, 512, 65, 65) corners ->
                       (1, 20, 2, 256, 256) ("per_step": 20 one-step calls + a stack)
+  fsd_tapsum_decode   PriorMotion's FSD after the rollout by tap sums: the 1x1 of the 20 hidden
+                      maps to (20, 288, 64, 64) + the op ("corners": the corner conv + fsd_decode)
   attention_mlp_tsa,  the tail of a TSA / Swin block (proj, residual, LayerNorm, fc1, GELU, fc2,
   attention_mlp_swin  residual; record name attention_mlp): 81920 x 64 rows, hidden 128 / 4096 x
                       64, hidden 256

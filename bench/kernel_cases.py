@@ -27,7 +27,8 @@ from priormotion_rt.gpu_timing import measure  # noqa: E402
 from priormotion_rt.models.dspg import SGRU  # noqa: E402
 from priormotion_rt.ops import (attention_mlp, attention_mlp_reference,  # noqa: E402
                                 fsd_corner_decode, fsd_corner_decode_reference, fsd_corner_weight,
-                                fsd_decode, fsd_decode_reference, layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
+                                fsd_decode, fsd_decode_reference, fsd_tapsum_decode,
+                                fsd_tapsum_decode_reference, fsd_tapsum_weight, layer_norm_rows, layer_norm_rows_reference, motion_heads,  # noqa: E402
                                 lstm_final_state, lstm_final_state_reference, occupancy_conv,
                                 occupancy_stem,
                                 motion_outputs, motion_outputs_reference,
@@ -50,7 +51,8 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "attention_mlp_swin": "attention_mlp", "lstm_final_state": "lstm_final_state",
          "occupancy_conv": "occupancy_conv", "occupancy_stem": "occupancy_stem",
          "motion_heads": "motion_heads", "fsd_decode": "fsd_decode",
-         "fsd_corner_decode": "fsd_corner_decode", "stable_topk_b1": "stable_topk",
+         "fsd_corner_decode": "fsd_corner_decode", "fsd_tapsum_decode": "fsd_tapsum_decode",
+         "stable_topk_b1": "stable_topk",
          "stable_topk_b8": "stable_topk", "conv3x3_conv8_1": "conv3x3_fused",
          "conv3x3_conv7_2": "conv3x3_fused", "conv3x3_dspg_body": "conv3x3_fused",
          "conv3x3_conv5_1": "conv3x3_fused", "conv3x3_conv6_1": "conv3x3_fused",
@@ -101,6 +103,8 @@ def impl_names(key: str) -> tuple[str, ...]:
         return base + ("torch_lstm",)
     if key in ("occupancy_stem", "motion_heads", "fsd_corner_decode"):
         return base + ("unfused",)
+    if key == "fsd_tapsum_decode":
+        return base + ("corners",)
     if key == "fsd_decode":
         return base + ("per_step",)
     if key in CONV3X3_SHAPES:
@@ -402,6 +406,49 @@ def build_fsd_corner_decode(dtype: str, dev: torch.device) -> Case:
                 f"corners (not stored) + {c}@{h * s}^2 base -> {k} channels", nbytes, flops,
                 (fsd_corner_decode_reference, (hidden, cw, base, w2, b2, s)),
                 {"ours": ours, "unfused": unfused},
+                tol={"fp32": 1e-3, "fp16": 3e-2, "bf16": 2e-1}[dtype])
+
+
+def fsd_tapsum_fsd_reference(hidden, tw, base, w2, b2, s):
+    """The FSD tail by tap sums in plain PyTorch: the 1x1 over every step's map, then the op's
+    reference over the (B, T) maps."""
+    b, t = hidden.shape[:2]
+    sums = torch.nn.functional.conv2d(hidden.flatten(0, 1), tw)
+    return fsd_tapsum_decode_reference(sums.unflatten(0, (b, t)), base, w2, b2, s)
+
+
+def build_fsd_tapsum_decode(dtype: str, dev: torch.device) -> Case:
+    """PriorMotion's whole FSD after the rollout at batch 1 by tap sums: 20 steps of the
+    (1, 64, 64, 64) hidden map (the rollout's (T, B, h, w, C) buffer viewed (T*B, C, h, w)) ->
+    the library's 1x1 to (20, 9*32, 64, 64) sums (channels-last, in the dtype: 47 MB in fp16) ->
+    fsd_tapsum_decode over the (1, 32, 256, 256) base -> (1, 20, 2, 256, 256). "corners": the
+    engine's other route, the library's 2x2 corner conv to (20, 512, 65, 65) + fsd_decode."""
+    dt, b, t, cin, c, k, h, s = DTYPES[dtype], 1, 20, 64, 32, 2, 64, 4
+    g, mf = torch.Generator().manual_seed(11), torch.channels_last
+    buf = torch.randn(t, b, h, h, cin, generator=g).to(dev, dt)
+    maps = buf.view(t * b, h, h, cin).permute(0, 3, 1, 2)  # channels-last, no copy
+    w3 = torch.randn(c, cin, 3, 3, generator=g, dtype=torch.float64) / (3 * cin ** 0.5)
+    tw = fsd_tapsum_weight(w3).to(dev, dt).contiguous(memory_format=mf)
+    cw = fsd_corner_weight(w3, s).to(dev, dt).contiguous(memory_format=mf)
+    base = torch.randn(b, c, h * s, h * s, generator=g).to(dev, dt).contiguous(memory_format=mf)
+    w2, b2 = (torch.randn(k, c, generator=g) / 6).to(dev), torch.randn(k, generator=g).to(dev)
+    by_sample = lambda x: x.view(t, b, *x.shape[1:]).transpose(0, 1)  # noqa: E731
+
+    def ours():
+        _need_kernel("fsd_tapsum_decode", dev)
+        return lambda: fsd_tapsum_decode(by_sample(torch.nn.functional.conv2d(maps, tw)), base, w2,
+                                         b2, s, backend="native")
+
+    def corners():
+        _need_kernel("fsd_decode", dev)
+        return lambda: fsd_decode(by_sample(torch.nn.functional.conv2d(maps, cw, padding=1)), base,
+                                  w2, b2, s, backend="native")
+
+    nbytes, flops = KR.fsd_tapsum_decode_cost(b, t, cin, c, k, h, h, s, _elem(dtype))
+    return Case("fsd_tapsum_decode", f"{t} steps of {cin}@{h}^2 hidden -> 1x1 -> {9 * c}@{h}^2 "
+                f"tap sums + {c}@{h * s}^2 base -> {k} channels", nbytes, flops,
+                (fsd_tapsum_fsd_reference, (maps.view(t, b, cin, h, h).transpose(0, 1), tw, base, w2, b2, s)),
+                {"ours": ours, "corners": corners},
                 tol={"fp32": 1e-3, "fp16": 3e-2, "bf16": 2e-1}[dtype])
 
 

@@ -112,6 +112,18 @@ def fsd_corner_decode_cost(b: int, steps: int, cin: int, c: int, k: int, h: int,
     return nbytes, b * steps * (2 * anchors * n * kd + big * 2 * c * (k + 1))
 
 
+def fsd_tapsum_decode_cost(b: int, steps: int, cin: int, c: int, k: int, h: int, w: int,
+                           scale: int, elem: int) -> tuple[int, int]:
+    """The FSD after the rollout by tap sums: every step's hidden map read once, its 9*C sums
+    written by the 1x1 and read back by the decode (each value once: the cells' reuse is in
+    cache), the base once, the steps' K output planes written. Flops: the 1x1 GEMM (M = h*w a
+    step, N = 9*C, K = Cin) and the decode's base add + 1x1."""
+    big = h * scale * w * scale
+    sums = 9 * c * h * w
+    nbytes = (b * steps * (cin * h * w + 2 * sums) + 9 * c * cin + b * c * big + b * steps * k * big) * elem
+    return nbytes, b * steps * (2 * h * w * 9 * c * cin + big * 2 * c * (k + 1))
+
+
 def occupancy_conv_cost(frames: int, h: int, w: int, z: int, c: int, nnz: int,
                         elem: int) -> tuple[int, int]:
     """Reads the bool grid once and writes the channels-last output; the adds that are done: each

@@ -304,7 +304,7 @@ def test_bad_bev_names_the_argument(path):
 def test_report_says_what_runs_where(path, monkeypatch):
     rep = "\n".join(_engine(path).report())
     for part in ("PriorMotion engine on cpu", "stage 1: ", "window_attention_tsa", "sgru_rollout",
-                 "fsd_decode", "motion_postprocess", "oneDNN", "RVpE M0: "):
+                 "fsd_tapsum_decode", "motion_postprocess", "oneDNN", "RVpE M0: "):
         assert part in rep
     monkeypatch.setenv("PRIORMOTION_M0_ATEN", "1")
     monkeypatch.setenv("PRIORMOTION_TSA_ATEN", "1")
@@ -483,6 +483,36 @@ def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, mon
         assert torch.equal(a, b)
     err_split, err = ((f[2].double() - ref[2]).abs().max().item() for f in (split, fused))
     assert err <= 2 * err_split + 1e-6, (err, err_split)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
+def test_fsd_tap_sums_are_as_exact_as_the_corners(model, path, device, precision, monkeypatch):
+    """The FSD by tap sums (a 1x1 to 9*32 maps + fsd_tapsum_decode: the CPU's default,
+    $PRIORMOTION_FSD_TAPSUM=1 on CUDA) against the corner conv + fsd_decode
+    ($PRIORMOTION_FSD_TAPSUM=0; CUDA's default), batch 2 (graph-captured on CUDA): the logits
+    (which the FSD does not touch) equal bit for bit; every output within the tolerance table and
+    within twice the corner route's error of the float64 reference; the report names the route."""
+    if device == "cpu" and precision == "fp16":
+        pytest.skip("fp16 engines are CUDA-only here")
+    bev = _bev(2, seed=37)
+    ref = _reference(model, bev)
+    tols = _tolerances(model, bev, ref, precision, device)
+    frames, reports = [], []
+    for v in "01":
+        monkeypatch.setenv("PRIORMOTION_FSD_TAPSUM", v)
+        eng = _engine(path, precision, device)
+        with torch.inference_mode():
+            frames.append([t.cpu() for t in eng.run_frame(bev)])
+        reports.append("\n".join(eng.report()))
+    (corners, tapsum), (rep_corners, rep) = frames, reports
+    assert "fsd_tapsum_decode" in rep and "fsd_tapsum_decode" not in rep_corners
+    for a, b in zip(corners[3:], tapsum[3:]):
+        assert torch.equal(a, b)
+    _assert_as_exact_as(tapsum, corners, ref, tols)
+    monkeypatch.delenv("PRIORMOTION_FSD_TAPSUM")
+    default = "\n".join(_engine(path, precision, device).report())
+    assert ("fsd_tapsum_decode" in default) == (device == "cpu")
 
 
 @pytest.mark.cuda

@@ -183,6 +183,9 @@ def test_steps_nan_stays_in_its_step_and_zero_steps():
                         torch.zeros(2), 2), "bias must be"),
     (lambda: fsd_decode(torch.zeros(1, 8, 3, 3).bfloat16(), torch.zeros(1, 2, 4, 4),
                         torch.zeros(1, 2), torch.zeros(1), 2), "corners must have base's dtype"),
+    (lambda: fsd_decode(torch.zeros(1, 8, 3, 3, dtype=torch.int32),
+                        torch.zeros(1, 2, 4, 4, dtype=torch.int32), torch.zeros(1, 2), torch.zeros(1),
+                        2), "base must be float32"),
 ])
 def test_bad_inputs(call, match):
     with pytest.raises(RuntimeError, match=match):

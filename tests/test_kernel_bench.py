@@ -60,6 +60,11 @@ def test_costs_at_design_shapes():
     fb, ff = KR.fsd_corner_decode_cost(1, 20, 64, 32, 2, 64, 64, 4, 2)
     assert ff == 20 * (2 * 65 * 65 * 512 * 256 + 65536 * 2 * 32 * 3)
     assert fb == (20 * 64 * 4096 + 512 * 256 + 32 * 65536 + 20 * 2 * 65536) * 2
+    # FSD by tap sums: 20 steps of a 64 -> 288 1x1 at 64^2, the sums written and read back once
+    tb, tf = KR.fsd_tapsum_decode_cost(1, 20, 64, 32, 2, 64, 64, 4, 2)
+    assert tf == 20 * (2 * 4096 * 288 * 64 + 65536 * 2 * 32 * 3)
+    assert tb == (20 * (64 * 4096 + 2 * 288 * 4096) + 288 * 64 + 32 * 65536 + 20 * 2 * 65536) * 2
+    assert ff / tf > 5  # the corner GEMM + decode against the 1x1 + decode: 6.8x
 
 
 def test_case_dtypes():

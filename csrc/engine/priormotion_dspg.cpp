@@ -76,8 +76,14 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   cand_b_ = cb.to(t.device, t.dtype);
   // FSD: conv1 over [up4(h_t), Bf] = corner conv of h_t (all 16 phases) + a step-invariant base.
   auto [f1w, f1b] = w.fold(p + "fsd.conv1", "", {fsd, hid + fc, 3, 3});
+  // The tap-sum route (9 * fsd channels of a 1x1 conv, fsd_tapsum_decode) on the CPU: the corner
+  // conv's 64 -> 512 channels of 2x2 taps at 65 x 65 were ~130 ms of a 2-thread fp32 frame
+  // (cpu-2core.md, session 21). On CUDA the corners stay the default until the route is timed there.
+  fsd_tapsum_on_ = env_is("PRIORMOTION_FSD_TAPSUM", "1") ||
+                   (!t.device.is_cuda() && !env_is("PRIORMOTION_FSD_TAPSUM", "0"));
+  if (fsd_tapsum_on_) fsd_tapsum_ = conv(tapsum_weight(f1w.slice(1, 0, hid)), std::nullopt, 0);
   const at::Tensor corner_w = corner_weight(f1w.slice(1, 0, hid), kUp);
-  fsd_corner_ = conv(corner_w, std::nullopt, 1);
+  if (!fsd_tapsum_on_) fsd_corner_ = conv(corner_w, std::nullopt, 1);
   // The fused FSD where its tensor-core kernel applies (fsd_corner_decode's CUDA kernel: Cin 64,
   // C 32, scale 4, 2 outputs; fp16/bf16), only with $PRIORMOTION_FSD_FUSED=1: on an H200 (session
   // 17) it took 134 us over PriorMotion's 20 steps against 88 us for cuDNN's corner conv +
@@ -85,7 +91,8 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // tiles only; a wgmma version would be the next step). Its corners are float32 sums, never
   // rounded to the engine dtype as the conv's output is, so its frames differ in the last bits.
   const bool half = t.dtype == at::kHalf || t.dtype == at::kBFloat16;
-  if (t.device.is_cuda() && half && hid == 64 && fsd == 32 && kUp == 4 && env_is("PRIORMOTION_FSD_FUSED", "1"))
+  if (!fsd_tapsum_on_ && t.device.is_cuda() && half && hid == 64 && fsd == 32 && kUp == 4 &&
+      env_is("PRIORMOTION_FSD_FUSED", "1"))
     fsd_corner_w_ = corner_w.to(t.device, t.dtype).contiguous(at::MemoryFormat::ChannelsLast);
   fsd_base_ = conv(f1w.slice(1, hid), f1b, 1);
   auto [f2w, f2b] = w.fold(p + "fsd.conv2", "", {2, fsd, 1, 1});
@@ -167,10 +174,14 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   std::vector<at::Tensor> chunks;
   for (int64_t t0 = 0; t0 < steps; t0 += per_call) {
     const int64_t n = std::min(per_call, steps - t0);
-    const at::Tensor corners = fsd_corner_(maps.narrow(0, t0 * bsz, n * bsz), false);
-    chunks.push_back(ops::fsd_decode(
-        corners.view({n, bsz, corners.size(1), corners.size(2), corners.size(3)}).transpose(0, 1),
-        base, fsd_w2_, fsd_b2_, kUp));
+    const at::Tensor step_maps = maps.narrow(0, t0 * bsz, n * bsz);
+    const auto by_sample = [&](const at::Tensor& x) {  // (n * B, ...) -> (B, n, ...), no copy
+      return x.view({n, bsz, x.size(1), x.size(2), x.size(3)}).transpose(0, 1);
+    };
+    chunks.push_back(
+        fsd_tapsum_on_
+            ? ops::fsd_tapsum_decode(by_sample(fsd_tapsum_(step_maps, false)), base, fsd_w2_, fsd_b2_, kUp)
+            : ops::fsd_decode(by_sample(fsd_corner_(step_maps, false)), base, fsd_w2_, fsd_b2_, kUp));
   }
   at::Tensor inc = chunks.size() == 1 ? chunks[0] : at::cat(chunks, 1);  // (B, Tf, 2, H, W)
   heads_side.join();
@@ -184,7 +195,12 @@ std::vector<std::string> DSpG::describe() const {
       "block-diagonal 64->7 1x1): " + head1_.describe(),
       "DSpG rollout: priormotion::sgru_rollout (Z0 halves once; CUDA fp16/bf16 at hid 64: all "
       "steps in one persistent kernel unless $PRIORMOTION_SGRU_FUSED=0), FSD: " +
-      std::string(fsd_corner_w_.defined()
+      std::string(fsd_tapsum_on_
+                      ? "1x1 conv of h_t to the 9 tap-sum maps at 1/4 resolution (CUDA: up to 20 "
+                        "maps per call; CPU: per step) + priormotion::fsd_tapsum_decode over those "
+                        "steps in one pass (the phase's signed sum of 1-9 values + base + ReLU + "
+                        "1x1)"
+                  : fsd_corner_w_.defined()
                       ? "priormotion::fsd_corner_decode over all steps (the 2x2 corner conv of h_t "
                         "as one tensor-core GEMM with fsd_decode as its epilogue; no corners in "
                         "memory; $PRIORMOTION_FSD_FUSED=1)"

@@ -4,10 +4,12 @@
 #include <ATen/TensorOperators.h>
 #include <ATen/core/List.h>
 #include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/ops/cat.h>
 #include <ATen/ops/einsum.h>
 #include <ATen/ops/gelu.h>
 #include <ATen/ops/linear.h>
 #include <ATen/ops/sqrt.h>
+#include <ATen/ops/sum.h>
 #include <ATen/ops/zeros.h>
 #include <c10/util/Exception.h>
 
@@ -99,6 +101,18 @@ at::Tensor corner_weight(const at::Tensor& w, int64_t scale) {
   for (int64_t q = 2; q < scale; ++q) acc[q][1][0] = acc[q][1][1] = acc[q][1][2] = 1;  // inner
   at::Tensor c = at::einsum("yud,xve,cide->yxciuv", {a, a, w});  // (s, s, C, Cin, 2, 2)
   return c.reshape({scale * scale * w.size(0), w.size(1), 2, 2});
+}
+
+at::Tensor tapsum_weight(const at::Tensor& w) {
+  TORCH_CHECK(w.dim() == 4 && w.size(2) == 3 && w.size(3) == 3,
+              "tapsum_weight: needs a (C, Cin, 3, 3) weight");
+  // Tap types along an axis, as the sums' blocks: all three taps, tap 0 (before), tap 2 (after).
+  const std::vector<std::pair<int64_t, int64_t>> types{{0, 3}, {0, 1}, {2, 3}};
+  std::vector<at::Tensor> blocks;
+  for (const auto& [y0, y1] : types)
+    for (const auto& [x0, x1] : types)
+      blocks.push_back(w.slice(2, y0, y1).slice(3, x0, x1).sum({2, 3}));
+  return at::cat(blocks).unsqueeze(-1).unsqueeze(-1);
 }
 
 }  // namespace priormotion::engine::pm_detail

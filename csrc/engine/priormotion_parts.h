@@ -170,9 +170,17 @@ class DSpG {
   // + fsd_decode run (the default: without $PRIORMOTION_FSD_FUSED=1; the CPU, fp32/tf32, other
   // widths).
   at::Tensor fsd_corner_w_;
+  // The FSD's route: the tap-sum maps (a 1x1 conv of h_t, 9 * fsd channels) + fsd_tapsum_decode
+  // (7.1x fewer MACs than the corner conv), or the corner conv + fsd_decode. Tap sums on the CPU
+  // by default, corners on CUDA until measured there; $PRIORMOTION_FSD_TAPSUM=1 / =0 at
+  // construction picks either on any device.
+  bool fsd_tapsum_on_ = false;
+  PackedConv fsd_tapsum_;
 };
 
 // fsd_corner_weight (ops/fsd_decode.py) of a (C, Cin, 3, 3) float64 weight for nearest x scale.
 at::Tensor corner_weight(const at::Tensor& w, int64_t scale);
+// fsd_tapsum_weight (ops/fsd_tapsum_decode.py) of a (C, Cin, 3, 3) float64 weight: (9 * C, Cin, 1, 1).
+at::Tensor tapsum_weight(const at::Tensor& w);
 
 }  // namespace priormotion::engine::pm_detail

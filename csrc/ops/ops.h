@@ -107,6 +107,16 @@ at::Tensor fsd_corner_decode(const at::Tensor& hidden, const at::Tensor& corner_
                              const at::Tensor& base, const at::Tensor& weight,
                              const at::Tensor& bias, int64_t scale);
 
+// The tail of FSD steps from the 9 tap-sum maps of the low-resolution state: sums (B, 9*C, h, w)
+// or (B, T, 9*C, h, w) = conv2d(hidden, fsd_tapsum_weight(w3)) (blocks (ty, tx, c), types all /
+// before / after; float32 or base's dtype; each map channels-last dense is read in place); base,
+// weight, bias as fsd_decode. Output pixel (Y, X) of phase (qy, qx) = (Y % s, X % s) is the
+// conv3x3 of the upsampled map as a signed sum of 1, 3 or 9 sums values (the rule in
+// priormotion_rt/ops/fsd_tapsum_decode.py), then + base, ReLU, the 1x1: (B, [T,] K, h*s, w*s)
+// contiguous, base's dtype.
+at::Tensor fsd_tapsum_decode(const at::Tensor& sums, const at::Tensor& base, const at::Tensor& weight,
+                             const at::Tensor& bias, int64_t scale);
+
 // MotionNet's first 3x3 convolution (padding 1) read straight from the binary occupancy grid.
 // bev (B, T, H, W, Z) bool/uint8, nonzero = occupied, Z <= 16; weight (Cout, Z, 3, 3) float32;
 // bias (Cout,) float32 or none; relu fused. Returns (B*T, Cout, H, W) channels-last in dtype

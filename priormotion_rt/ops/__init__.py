@@ -6,6 +6,7 @@ from .attention_mlp import attention_mlp, attention_mlp_reference
 from .conv3x3_fused import conv3x3_fused, conv3x3_fused_reference
 from .fsd_corner_decode import fsd_corner_decode, fsd_corner_decode_reference
 from .fsd_decode import fsd_corner_weight, fsd_decode, fsd_decode_reference
+from .fsd_tapsum_decode import fsd_tapsum_decode, fsd_tapsum_decode_reference, fsd_tapsum_weight
 from .layer_norm_rows import layer_norm_rows, layer_norm_rows_reference
 from .lstm_final_state import lstm_final_state, lstm_final_state_reference
 from .motion_heads import motion_heads, motion_heads_reference
@@ -29,7 +30,8 @@ __all__ = ["motion_heads", "motion_heads_reference", "motion_outputs", "motion_o
            "DEFAULT_EXTENTS", "sgru_step", "sgru_step_reference", "sgru_rollout",
            "sgru_rollout_reference", "sgru_z_terms", "sgru_forward", "window_attention_tsa",
            "window_attention_ssa", "window_attention_pca", "upsample_concat", "fsd_decode",
-           "fsd_decode_reference", "fsd_corner_weight", "fsd_corner_decode", "fsd_corner_decode_reference", "occupancy_conv",
+           "fsd_decode_reference", "fsd_corner_weight", "fsd_tapsum_decode", "fsd_tapsum_decode_reference",
+           "fsd_tapsum_weight", "fsd_corner_decode", "fsd_corner_decode_reference", "occupancy_conv",
            "occupancy_conv_reference", "occupancy_stem", "occupancy_stem_reference", "phase_shuffle",
            "phase_shuffle_reference",
            "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",

@@ -75,6 +75,9 @@ def fsd_decode_reference(corners: torch.Tensor, base: torch.Tensor, weight: torc
 def fsd_decode(corners: torch.Tensor, base: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
                scale: int, backend: str = "auto") -> torch.Tensor:
     """Phase pick + base + ReLU + 1x1 conv of one FSD step (see module doc)."""
+    if not base.is_floating_point():  # the reference would return integers, the kernel refuses
+        raise RuntimeError(f"base must be float32, bfloat16 or float16 (float64: the reference), "
+                           f"got {base.dtype}")
     if backend == "auto" and base.dtype not in _KERNEL_DTYPES:
         return fsd_decode_reference(corners, base, weight, bias, scale)
     if _native.use_native(backend, OP, base.device):

@@ -21,6 +21,7 @@
 #include <cstdlib>
 #include <type_traits>
 
+#include "ops/fsd_decode/cuda/fsd_decode_launch.cuh"
 #include "ops/fsd_decode/fsd_decode.h"
 
 namespace priormotion {
@@ -130,15 +131,6 @@ __global__ void fsd_decode_vec_kernel(const T* __restrict__ corners, const T* __
   }
 }
 
-// Steps per thread: enough threads for about two waves of resident threads on this GPU (the
-// per-thread loop over steps is serial memory latency), but each base run shared by as many steps
-// as that allows.
-int64_t steps_per_thread(int64_t pixels, int64_t T) {
-  const int64_t resident = int64_t{2048} * at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
-  const int64_t groups = std::clamp<int64_t>((2 * resident + pixels - 1) / std::max<int64_t>(pixels, 1), 1, T);
-  return (T + groups - 1) / groups;
-}
-
 at::Tensor fsd_decode_cuda(const at::Tensor& corners_in, const at::Tensor& base_in,
                            const at::Tensor& weight, const at::Tensor& bias, int64_t scale) {
   fsd_decode_detail::check_inputs(corners_in, base_in, weight, bias, scale);
@@ -153,31 +145,15 @@ at::Tensor fsd_decode_cuda(const at::Tensor& corners_in, const at::Tensor& base_
   at::Tensor out = corners_in.dim() == 5 ? at::empty({p.B, p.T, p.K, p.H, p.W}, base.options())
                                          : at::empty({p.B, p.K, p.H, p.W}, base.options());
   if (out.numel() == 0) return out;
-  const size_t smem = (p.K * p.C + p.K) * sizeof(float);
-  TORCH_CHECK(smem <= 48 * 1024, "fsd_decode: weight (K, C) = (", p.K, ", ", p.C,
-              ") exceeds the 48 KiB shared-memory stage of the CUDA kernel");
-  const int64_t pixels = p.B * p.H * p.W;
-  p.per = steps_per_thread(pixels, p.T);
-  const int64_t threads_total = pixels * ((p.T + p.per - 1) / p.per);
-  const int threads = 256;
-  const int blocks = static_cast<int>(std::min<int64_t>((threads_total + threads - 1) / threads, 4096));
+  const fsd_cuda::LaunchPlan lp = fsd_cuda::plan_launch("fsd_decode", cm, base, out, p.K, p.C);
+  p.per = lp.per;
+  const int blocks = lp.blocks, threads = lp.threads;
+  const size_t smem = lp.smem;
   auto stream = c10::cuda::getCurrentCUDAStream();
-  // The vector path needs whole 16-byte vectors per C-run (C a multiple of 16 / element size and
-  // 16-byte aligned maps), K in {1, 2, 3, 4}, 32-bit indices within a map and over the threads.
-  const auto aligned = [](const at::Tensor& t) {
-    return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
-  };
-  const int64_t map = corners.size(2) * corners.size(3) * corners.size(4);
-  const int64_t big = std::max({map, base.numel(), out.numel(), threads_total});
-  const auto elem = static_cast<int64_t>(corners.element_size());
-  const bool strides_aligned = (cm.stride_b * elem) % 16 == 0 && (cm.stride_t * elem) % 16 == 0;
-  const bool vec_ok = aligned(corners) && aligned(base) && strides_aligned && p.K >= 1 && p.K <= 4 &&
-                      big < (int64_t{1} << 31) - (int64_t{1} << 21) &&
-                      std::getenv("PRIORMOTION_FSD_DECODE_SCALAR") == nullptr;
   const auto launch = [&](auto tag) {
     using T = decltype(tag);
     constexpr int64_t N = 16 / sizeof(T);
-    if (vec_ok && p.C % N == 0) {
+    if (lp.vec_ok && p.C % N == 0) {
       const auto vec = [&](auto k_tag) {
         constexpr int K = decltype(k_tag)::value;
         constexpr int V32 = static_cast<int>(32 / N);  // C = 32 (FSD): the base run in registers
@@ -186,12 +162,7 @@ at::Tensor fsd_decode_cuda(const at::Tensor& corners_in, const at::Tensor& base_
             corners.const_data_ptr<T>(), base.const_data_ptr<T>(), wt.const_data_ptr<float>(),
             bs.const_data_ptr<float>(), out.mutable_data_ptr<T>(), p);
       };
-      switch (p.K) {
-        case 1: vec(std::integral_constant<int, 1>{}); break;
-        case 2: vec(std::integral_constant<int, 2>{}); break;
-        case 3: vec(std::integral_constant<int, 3>{}); break;
-        default: vec(std::integral_constant<int, 4>{}); break;
-      }
+      fsd_cuda::with_vec_k(p.K, vec);
     } else {
       fsd_decode_kernel<T><<<blocks, threads, smem, stream>>>(
           corners.const_data_ptr<T>(), base.const_data_ptr<T>(), wt.const_data_ptr<float>(),
