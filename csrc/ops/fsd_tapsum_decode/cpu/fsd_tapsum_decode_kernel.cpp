@@ -38,7 +38,7 @@ using fsd_cpu::Scalar;
 #define PM_TAPSUM_ISA Scalar
 #define PM_TAPSUM_TARGET
 #define PM_TAPSUM_ROW row_scalar
-#define PM_TAPSUM_PIXEL pixel_scalar
+#define PM_TAPSUM_BLOCK block_scalar
 #include "ops/fsd_tapsum_decode/cpu/fsd_tapsum_decode_row.inc"
 
 #ifdef PM_FSD_X86
@@ -47,12 +47,12 @@ using fsd_cpu::Avx512;
 #define PM_TAPSUM_ISA Avx512
 #define PM_TAPSUM_TARGET PM_FSD_AVX512
 #define PM_TAPSUM_ROW row_avx512
-#define PM_TAPSUM_PIXEL pixel_avx512
+#define PM_TAPSUM_BLOCK block_avx512
 #include "ops/fsd_tapsum_decode/cpu/fsd_tapsum_decode_row.inc"
 #define PM_TAPSUM_ISA Avx2
 #define PM_TAPSUM_TARGET PM_AVX2_TARGET
 #define PM_TAPSUM_ROW row_avx2
-#define PM_TAPSUM_PIXEL pixel_avx2
+#define PM_TAPSUM_BLOCK block_avx2
 #include "ops/fsd_tapsum_decode/cpu/fsd_tapsum_decode_row.inc"
 #endif
 
@@ -67,7 +67,7 @@ void run(const Params& p, const S* sums, const T* base, T* out) {
     row = &row_avx2<T, S>;
 #endif
   at::parallel_for(0, p.B * p.h, 1, [&](int64_t begin, int64_t end) {
-    std::vector<float> e(static_cast<size_t>(9 * p.Cp), 0.0f);
+    std::vector<float> e(static_cast<size_t>(p.w * 9 * p.Cp), 0.0f);  // a row's class values
     for (int64_t g = begin; g < end; ++g) {
       const int64_t b = g / p.h, i = g % p.h;
       for (int64_t t = 0; t < p.T; ++t)
