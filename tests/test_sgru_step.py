@@ -216,6 +216,8 @@ def test_every_vector_width_meets_the_tolerances(capability):
             for where in ("h", "h_inf", "gate_z_r", "weight"):
                 t.test_winograd_non_finite_values_fall_back_to_the_direct_path(mp, where)
             t.test_winograd_rollout_matches_float64(mp, "auto", "relu")
+            for dtype in (torch.bfloat16, torch.float16):
+                t.test_half_types_through_the_widened_winograd_step(mp, dtype, "tanh")
             mp.undo()
         print("ok")
     """)
@@ -389,6 +391,58 @@ def test_winograd_rollout_matches_float64(monkeypatch, mode, candidate):
     assert (out.double() - exact).abs().max().item() <= tol
     assert (direct.double() - exact).abs().max().item() <= tol
     assert not torch.equal(out, direct)
+
+
+# sgru_step_kernel.cpp: use_widened_winograd: bf16 / fp16 take the fp32 Winograd step under "auto"
+# unless the CPU has AMX-BF16 tiles (oneDNN's bf16 convolutions are faster there).
+CPU_AMX_BF16 = "amx_bf16" in cpu_flags()
+
+
+@WINOGRAD
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("candidate", ["tanh", "relu"])
+def test_half_types_through_the_widened_winograd_step(monkeypatch, dtype, candidate):
+    """bf16 / fp16 through the fp32 Winograd step: one step equals the fp32 step on the same
+    (widened) values rounded once; it and a rollout (each step's state rounded to the dtype) meet
+    the half types' contract against float64, closer than the direct half path; "auto" takes it
+    exactly where the CPU lacks AMX-BF16; a NaN still falls back to the direct path's result."""
+    args = [a.to(dtype) for a in make_model_like(2, 32, 9, 11, seed=4)]
+    wide = step_with(monkeypatch, "winograd4", args, candidate)
+    assert torch.equal(wide, step_with(monkeypatch, "winograd4", [a.float() for a in args],
+                                       candidate).to(dtype))
+    direct = step_with(monkeypatch, "direct", args, candidate)
+    assert_close_to_fp64(wide, args, candidate)
+    exact = sgru_step_reference(*[a.double() for a in args], candidate)
+    assert (wide.double() - exact).abs().max() <= (direct.double() - exact).abs().max()
+    monkeypatch.delenv("PRIORMOTION_SGRU_CONV")
+    auto = sgru_step(*args, candidate, backend="native")
+    assert torch.equal(auto, direct if CPU_AMX_BF16 else wide)
+
+    nan = [a.clone() for a in args]
+    nan[0][1, 5, 3, 4] = float("nan")
+    torch.testing.assert_close(step_with(monkeypatch, "winograd4", nan, candidate),
+                               step_with(monkeypatch, "direct", nan, candidate), rtol=0, atol=0,
+                               equal_nan=True)
+
+    g = torch.Generator().manual_seed(5)
+    z, h0 = torch.randn(2, 16, 11, 9, generator=g), (0.5 * torch.randn(2, 32, 11, 9, generator=g))
+    z, h0 = z.to(dtype), h0.clamp(-1, 1).to(dtype)
+    with torch.no_grad():
+        m = make_sgru(16, 32, 12, candidate).to(dtype)
+        exact = make_sgru(16, 32, 12, candidate).to(dtype).double()(z.double(), h0.double())
+        ref = m(z, h0)  # plain PyTorch in the dtype
+        outs = {}
+        for mode in ("winograd4", "direct", None):
+            if mode:
+                monkeypatch.setenv("PRIORMOTION_SGRU_CONV", mode)
+            else:
+                monkeypatch.delenv("PRIORMOTION_SGRU_CONV")
+            outs[mode] = sgru_forward(m, z, h0, backend="native")
+    err = {k: (v.double() - exact).abs().max().item() for k, v in outs.items()}
+    ref_err = (ref.double() - exact).abs().max().item()
+    assert err["winograd4"] <= TOL[dtype]["ratio"] * ref_err + TOL[dtype]["floor"], (err, ref_err)
+    assert err["winograd4"] <= err["direct"], err
+    assert torch.equal(outs[None], outs["direct"] if CPU_AMX_BF16 else outs["winograd4"])
 
 
 @WINOGRAD

@@ -16,7 +16,12 @@
 // reference). Error vs float64 at the design shape with model-like inputs: 7e-7 (direct: 3e-7);
 // see tests/test_sgru_step.py for more.
 //
-// Direct (everything else: bf16, fp16, other hid, neither AVX-512 nor AVX2, PRIORMOTION_SGRU_CONV=direct|aten):
+// bf16 and fp16 take the same Winograd step widened to float32 (use_widened_winograd: the
+// operands converted exactly, the new state rounded once to the dtype) where fp32 would take it,
+// unless the CPU has AMX-BF16 tiles (then oneDNN's bf16 direct convolutions are faster).
+//
+// Direct (everything else: other hid, neither AVX-512 nor AVX2, half types on AMX CPUs,
+// PRIORMOTION_SGRU_CONV=direct|aten):
 //   G  = gate_z + conv3x3(h, gate_weight)    oneDNN, the add fused as a binary post-op  (P, 2*hid)
 //   rh = sigmoid(G[:, hid:]) * h              gate pass (ours)                           (P, hid)
 //   C  = cand_z + conv3x3(rh, cand_weight)    oneDNN, add fused                          (P, hid)
@@ -58,6 +63,7 @@
 #include <vector>
 
 #if defined(__x86_64__)
+#include <cpuid.h>
 #include <immintrin.h>
 
 #include "ops/sgru_step/cpu/sgru_math_avx2.h"
@@ -292,7 +298,8 @@ void dispatch_dtype(at::ScalarType t, F&& f) {
 const onednn::Ops& mkldnn() { return onednn::ops(); }
 
 // PRIORMOTION_SGRU_CONV selects the convolutions (read on every call, so that tests can switch it):
-//   unset / "auto"  Winograd where it applies (fp32, see use_winograd), else oneDNN, else ATen
+//   unset / "auto"  Winograd where it applies (fp32: use_winograd; bf16 / fp16 widened:
+//                   use_widened_winograd), else oneDNN, else ATen
 //   "direct"        oneDNN (ATen where it cannot run the dtype): the path before Winograd
 //   "aten"          at::conv2d (what a build without oneDNN runs), so that tests reach it anywhere
 //   "winograd2" / "winograd4"  the Winograd tile size instead of the default (tests, benchmarks)
@@ -338,6 +345,36 @@ std::optional<Tile> use_winograd(at::ScalarType t, int64_t hid) {
   (void)hid;
   return std::nullopt;
 #endif
+}
+
+// Whether the CPU has AMX-BF16 tiles (CPUID.(EAX=7, ECX=0):EDX[22]), with which oneDNN's bf16
+// convolutions outrun the fp32 Winograd step (0.35 ms a step on a Sapphire Rapids class Xeon
+// against ~1.2 ms; without AMX, e.g. AVX512-BF16 on an AMD EPYC: ~0.93 ms of bf16 convolutions
+// against ~0.69 ms for the whole fp32 Winograd step, cpu-2core.md, session 27).
+bool cpu_has_amx_bf16() {
+#if defined(__x86_64__)
+  static const bool yes = [] {
+    unsigned a = 0, b = 0, c = 0, d = 0;
+    return __get_cpuid_count(7, 0, &a, &b, &c, &d) != 0 && ((d >> 22) & 1u) != 0;
+  }();
+  return yes;
+#else
+  return false;
+#endif
+}
+
+// Half types (bf16, fp16) through the fp32 Winograd step: the step's operands widened to float32
+// (exact), the step in float32, its new state rounded once to the dtype (as the direct path
+// stores it, so each step starts from a state of the dtype). The Winograd error (7e-7 a step) is
+// far below a bf16 / fp16 rounding, so the result is closer to float32's than the direct half
+// path's (bf16 products summed in float32, G and C rounded to the dtype). Taken where use_winograd
+// would take float32 and, under "auto", unless the CPU has AMX-BF16 (cpu_has_amx_bf16);
+// PRIORMOTION_SGRU_CONV=winograd2 / winograd4 force it, "direct" / "aten" keep the direct path.
+std::optional<Tile> use_widened_winograd(at::ScalarType t, int64_t hid) {
+  if (t != at::kBFloat16 && t != at::kHalf) return std::nullopt;
+  const std::optional<Tile> tile = use_winograd(at::kFloat, hid);
+  if (tile && conv_mode() == ConvMode::kAuto && cpu_has_amx_bf16()) return std::nullopt;
+  return tile;
 }
 
 const std::array<int64_t, 2> kOne{1, 1};
@@ -544,6 +581,16 @@ at::Tensor sgru_step_cpu(const at::Tensor& h, const at::Tensor& gate_z, const at
     const at::Tensor ug = pack_cache().get(gate_weight, 0, hid, {}, kind);
     const at::Tensor uc = pack_cache().get(cand_weight, 0, hid, {}, kind);
     if (ug.defined() && uc.defined()) done = winograd_step(hc, gzc, czc, ug, uc, *tile, dst, act);
+  } else if (const std::optional<Tile> wtile = use_widened_winograd(h.scalar_type(), hid)) {
+    const int kind = static_cast<int>(*wtile);
+    const at::Tensor ug = pack_cache().get(gate_weight, 0, hid, {}, kind);
+    const at::Tensor uc = pack_cache().get(cand_weight, 0, hid, {}, kind);
+    if (ug.defined() && uc.defined()) {
+      at::Tensor wide = at::empty_like(hc, hc.options().dtype(at::kFloat), kCL);
+      done = winograd_step(hc.to(at::kFloat), gzc.to(at::kFloat), czc.to(at::kFloat), ug, uc,
+                           *wtile, wide, act);
+      if (done) dst.copy_(wide);  // rounded once to h's dtype
+    }
   }
   if (!done) {
     const std::array<int64_t, 4> input{h.size(0), hid, h.size(2), h.size(3)};
@@ -584,7 +631,10 @@ at::Tensor sgru_rollout_cpu(const at::Tensor& z, const at::Tensor& h0,
   // The h halves: Winograd-transformed where that path applies (use_winograd), and packed for
   // oneDNN only when some step needs the direct path (not Winograd, or a non-finite value).
   at::Tensor ug, uc;
-  const std::optional<Tile> tile = use_winograd(h0.scalar_type(), hid);
+  const std::optional<Tile> native_tile = use_winograd(h0.scalar_type(), hid);
+  const std::optional<Tile> tile =
+      native_tile ? native_tile : use_widened_winograd(h0.scalar_type(), hid);
+  const bool widen = tile && !native_tile;  // a half type through the fp32 step
   if (tile) {
     ug = pack_cache().get(gate_weight, latent, latent + hid, {}, static_cast<int>(*tile));
     uc = pack_cache().get(cand_weight, latent, latent + hid, {}, static_cast<int>(*tile));
@@ -594,9 +644,24 @@ at::Tensor sgru_rollout_cpu(const at::Tensor& z, const at::Tensor& h0,
 
   at::Tensor h = h0.contiguous(kCL);
   at::Tensor rh = at::empty_like(h, kCL);
+  // Widened: the Z0 halves in float32 once (they are the direct path's, rounded to the dtype),
+  // each step's state widened, the float32 result rounded into the output buffer.
+  at::Tensor gzf, czf, wide;
+  if (wino && widen) {
+    gzf = gz.to(at::kFloat);
+    czf = cz.to(at::kFloat);
+    wide = at::empty_like(h, h.options().dtype(at::kFloat), kCL);
+  }
+  const auto winograd = [&](at::Tensor& dst) {
+    if (!wino) return false;
+    if (!widen) return winograd_step(h, gz, cz, ug, uc, *tile, dst, act);
+    if (!winograd_step(h.to(at::kFloat), gzf, czf, ug, uc, *tile, wide, act)) return false;
+    dst.copy_(wide);
+    return true;
+  };
   for (int64_t t = 0; t < steps; ++t) {
     at::Tensor dst = out5.select(0, t).permute({0, 3, 1, 2});  // (B, hid, H, W) NHWC-dense
-    if (!(wino && winograd_step(h, gz, cz, ug, uc, *tile, dst, act))) {
+    if (!winograd(dst)) {
       if (!wg) {
         wg = Conv3x3::make(gate_weight, latent, latent + hid, hin);
         wc = Conv3x3::make(cand_weight, latent, latent + hid, hin);
