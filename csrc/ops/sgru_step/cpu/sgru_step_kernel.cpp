@@ -646,16 +646,20 @@ at::Tensor sgru_rollout_cpu(const at::Tensor& z, const at::Tensor& h0,
   at::Tensor rh = at::empty_like(h, kCL);
   // Widened: the Z0 halves in float32 once (they are the direct path's, rounded to the dtype),
   // each step's state widened, the float32 result rounded into the output buffer.
-  at::Tensor gzf, czf, wide;
+  // The float32 buffers are allocated once per call (a fresh 1 MB tensor a step costs page faults
+  // under glibc's default malloc settings, as winograd_step's scratch notes).
+  at::Tensor gzf, czf, hf, wide;
   if (wino && widen) {
     gzf = gz.to(at::kFloat);
     czf = cz.to(at::kFloat);
+    hf = at::empty_like(h, h.options().dtype(at::kFloat), kCL);
     wide = at::empty_like(h, h.options().dtype(at::kFloat), kCL);
   }
   const auto winograd = [&](at::Tensor& dst) {
     if (!wino) return false;
     if (!widen) return winograd_step(h, gz, cz, ug, uc, *tile, dst, act);
-    if (!winograd_step(h.to(at::kFloat), gzf, czf, ug, uc, *tile, wide, act)) return false;
+    hf.copy_(h);
+    if (!winograd_step(hf, gzf, czf, ug, uc, *tile, wide, act)) return false;
     dst.copy_(wide);
     return true;
   };
