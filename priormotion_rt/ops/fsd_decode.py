@@ -72,22 +72,34 @@ def fsd_decode_reference(corners: torch.Tensor, base: torch.Tensor, weight: torc
     return out.to(base.dtype).contiguous()
 
 
+def decode_dispatch(op: str, reference, maps: torch.Tensor, base: torch.Tensor,
+                    weight: torch.Tensor, bias: torch.Tensor, scale: int, backend: str):
+    """The routing of the FSD decode ops (fsd_decode, fsd_tapsum_decode): an integer base refused
+    (the reference would return integers, the kernels refuse it), dtypes the kernels lack
+    (float64) to the reference under "auto", else the native op where `backend` allows it."""
+    if not base.is_floating_point():
+        raise RuntimeError(f"base must be float32, bfloat16 or float16 (float64: the reference), "
+                           f"got {base.dtype}")
+    if (backend == "auto" and base.dtype not in _KERNEL_DTYPES) or \
+            not _native.use_native(backend, op, base.device):
+        return reference(maps, base, weight, bias, scale)
+    return getattr(torch.ops.priormotion, op)(maps, base, weight, bias, int(scale))
+
+
+def decode_fake(maps: torch.Tensor, base: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """The FSD decode ops' output for maps (B, ...) or (B, T, ...): (B, [T,] K, H, W)."""
+    torch._check(base.dim() == 4, lambda: "base must be (B, C, H, W)")
+    steps = (maps.shape[1],) if maps.dim() == 5 else ()
+    return base.new_empty((base.shape[0], *steps, weight.shape[0], base.shape[2], base.shape[3]))
+
+
 def fsd_decode(corners: torch.Tensor, base: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor,
                scale: int, backend: str = "auto") -> torch.Tensor:
     """Phase pick + base + ReLU + 1x1 conv of one FSD step (see module doc)."""
-    if not base.is_floating_point():  # the reference would return integers, the kernel refuses
-        raise RuntimeError(f"base must be float32, bfloat16 or float16 (float64: the reference), "
-                           f"got {base.dtype}")
-    if backend == "auto" and base.dtype not in _KERNEL_DTYPES:
-        return fsd_decode_reference(corners, base, weight, bias, scale)
-    if _native.use_native(backend, OP, base.device):
-        return torch.ops.priormotion.fsd_decode(corners, base, weight, bias, int(scale))
-    return fsd_decode_reference(corners, base, weight, bias, scale)
+    return decode_dispatch(OP, fsd_decode_reference, corners, base, weight, bias, scale, backend)
 
 
 if _native.available():
     @torch.library.register_fake("priormotion::fsd_decode")
     def _(corners, base, weight, bias, scale):
-        torch._check(base.dim() == 4, lambda: "base must be (B, C, H, W)")
-        steps = (corners.shape[1],) if corners.dim() == 5 else ()
-        return base.new_empty((base.shape[0], *steps, weight.shape[0], base.shape[2], base.shape[3]))
+        return decode_fake(corners, base, weight)

@@ -39,8 +39,9 @@ import torch.nn.functional as F
 
 from priormotion_rt import _native
 
+from .fsd_decode import decode_dispatch, decode_fake
+
 OP = "fsd_tapsum_decode"
-_KERNEL_DTYPES = (torch.float32, torch.bfloat16, torch.float16)
 TAP_TYPES = ("all", "before", "after")
 _TAPS = {"all": [0, 1, 2], "before": [0], "after": [2]}  # kernel index of dy (or dx) = -1, 0, +1
 
@@ -109,19 +110,11 @@ def fsd_tapsum_decode_reference(sums: torch.Tensor, base: torch.Tensor, weight: 
 def fsd_tapsum_decode(sums: torch.Tensor, base: torch.Tensor, weight: torch.Tensor,
                       bias: torch.Tensor, scale: int, backend: str = "auto") -> torch.Tensor:
     """Tap-sum combination + base + ReLU + 1x1 conv of FSD steps (see module doc)."""
-    if not base.is_floating_point():  # the reference would return integers, the kernel refuses
-        raise RuntimeError(f"base must be float32, bfloat16 or float16 (float64: the reference), "
-                           f"got {base.dtype}")
-    if backend == "auto" and base.dtype not in _KERNEL_DTYPES:
-        return fsd_tapsum_decode_reference(sums, base, weight, bias, scale)
-    if _native.use_native(backend, OP, base.device):
-        return torch.ops.priormotion.fsd_tapsum_decode(sums, base, weight, bias, int(scale))
-    return fsd_tapsum_decode_reference(sums, base, weight, bias, scale)
+    return decode_dispatch(OP, fsd_tapsum_decode_reference, sums, base, weight, bias, scale,
+                           backend)
 
 
 if _native.available():
     @torch.library.register_fake("priormotion::fsd_tapsum_decode")
     def _(sums, base, weight, bias, scale):
-        torch._check(base.dim() == 4, lambda: "base must be (B, C, H, W)")
-        steps = (sums.shape[1],) if sums.dim() == 5 else ()
-        return base.new_empty((base.shape[0], *steps, weight.shape[0], base.shape[2], base.shape[3]))
+        return decode_fake(sums, base, weight)

@@ -377,6 +377,17 @@ std::optional<Tile> use_widened_winograd(at::ScalarType t, int64_t hid) {
   return tile;
 }
 
+// The Winograd tile for h's dtype, if any: fp32's own (use_winograd) or a half type's widened one.
+struct WinogradRoute {
+  std::optional<Tile> tile;
+  bool widen = false;  // a half type through the fp32 step (use_widened_winograd)
+};
+WinogradRoute winograd_route(at::ScalarType t, int64_t hid) {
+  if (const std::optional<Tile> tile = use_winograd(t, hid)) return {tile, false};
+  const std::optional<Tile> tile = use_widened_winograd(t, hid);
+  return {tile, tile.has_value()};
+}
+
 const std::array<int64_t, 2> kOne{1, 1};
 
 // w[:, c0:c1] reordered for a (B, c1-c0, H, W) input, stride 1, padding 1.
@@ -561,6 +572,24 @@ bool winograd_step(const at::Tensor& h, const at::Tensor& gz, const at::Tensor& 
   return sgru_winograd::step(a);
 }
 
+// winograd_step for a half-type h (use_widened_winograd): h copied into the float32 buffer hf, the
+// step into the float32 buffer wide (gzf, czf: the z terms in float32), then rounded once into dst.
+// The buffers come from the caller so that a rollout allocates them once (a fresh 1 MB tensor a
+// step costs page faults under glibc's default malloc settings, as winograd_step's scratch notes).
+bool widened_winograd_step(const at::Tensor& h, const at::Tensor& gzf, const at::Tensor& czf,
+                           const at::Tensor& ug, const at::Tensor& uc, Tile tile, at::Tensor& hf,
+                           at::Tensor& wide, at::Tensor& dst, Candidate act) {
+  hf.copy_(h);
+  if (!winograd_step(hf, gzf, czf, ug, uc, tile, wide, act)) return false;
+  dst.copy_(wide);
+  return true;
+}
+
+// The float32 buffer of a widened step's h or result: h's shape, channels-last.
+at::Tensor float_like(const at::Tensor& h) {
+  return at::empty_like(h, h.options().dtype(at::kFloat), kCL);
+}
+
 // h (B, hid, H, W), gate_z (B, 2*hid, H, W), cand_z (B, hid, H, W), gate_weight (2*hid, hid, 3, 3),
 // cand_weight (hid, hid, 3, 3) -> h_next (B, hid, H, W) in h's dtype and memory format.
 at::Tensor sgru_step_cpu(const at::Tensor& h, const at::Tensor& gate_z, const at::Tensor& cand_z,
@@ -576,20 +605,18 @@ at::Tensor sgru_step_cpu(const at::Tensor& h, const at::Tensor& gate_z, const at
   const at::Tensor gzc = gate_z.contiguous(kCL), czc = cand_z.contiguous(kCL);
   at::Tensor dst = out.is_contiguous(kCL) ? out : at::empty_like(hc, kCL);
   bool done = false;
-  if (const std::optional<Tile> tile = use_winograd(h.scalar_type(), hid)) {
-    const int kind = static_cast<int>(*tile);
-    const at::Tensor ug = pack_cache().get(gate_weight, 0, hid, {}, kind);
-    const at::Tensor uc = pack_cache().get(cand_weight, 0, hid, {}, kind);
-    if (ug.defined() && uc.defined()) done = winograd_step(hc, gzc, czc, ug, uc, *tile, dst, act);
-  } else if (const std::optional<Tile> wtile = use_widened_winograd(h.scalar_type(), hid)) {
-    const int kind = static_cast<int>(*wtile);
+  if (const WinogradRoute route = winograd_route(h.scalar_type(), hid); route.tile) {
+    const int kind = static_cast<int>(*route.tile);
     const at::Tensor ug = pack_cache().get(gate_weight, 0, hid, {}, kind);
     const at::Tensor uc = pack_cache().get(cand_weight, 0, hid, {}, kind);
     if (ug.defined() && uc.defined()) {
-      at::Tensor wide = at::empty_like(hc, hc.options().dtype(at::kFloat), kCL);
-      done = winograd_step(hc.to(at::kFloat), gzc.to(at::kFloat), czc.to(at::kFloat), ug, uc,
-                           *wtile, wide, act);
-      if (done) dst.copy_(wide);  // rounded once to h's dtype
+      if (!route.widen) {
+        done = winograd_step(hc, gzc, czc, ug, uc, *route.tile, dst, act);
+      } else {
+        at::Tensor hf = float_like(hc), wide = float_like(hc);
+        done = widened_winograd_step(hc, gzc.to(at::kFloat), czc.to(at::kFloat), ug, uc,
+                                     *route.tile, hf, wide, dst, act);
+      }
     }
   }
   if (!done) {
@@ -631,10 +658,9 @@ at::Tensor sgru_rollout_cpu(const at::Tensor& z, const at::Tensor& h0,
   // The h halves: Winograd-transformed where that path applies (use_winograd), and packed for
   // oneDNN only when some step needs the direct path (not Winograd, or a non-finite value).
   at::Tensor ug, uc;
-  const std::optional<Tile> native_tile = use_winograd(h0.scalar_type(), hid);
-  const std::optional<Tile> tile =
-      native_tile ? native_tile : use_widened_winograd(h0.scalar_type(), hid);
-  const bool widen = tile && !native_tile;  // a half type through the fp32 step
+  const WinogradRoute route = winograd_route(h0.scalar_type(), hid);
+  const std::optional<Tile> tile = route.tile;  // (named copies: C++17 lambdas cannot capture
+  const bool widen = route.widen;                // structured bindings)
   if (tile) {
     ug = pack_cache().get(gate_weight, latent, latent + hid, {}, static_cast<int>(*tile));
     uc = pack_cache().get(cand_weight, latent, latent + hid, {}, static_cast<int>(*tile));
@@ -644,24 +670,19 @@ at::Tensor sgru_rollout_cpu(const at::Tensor& z, const at::Tensor& h0,
 
   at::Tensor h = h0.contiguous(kCL);
   at::Tensor rh = at::empty_like(h, kCL);
-  // Widened: the Z0 halves in float32 once (they are the direct path's, rounded to the dtype),
-  // each step's state widened, the float32 result rounded into the output buffer.
-  // The float32 buffers are allocated once per call (a fresh 1 MB tensor a step costs page faults
-  // under glibc's default malloc settings, as winograd_step's scratch notes).
+  // Widened: the Z0 halves in float32 once (they are the direct path's, rounded to the dtype) and
+  // the float32 buffers of widened_winograd_step, once per call.
   at::Tensor gzf, czf, hf, wide;
   if (wino && widen) {
     gzf = gz.to(at::kFloat);
     czf = cz.to(at::kFloat);
-    hf = at::empty_like(h, h.options().dtype(at::kFloat), kCL);
-    wide = at::empty_like(h, h.options().dtype(at::kFloat), kCL);
+    hf = float_like(h);
+    wide = float_like(h);
   }
   const auto winograd = [&](at::Tensor& dst) {
     if (!wino) return false;
-    if (!widen) return winograd_step(h, gz, cz, ug, uc, *tile, dst, act);
-    hf.copy_(h);
-    if (!winograd_step(hf, gzf, czf, ug, uc, *tile, wide, act)) return false;
-    dst.copy_(wide);
-    return true;
+    return widen ? widened_winograd_step(h, gzf, czf, ug, uc, *tile, hf, wide, dst, act)
+                 : winograd_step(h, gz, cz, ug, uc, *tile, dst, act);
   };
   for (int64_t t = 0; t < steps; ++t) {
     at::Tensor dst = out5.select(0, t).permute({0, 3, 1, 2});  // (B, hid, H, W) NHWC-dense
