@@ -34,6 +34,7 @@ from priormotion_rt.ops import (attention_mlp, attention_mlp_reference,  # noqa:
                                 motion_outputs, motion_outputs_reference,
                                 motion_postprocess, motion_postprocess_reference,  # noqa: E402
                                 sgru_forward, sgru_step, sgru_z_terms, stable_topk, upsample_concat, conv3x3_fused,
+                                conv3x3_winograd, conv3x3_winograd_weight,
                                 upsample_concat_reference, voxel_cells, voxel_cells_reference,
                                 voxel_scatter, voxel_scatter_reference)
 from priormotion_rt.ops.voxel_scatter import output_shape  # noqa: E402
@@ -57,7 +58,9 @@ NAMES = {"voxel_scatter": "voxel_scatter", "voxel_cells": "voxel_cells",
          "conv3x3_conv7_2": "conv3x3_fused", "conv3x3_dspg_body": "conv3x3_fused",
          "conv3x3_conv5_1": "conv3x3_fused", "conv3x3_conv6_1": "conv3x3_fused",
          "conv3x3_conv3_2": "conv3x3_fused", "conv3x3_conv4_2": "conv3x3_fused",
-         "conv3x3_conv6_2": "conv3x3_fused", "conv3x3_conv7_1": "conv3x3_fused"}
+         "conv3x3_conv6_2": "conv3x3_fused", "conv3x3_conv7_1": "conv3x3_fused",
+         "conv3x3_winograd_conv1_2": "conv3x3_winograd", "conv3x3_winograd_conv2_2": "conv3x3_winograd",
+         "conv3x3_winograd_heads": "conv3x3_winograd", "conv3x3_winograd_dspg_body": "conv3x3_winograd"}
 CASES = tuple(NAMES)
 CASE_DTYPES = {"lstm_final_state": ("fp32",),  # ops with fewer dtypes than the suite's
                "stable_topk_b1": ("fp32",), "stable_topk_b8": ("fp32",),
@@ -752,7 +755,52 @@ def build_conv3x3(key: str, dtype: str, dev: torch.device) -> Case:
                 tol={"fp32": 2e-3, "fp16": 2e-2, "bf16": 1e-1}[dtype])
 
 
+# (B, C_in, C_out, H, W, residual add) of 3x3 stride-1 layers the CPU engines run as
+# conv3x3_winograd: MotionNet's conv1_2 (5 frames at 256^2) and conv2_2 (5 frames at 128^2), its
+# merged heads' 32 -> 96 3x3 at 256^2, DSpG's second 192-channel body convolution at 64^2.
+WINOGRAD_SHAPES = {"conv3x3_winograd_conv1_2": (5, 32, 32, 256, 256, False),
+                   "conv3x3_winograd_conv2_2": (5, 64, 64, 128, 128, False),
+                   "conv3x3_winograd_heads": (1, 32, 96, 256, 256, False),
+                   "conv3x3_winograd_dspg_body": (1, 192, 192, 64, 64, True)}
+
+
+def build_conv3x3_winograd(key: str, dtype: str, dev: torch.device) -> Case:
+    """conv3x3_winograd against what the CPU engines ran before it: oneDNN's prepacked direct
+    convolution with ReLU (and the add) as post-ops. FLOP/s count the direct convolution's
+    multiplies (9 per tap and channel pair), so the op's rate above the FMA peak is its saving."""
+    b, cin, cout, h, w, with_add = WINOGRAD_SHAPES[key]
+    dt, cl = DTYPES[dtype], torch.channels_last
+    g = torch.Generator().manual_seed(15)
+    x = torch.randn(b, cin, h, w, generator=g).to(dev, dt).contiguous(memory_format=cl)
+    wt = (torch.randn(cout, cin, 3, 3, generator=g) / (3 * cin ** 0.5)).to(dev, dt).contiguous(memory_format=cl)
+    bias = (0.1 * torch.randn(cout, generator=g)).to(dev, dt)
+    add = torch.randn(b, cout, h, w, generator=g).to(dev, dt).contiguous(memory_format=cl) if with_add else None
+
+    def ours():
+        _need_kernel("conv3x3_winograd", dev)
+        u = conv3x3_winograd_weight(wt)
+        return lambda: conv3x3_winograd(x, wt, bias, add, True, u, backend="native")
+
+    def onednn_prepacked():
+        if dev.type != "cpu" or not torch.backends.mkldnn.is_available():
+            raise Unavailable("oneDNN's prepacked convolution: the CPU engines' direct route")
+        pk = torch.ops.mkldnn._reorder_convolution_weight(wt, [1, 1], [1, 1], [1, 1], 1, list(x.shape))
+        if add is None:
+            return lambda: torch.ops.mkldnn._convolution_pointwise(
+                x, pk, bias, [1, 1], [1, 1], [1, 1], 1, "relu", [], "")
+        return lambda: torch.ops.mkldnn._convolution_pointwise.binary(
+            x, add, pk, bias, [1, 1], [1, 1], [1, 1], 1, "add", None, "relu", [], "")
+
+    nbytes, flops = conv3x3_cost(b, cin, cout, h, w, with_add, _elem(dtype))
+    return Case(key, f"{b}x {cin}->{cout} 3x3 at {h}x{w}{' + residual' if with_add else ''}, ReLU",
+                nbytes, flops, (conv3x3_library, (x, wt, bias, add)),
+                {"ours": ours, "onednn_prepacked": onednn_prepacked},
+                tol={"fp32": 2e-3, "fp16": 2e-2, "bf16": 1e-1}[dtype])
+
+
 def build(key: str, dtype: str, dev: torch.device) -> Case:
+    if key in WINOGRAD_SHAPES:
+        return build_conv3x3_winograd(key, dtype, dev)
     if key in CONV3X3_SHAPES:
         return build_conv3x3(key, dtype, dev)
     if key in ("tsa", "ssa_shift0", "ssa_shift4", "pca"):

@@ -112,6 +112,8 @@ def test_empty_batch_and_opcheck(device):
     dtype = torch.float16 if device == "cuda" else torch.float32
     x, wt, bs, _ = _case(1, 32, 32, 4, 5, dtype, device)
     assert conv3x3_fused(x[:0], wt, bs, None, True, backend="native").shape == (0, 32, 4, 5)
+    if device == "cpu":  # a 0-row map (ATen's convolution alone refuses it)
+        assert conv3x3_fused(x[:, :, :0], wt, bs, None, True, backend="native").shape == (1, 32, 0, 5)
     torch.library.opcheck(torch.ops.priormotion.conv3x3_fused.default, (x, wt, bs, None, True))
 
 

@@ -529,3 +529,35 @@ def test_cuda_conv3x3_fused_route_matches_the_reference(net, precision, mode, mo
         assert "us, cuDNN" in rep and "capture failed" not in rep, rep
     monkeypatch.setenv("PRIORMOTION_CONV3X3", "0")
     assert "conv3x3_fused" not in "\n".join(_engine(net.state_dict(), precision, "cuda").report())
+
+
+@pytest.mark.parametrize("precision, dtype", [("fp32", torch.float32), ("bf16", torch.bfloat16)])
+@pytest.mark.parametrize("mode", ["auto", "0", "1"])
+def test_cpu_winograd_route_equals_the_python_plan_and_the_reference(net, precision, dtype, mode,
+                                                                       monkeypatch):
+    """$PRIORMOTION_CONV3X3_WINOGRAD: the 3x3 stride-1 layers the route takes run conv3x3_winograd
+    (the report says which), the Python plan takes the same layers (bit for bit), and the frames
+    stay within the table either way ("0": oneDNN's direct kernels only)."""
+    if not supports_packing(torch.device("cpu"), dtype):
+        pytest.skip(f"oneDNN lacks {dtype} here")
+    monkeypatch.setenv("PRIORMOTION_CONV3X3_WINOGRAD", mode)
+    eng = _engine(net.state_dict(), precision)
+    rep = "\n".join(eng.report())
+    route = _native._C.conv3x3_winograd_route
+    small, big = route(dtype, 32, 32), route(dtype, 256, 256)  # conv1_2's channels, conv6_2's
+    if mode == "0":
+        assert not small and not big
+    if mode == "auto" and dtype == torch.bfloat16:
+        assert not small  # half types: only layers with >= 128 channels, and only without AMX
+    winograd = [line for line in rep.splitlines() if line.startswith("conv3x3_winograd")]
+    assert bool(winograd) == (small or big)
+    if small:
+        assert "conv1_2" in winograd[0]
+    if big:
+        assert "conv6_2" in winograd[0]
+    bev = _bev(2)
+    with torch.inference_mode():
+        _, inc, cls, st = FrozenMotionNet(net, dtype, "cpu")(bev)
+        got = eng.run(bev)
+    assert all(torch.equal(a, b) for a, b in zip(got, (inc, cls, st)))
+    _check_run_frame(net, eng, precision, "cpu")

@@ -23,6 +23,7 @@
 #include "engine/conv_epilogue.h"
 #include "engine/cuda_graph.h"
 #include "ops/conv3x3_fused/conv3x3_fused.h"
+#include "ops/conv3x3_winograd/conv3x3_winograd.h"
 #include "ops/ops.h"
 
 #if PRIORMOTION_WITH_CUDA
@@ -73,6 +74,11 @@ PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>
   tf32_ = tf32;
   const bool shape3x3 = dims == 2 && weight_.size(2) == 3 && weight_.size(3) == 3 &&
                         stride_ == std::vector<int64_t>{1, 1} && padding_ == std::vector<int64_t>{1, 1};
+  // CPU: Winograd F(4x4, 3x3) where the route says (its rule, shared with the Python plans), unless
+  // a transformed weight is not finite (then the direct convolution, which keeps inf/NaN local).
+  if (device.is_cpu() && shape3x3 &&
+      conv3x3_winograd_detail::engine_route(dtype, weight_.size(1), weight_.size(0)))
+    winograd_ = conv3x3_winograd_detail::transform(weight_);
   if (cuda_ && shape3x3 && (dtype == at::kHalf || dtype == at::kBFloat16)) {
     const char* v = std::getenv("PRIORMOTION_CONV3X3");
     if (v && std::strcmp(v, "1") == 0) fused3x3_ = Fused3x3::kOn;
@@ -82,6 +88,10 @@ PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>
 }
 
 std::string PackedConv::describe() const {
+  if (winograd_.defined())
+    return "conv3x3_winograd (Winograd F(4x4, 3x3) in float32" +
+           std::string(weight_.scalar_type() == at::kFloat ? "" : " on widened operands, rounded once") +
+           ", bias/add/ReLU fused; PRIORMOTION_CONV3X3_WINOGRAD)";
   if (widen_)
     return "oneDNN prepacked in float32 on widened " + std::string(c10::toString(weight_.scalar_type())) +
            " operands, rounded once (no native " + c10::toString(weight_.scalar_type()) +
@@ -256,6 +266,8 @@ at::Tensor PackedConv::operator()(const at::Tensor& x_in, bool relu,
   TORCH_CHECK(x_in.scalar_type() == weight_.scalar_type(), "PackedConv: input dtype ",
               x_in.scalar_type(), " != the engine's ", weight_.scalar_type());
   if (cuda_) return run_cuda(x_in, relu, add);
+  if (winograd_.defined())
+    return conv3x3_winograd_detail::forward_cpu(x_in, weight_, bias_, add, relu, winograd_);
   if (!onednn_) {
     at::Tensor y = weight_.dim() == 4
                        ? at::conv2d(x_in, weight_, bias_, stride_, padding_)

@@ -4,7 +4,9 @@
 // oneDNN's layout (mkldnn::_reorder_convolution_weight) and run as mkldnn::_convolution_pointwise
 // with ReLU and/or a residual add as post-ops; a bf16 engine on a CPU where oneDNN has only
 // float32 runs the float32 primitive on widened operands and rounds once (common/onednn.h:
-// widening); at::conv2d/conv3d where oneDNN is absent.
+// widening); at::conv2d/conv3d where oneDNN is absent. 3x3 stride-1 padding-1 convolutions that
+// conv3x3_winograd's route takes (float32, channels multiples of the CPU's lanes, C_in * C_out <=
+// 256^2; $PRIORMOTION_CONV3X3_WINOGRAD) run as that op instead (Winograd F(4x4, 3x3), 2-3.5x faster).
 // On CUDA: channels-last weights for cuDNN; fp16/bf16 with ReLU run as cuDNN's fused
 // convolution + bias (+ residual) + ReLU (at::cudnn_convolution_relu / _add_relu); fp32 runs
 // at::cudnn_convolution with TF32 explicitly on or off (the engine's precision, not the process's
@@ -56,6 +58,7 @@ class PackedConv {
   std::vector<int64_t> stride_, padding_, dilation_;
   at::MemoryFormat format_ = at::MemoryFormat::ChannelsLast;
   bool onednn_ = false;
+  at::Tensor winograd_;       // CPU, 3x3: conv3x3_winograd's weight transform where it runs
   bool widen_ = false;        // oneDNN in float32 for a bf16 engine (common/onednn.h)
   at::Tensor wide_weight_;    // widen_: weight_ and bias_ as float32 (exact)
   std::optional<at::Tensor> wide_bias_;

@@ -162,6 +162,18 @@ at::Tensor conv3x3_fused(const at::Tensor& x, const at::Tensor& weight,
                          const std::optional<at::Tensor>& bias, const std::optional<at::Tensor>& add,
                          bool relu);
 
+// conv3x3_fused's function computed on the CPU by Winograd F(4x4, 3x3) in float32 (half types
+// widened exactly, the result rounded once), the direct composite where the CPU's vector kernels
+// do not take the channel counts or an inf/NaN reached a transform, and on CUDA; weight_t =
+// conv3x3_winograd_weight(weight) skips the per-call weight transform.
+at::Tensor conv3x3_winograd(const at::Tensor& x, const at::Tensor& weight,
+                            const std::optional<at::Tensor>& bias,
+                            const std::optional<at::Tensor>& add, bool relu,
+                            const std::optional<at::Tensor>& weight_t);
+// weight (C_out, C_in, 3, 3) float -> (36, C_in, C_out) float32: G w G^T of each filter in float64,
+// rounded once (the F(4x4, 3x3) matrices of common/winograd_f32.h); refuses inf/NaN weights.
+at::Tensor conv3x3_winograd_weight(const at::Tensor& weight);
+
 // The k largest values of each row of x (B, N) float32 in descending order, ties by the lower
 // index first (the first k of a stable sort of -x; NaN last, -0.0 == +0.0) -> (values (B, k)
 // float32, indices (B, k) int64).

@@ -14,6 +14,7 @@
 #endif
 #include "engine/host_malloc.h"
 #include "engine/motionnet_engine.h"
+#include "ops/conv3x3_winograd/conv3x3_winograd.h"
 #include "python/frame_bindings.h"
 
 void bind_priormotion_engine(pybind11::module_& m);  // priormotion_binding.cpp
@@ -69,6 +70,11 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         "process-wide, idempotent; False where not glibc. See engine/host_malloc.h.");
   m.def("host_malloc_state", &priormotion::engine::host_malloc_state,
         "'retain (...)' once retain_host_memory() applied its settings, else 'system (...)'.");
+
+  m.def("conv3x3_winograd_route", &priormotion::conv3x3_winograd_detail::engine_route,
+        pybind11::arg("dtype"), pybind11::arg("cin"), pybind11::arg("cout"),
+        "Whether the CPU plans run a 3x3 stride-1 convolution of this dtype and channels as "
+        "conv3x3_winograd ($PRIORMOTION_CONV3X3_WINOGRAD; the C++ engines' rule).");
 
   using priormotion::engine::EngineOptions;
   using priormotion::engine::MotionNetEngine;

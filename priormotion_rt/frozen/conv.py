@@ -8,7 +8,9 @@ pass. The input shape matters: oneDNN picks its kernel for the batch and spatial
 for, and a weight packed for batch 1 runs up to 4x slower on a batch of 5 frames, so packs are
 cached per input shape. bf16 on a CPU whose oneDNN has only float32 runs the float32 primitive on
 widened operands, rounded once (``widens``). Elsewhere (CUDA, no oneDNN) the same folded weights run
-through ``F.conv2d``.
+through ``F.conv2d``. 3x3 stride-1 padding-1 convolutions that ``conv3x3_winograd``'s route takes
+(float32 with channel counts the CPU's vector kernels take; ``$PRIORMOTION_CONV3X3_WINOGRAD``) run
+as that op instead: Winograd F(4x4, 3x3), 2-3.5x faster than oneDNN's direct kernels here.
 """
 from __future__ import annotations
 
@@ -17,6 +19,9 @@ import os
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from priormotion_rt.ops.conv3x3_winograd import conv3x3_winograd_weight
+from priormotion_rt.ops.conv3x3_winograd import engine_route as winograd_route
 
 CL = torch.channels_last
 
@@ -97,6 +102,16 @@ class PackedConv:
         self.wide = self.packed and widens(self.device, dtype)
         self._wide_bias = None if self.bias is None or not self.wide else self.bias.float()
         self._packs: dict[tuple[int, ...], torch.Tensor] = {}
+        # 3x3 stride-1 padding-1 convolutions that conv3x3_winograd's route takes (the C++ engines'
+        # rule): Winograd F(4x4, 3x3) with the weight transformed once; none for inf/NaN weights.
+        self.winograd = None
+        if (self.device.type == "cpu" and dims == 2 and tuple(self.weight.shape[2:]) == (3, 3)
+                and self.stride == [1, 1] and self.padding == [1, 1]
+                and winograd_route(dtype, self.weight.shape[1], self.weight.shape[0])):
+            try:
+                self.winograd = conv3x3_winograd_weight(self.weight)
+            except RuntimeError:
+                self.winograd = None
 
     @property
     def out_channels(self) -> int:
@@ -116,6 +131,9 @@ class PackedConv:
                  ) -> torch.Tensor:
         if x.dtype != self.dtype:
             raise TypeError(f"PackedConv: input dtype {x.dtype} != the plan's {self.dtype}")
+        if self.winograd is not None:
+            return torch.ops.priormotion.conv3x3_winograd(x, self.weight, self.bias, add, relu,
+                                                          self.winograd)
         if not self.packed:
             conv = F.conv2d if self.weight.dim() == 4 else F.conv3d
             y = conv(x, self.weight, self.bias, self.stride, self.padding)

@@ -4,6 +4,7 @@ Python wrapper choosing native vs the plain PyTorch reference (`backend="auto"|"
 and a `<name>_reference` function that is the test oracle and the definition of its semantics."""
 from .attention_mlp import attention_mlp, attention_mlp_reference
 from .conv3x3_fused import conv3x3_fused, conv3x3_fused_reference
+from .conv3x3_winograd import conv3x3_winograd, conv3x3_winograd_reference, conv3x3_winograd_weight
 from .fsd_corner_decode import fsd_corner_decode, fsd_corner_decode_reference
 from .fsd_decode import fsd_corner_weight, fsd_decode, fsd_decode_reference
 from .fsd_tapsum_decode import fsd_tapsum_decode, fsd_tapsum_decode_reference, fsd_tapsum_weight
@@ -37,4 +38,5 @@ __all__ = ["motion_heads", "motion_heads_reference", "motion_outputs", "motion_o
            "upsample_concat_reference", "layer_norm_rows", "layer_norm_rows_reference",
            "lstm_final_state", "lstm_final_state_reference", "voxel_cells",
            "voxel_cells_reference", "attention_mlp", "attention_mlp_reference", "stable_topk",
-           "stable_topk_reference", "conv3x3_fused", "conv3x3_fused_reference"]
+           "stable_topk_reference", "conv3x3_fused", "conv3x3_fused_reference",
+           "conv3x3_winograd", "conv3x3_winograd_reference", "conv3x3_winograd_weight"]

@@ -7,6 +7,7 @@
 // H100 (bench/results/nvidia-h100-80gb-hbm3.md, sessions 8 and 19).
 #include <ATen/TensorOperators.h>
 #include <ATen/core/dispatch/Dispatcher.h>
+#include <ATen/ops/empty.h>
 #include <ATen/ops/relu.h>
 #include <torch/library.h>
 
@@ -21,6 +22,8 @@ at::Tensor composite(const at::Tensor& x, const at::Tensor& weight,
                      const std::optional<at::Tensor>& bias, const std::optional<at::Tensor>& add,
                      bool relu) {
   constexpr auto kCL = at::MemoryFormat::ChannelsLast;
+  if (x.size(2) == 0 || x.size(3) == 0)  // no pixels: ATen's convolution refuses a 0-sized map
+    return at::empty({x.size(0), weight.size(0), x.size(2), x.size(3)}, x.options().memory_format(kCL));
   at::Tensor y = exact_conv2d(x.to(at::kFloat).contiguous(kCL), weight.to(at::kFloat), std::nullopt, 1);
   if (bias.has_value()) y = y + bias->to(at::kFloat).view({1, -1, 1, 1});
   if (add.has_value()) y = y + add->to(at::kFloat);

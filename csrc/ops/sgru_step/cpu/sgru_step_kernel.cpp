@@ -347,22 +347,6 @@ std::optional<Tile> use_winograd(at::ScalarType t, int64_t hid) {
 #endif
 }
 
-// Whether the CPU has AMX-BF16 tiles (CPUID.(EAX=7, ECX=0):EDX[22]), with which oneDNN's bf16
-// convolutions outrun the fp32 Winograd step (0.35 ms a step on a Sapphire Rapids class Xeon
-// against ~1.2 ms; without AMX, e.g. AVX512-BF16 on an AMD EPYC: ~0.93 ms of bf16 convolutions
-// against ~0.69 ms for the whole fp32 Winograd step, cpu-2core.md, session 27).
-bool cpu_has_amx_bf16() {
-#if defined(__x86_64__)
-  static const bool yes = [] {
-    unsigned a = 0, b = 0, c = 0, d = 0;
-    return __get_cpuid_count(7, 0, &a, &b, &c, &d) != 0 && ((d >> 22) & 1u) != 0;
-  }();
-  return yes;
-#else
-  return false;
-#endif
-}
-
 // Half types (bf16, fp16) through the fp32 Winograd step: the step's operands widened to float32
 // (exact), the step in float32, its new state rounded once to the dtype (as the direct path
 // stores it, so each step starts from a state of the dtype). The Winograd error (7e-7 a step) is
@@ -373,7 +357,7 @@ bool cpu_has_amx_bf16() {
 std::optional<Tile> use_widened_winograd(at::ScalarType t, int64_t hid) {
   if (t != at::kBFloat16 && t != at::kHalf) return std::nullopt;
   const std::optional<Tile> tile = use_winograd(at::kFloat, hid);
-  if (tile && conv_mode() == ConvMode::kAuto && cpu_has_amx_bf16()) return std::nullopt;
+  if (tile && conv_mode() == ConvMode::kAuto && winograd::cpu_has_amx_bf16()) return std::nullopt;
   return tile;
 }
 

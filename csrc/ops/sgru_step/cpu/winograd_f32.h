@@ -9,6 +9,7 @@
 
 #include <cstdint>
 
+#include "common/winograd_f32.h"
 #include "ops/sgru_step/sgru_step.h"
 
 namespace priormotion::sgru_winograd {
@@ -17,19 +18,14 @@ namespace priormotion::sgru_winograd {
 // transformed tiles and one frequency's weights stay in L2 / L1 (see winograd_f32.cpp).
 inline bool eligible_hid(int64_t hid) { return hid % 16 == 0 && hid >= 16 && hid <= 128; }
 
-// Output tile side: F(2x2, 3x3) (2.25x fewer multiplies than direct, about its rounding error) or
-// F(4x4, 3x3) (4x fewer, several times its error).
-enum class Tile { k2 = 2, k4 = 4 };
+// The tile sizes and vector widths (common/winograd_f32.h).
+using winograd::Tile;
+using winograd::Width;
 
-// The vector width the kernels run in: 16 lanes (AVX-512 F/BW/VL/DQ and FMA) or 8 (AVX2, FMA). The
-// caller checks that the CPU has it.
-enum class Width { kAvx512, kAvx2 };
-
-// w (Cout, Cin_total, 3, 3) float32, input channels [c0, c1) -> U (F, c1 - c0, Cout) float32 with
-// F = (tile + 2)^2 frequencies: U[f][k][n] = (G w[n][c0+k] G^T)[f], computed in float64 and rounded
-// once. Undefined tensor when a transformed weight is not finite (the caller then uses the direct
-// path).
-at::Tensor transform_weight(const at::Tensor& w, int64_t c0, int64_t c1, Tile tile);
+// w (Cout, Cin_total, 3, 3) float32, input channels [c0, c1) -> U (F, c1 - c0, Cout) float32
+// (common/winograd_f32.h: transform_weight). Undefined tensor when a transformed weight is not
+// finite (the caller then uses the direct path).
+using winograd::transform_weight;
 
 // One step on dense NHWC float32 buffers (P = B*H*W pixels):
 //   h (P, hid), gate_z (P, 2*hid), cand_z (P, hid), ug = transform_weight(gate, tile) (F, hid,
