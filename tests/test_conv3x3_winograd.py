@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from priormotion_rt import _native
 from priormotion_rt.ops import conv3x3_winograd, conv3x3_winograd_reference, conv3x3_winograd_weight
 
+from test_conv3x3_fused import _case  # the same operands as conv3x3_fused's tests
 from conftest import CPU_AVX2, CPU_AVX512, DEVICES, ISA_CAPABILITIES, cpu_flags, run_under_capability
 
 pytestmark = pytest.mark.skipif(
@@ -46,16 +47,6 @@ def kernel_applies(cin: int, cout: int) -> bool:
     if WINOGRAD_AVX512 and cin % 16 == 0 and cout % 16 == 0:
         return True
     return CPU_AVX2 and cin % 8 == 0 and cout % 8 == 0
-
-
-def _case(b, cin, cout, h, w, dtype, device="cpu", seed=0, bias=True, add=False):
-    g = torch.Generator().manual_seed(seed)
-    x = torch.randn(b, cin, h, w, generator=g)
-    wt = torch.randn(cout, cin, 3, 3, generator=g) / (3 * cin ** 0.5)
-    bs = torch.randn(cout, generator=g) * 0.1 if bias else None
-    ad = torch.randn(b, cout, h, w, generator=g) if add else None
-    cast = lambda t: None if t is None else t.to(device, dtype).contiguous(memory_format=CL)  # noqa: E731
-    return cast(x), cast(wt), None if bs is None else bs.to(device), cast(ad)
 
 
 def _composite(x, wt, bias, add, relu):
@@ -107,7 +98,7 @@ def test_the_matrices_are_an_exact_identity_in_float64():
 
 
 def test_weight_transform_is_g_w_gt_rounded_once():
-    _, wt, _, _ = _case(1, 24, 40, 4, 4, torch.float32, seed=3)
+    _, wt, _, _ = _case(1, 24, 40, 4, 4, torch.float32, "cpu", seed=3)
     u = conv3x3_winograd_weight(wt)
     want = torch.einsum("ia,nkab,jb->ijkn", G, wt.double(), G).reshape(36, 24, 40).float()
     assert u.shape == (36, 24, 40) and u.dtype == torch.float32
@@ -141,7 +132,7 @@ def test_matches_float64(device, dtype, relu, bias, add, b, cin, cout, h, w):
 
 
 def test_weight_t_is_optional_and_changes_no_bit():
-    x, wt, bs, ad = _case(2, 32, 32, 10, 11, torch.float32, add=True)
+    x, wt, bs, ad = _case(2, 32, 32, 10, 11, torch.float32, "cpu", add=True)
     with_t = conv3x3_winograd(x, wt, bs, ad, True, conv3x3_winograd_weight(wt))
     assert torch.equal(conv3x3_winograd(x, wt, bs, ad, True), with_t)
 
@@ -151,7 +142,7 @@ def test_non_finite_values_propagate_like_the_reference(where):
     """An inf/NaN in x would spread over whole 4 x 4 tiles in the transforms: the call falls back to
     the direct composite (the same bits), whose NaN stays in the pixel's 3 x 3 neighbourhood. A NaN
     in add is added after the transforms: it stays in its pixel."""
-    x, wt, bs, ad = _case(1, 32, 32, 8, 12, torch.float32, seed=5, add=True)
+    x, wt, bs, ad = _case(1, 32, 32, 8, 12, torch.float32, "cpu", seed=5, add=True)
     if where == "x_nan":
         x[0, 3, 4, 6] = float("nan")
     elif where == "x_inf":
@@ -178,7 +169,7 @@ def test_non_finite_values_propagate_like_the_reference(where):
 def test_layouts_and_views():
     """NCHW and channel-sliced inputs give the dense channels-last result; so does a batch slice,
     image for image, where the Winograd kernels run."""
-    x, wt, bs, ad = _case(2, 32, 32, 8, 9, torch.float32, seed=7, add=True)
+    x, wt, bs, ad = _case(2, 32, 32, 8, 9, torch.float32, "cpu", seed=7, add=True)
     u = conv3x3_winograd_weight(wt)
     dense = conv3x3_winograd(x, wt, bs, ad, True, u)
     assert torch.equal(conv3x3_winograd(x.contiguous(), wt.contiguous(), bs, ad.contiguous(), True, u), dense)
@@ -214,7 +205,7 @@ def test_empty_inputs_and_opcheck(device):
     (lambda x, w, b, u: conv3x3_winograd_weight(w * float("nan")), "inf or NaN"),
 ])
 def test_bad_inputs(call, match):
-    x, wt, bs, _ = _case(1, 16, 16, 4, 5, torch.float32)
+    x, wt, bs, _ = _case(1, 16, 16, 4, 5, torch.float32, "cpu")
     with pytest.raises(RuntimeError, match=match):
         call(x, wt, bs, conv3x3_winograd_weight(wt))
 
