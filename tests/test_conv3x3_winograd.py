@@ -215,7 +215,8 @@ def test_engine_route(monkeypatch):
     route = _native._C.conv3x3_winograd_route
     monkeypatch.delenv("PRIORMOTION_CONV3X3_WINOGRAD", raising=False)
     assert route(torch.float32, 64, 64) == kernel_applies(64, 64)
-    assert not route(torch.float32, 20, 12) and not route(torch.float32, 512, 512)
+    assert not route(torch.float32, 20, 12) and not route(torch.float32, 1024, 512)
+    assert route(torch.float32, 512, 512) == kernel_applies(512, 512)  # the largest measured
     assert not route(torch.bfloat16, 32, 32) and not route(torch.float64, 64, 64)
     monkeypatch.setenv("PRIORMOTION_CONV3X3_WINOGRAD", "0")
     assert not route(torch.float32, 64, 64)
@@ -240,3 +241,23 @@ def test_every_vector_width(capability):
         assert t._native._C.conv3x3_winograd_route(torch.float32, 64, 64) == t.kernel_applies(64, 64)
         print("ok")
     """)
+
+
+@pytest.mark.parametrize("b, cin, cout, h, w", [(1, 512, 512, 7, 9), (2, 384, 448, 5, 5)])
+def test_output_channel_panels(b, cin, cout, h, w):
+    """Layers whose transform exceeds 16 MB (C_in C_out > 340^2) split the output channels into a
+    64-aligned panel per thread (448 = 256 + 192: a short last panel); more threads make more
+    panels. Each split meets the table and gives the bits of every other (a panel's channels see
+    the same sums in the same order)."""
+    x, wt, bs, ad = _case(b, cin, cout, h, w, torch.float32, "cpu", seed=9, add=True)
+    u = conv3x3_winograd_weight(wt)
+    threads = torch.get_num_threads()
+    outs = []
+    try:
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            outs.append(conv3x3_winograd(x, wt, bs, ad, True, u))
+    finally:
+        torch.set_num_threads(threads)
+    assert_close_to_fp64(outs[0], x, wt, bs, ad, True)
+    assert all(torch.equal(o, outs[0]) for o in outs[1:])

@@ -120,22 +120,29 @@ constexpr std::array<std::array<GemmFn, kNV>, sizeof...(R)> gemm_table(
 // kGemm[R - 1][NV - 1]
 constexpr auto kGemm = gemm_table(std::make_integer_sequence<int, kRows>{});
 
-// M[f] (nt x N) = V[f] (nt x K) . U[f] (K x N) for the kF f of a block (N a multiple of kL).
+// M[f] (nt x W, row stride ldm) = V[f] (nt x K) . U[f][:, n0 : n0 + W] for the kF f of a block,
+// U[f] being K x N (W and N multiples of kL): all output channels (block_gemm) or one panel of
+// them (a layer whose transformed weight is too large to stream once a block, split by channels).
 template <typename S>
-void block_gemm(const float* Vb, int64_t vstride, const float* U, float* M, int64_t mstride,
-                int64_t nt, int64_t K, int64_t N) {
+void block_gemm_cols(const float* Vb, int64_t vstride, const float* U, int64_t N, int64_t n0,
+                     int64_t W, float* M, int64_t mstride, int64_t ldm, int64_t nt, int64_t K) {
   for (int f = 0; f < S::kF; ++f) {
     const float* a = Vb + f * vstride;
-    const float* b = U + f * K * N;
+    const float* b = U + f * K * N + n0;
     float* c = M + f * mstride;
-    for (int64_t n0 = 0; n0 < N; n0 += kNV * kL) {
-      const int64_t nv = std::min<int64_t>(kNV, (N - n0) / kL);
+    for (int64_t j = 0; j < W; j += kNV * kL) {
+      const int64_t nv = std::min<int64_t>(kNV, (W - j) / kL);
       for (int64_t r0 = 0; r0 < nt; r0 += kRows) {
         const int64_t r = std::min<int64_t>(kRows, nt - r0);
-        kGemm[r - 1][nv - 1](a + r0 * K, K, b + n0, N, c + r0 * N + n0, N, K);
+        kGemm[r - 1][nv - 1](a + r0 * K, K, b + j, N, c + r0 * ldm + j, ldm, K);
       }
     }
   }
+}
+template <typename S>
+void block_gemm(const float* Vb, int64_t vstride, const float* U, float* M, int64_t mstride,
+                int64_t nt, int64_t K, int64_t N) {
+  block_gemm_cols<S>(Vb, vstride, U, N, 0, N, M, mstride, N, nt, K);
 }
 
 // The output transform y = A^T m A of one tile for kL channels, in two halves so that the caller

@@ -78,7 +78,9 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   auto [f1w, f1b] = w.fold(p + "fsd.conv1", "", {fsd, hid + fc, 3, 3});
   // The tap-sum route (9 * fsd channels of a 1x1 conv, fsd_tapsum_decode) on the CPU: the corner
   // conv's 64 -> 512 channels of 2x2 taps at 65 x 65 were ~130 ms of a 2-thread fp32 frame
-  // (cpu-2core.md, session 21). On CUDA the corners stay the default until the route is timed there.
+  // (cpu-2core.md, session 21). On CUDA the corners stay the default: there the corner conv is a
+  // tensor-core cuDNN kernel and the tap sums' decode the slower one (95 against 110 us for 20
+  // steps, frames 15-25 us slower on an H100: nvidia-h100-80gb-hbm3.md, session 28).
   fsd_tapsum_on_ = env_is("PRIORMOTION_FSD_TAPSUM", "1") ||
                    (!t.device.is_cuda() && !env_is("PRIORMOTION_FSD_TAPSUM", "0"));
   if (fsd_tapsum_on_) fsd_tapsum_ = conv(tapsum_weight(f1w.slice(1, 0, hid)), std::nullopt, 0);

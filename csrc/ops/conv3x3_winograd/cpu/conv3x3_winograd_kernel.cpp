@@ -17,7 +17,10 @@
 // T trades the block's V and M (36 T (C_in + C_out) floats, which should stay in L2) against how
 // often U (36 C_in C_out floats: 5.3 MB at 192 channels, more than L2) streams in from L3: once a
 // block. T = the largest multiple of 6 whose V and M fit kBlockBytes, at most 96, then evened out
-// so that the blocks split evenly between the threads.
+// so that the blocks split evenly between the threads. Where U exceeds 16 MB (C_in C_out > 340^2:
+// MotionNet's 512- and 768-channel layers at 16^2 and 32^2, with few tiles) the output channels
+// are split into one 64-aligned panel per thread instead, each thread streaming only its panel of
+// U, over blocks of up to 192 tiles (plan()).
 //
 // Non-finite values: the transforms mix all inputs of a tile, so an inf or NaN would reach the
 // whole 4 x 4 tile (and, as inf - inf, turn infinities into NaN). The output transforms check all
@@ -48,9 +51,10 @@ constexpr auto kCL = at::MemoryFormat::ChannelsLast;
 using winograd::F4;
 
 // One call on dense NHWC float32 buffers (P = B*H*W pixels): x (P, cin), u = the transform (36,
-// cin, cout), bias (cout) or null, add (P, cout) or null, out (P, cout).
+// cin, cout), bias (cout) or null, add (P, cout) or null, out (P, cout); work items of
+// tiles_per_block tiles x panel output channels (plan()).
 struct ConvArgs {
-  int64_t batch, height, width, cin, cout, tiles_per_block;
+  int64_t batch, height, width, cin, cout, tiles_per_block, panel;
   const float* x;
   const float* u;
   const float* bias;
@@ -74,18 +78,41 @@ Lanes lanes_for(int64_t cin, int64_t cout) {
 // V + M of a block within about half of a 2 MB L2 (1 MB on Zen 4: then a part spills to L3,
 // which measured within the noise of T / 2).
 constexpr int64_t kBlockBytes = int64_t{1} << 20;
+// Above this the transformed weight is split into panels of output channels, one per thread
+// (below it, e.g. 192 -> 192 at 64^2 with 5.3 MB, the split measured 1.3x slower: many tiles
+// amortise U's streaming, and the split transforms every input tile once per panel).
+constexpr int64_t kPanelSplitBytes = int64_t{16} << 20;
 
-int64_t tiles_per_block(int64_t cin, int64_t cout, int64_t tiles) {
-  if (const char* v = std::getenv("PRIORMOTION_WINOGRAD_BLOCK")) {  // measurements only
-    const int64_t t = std::atoll(v);
-    if (t > 0) return t;
-  }
-  int64_t t = kBlockBytes / (4 * F4::kF * (cin + cout)) / 6 * 6;
-  t = std::clamp<int64_t>(t, 6, 96);
+// How a call is cut into work items: blocks of T tiles x panels of output channels.
+struct Plan {
+  int64_t tiles_per_block, panel;
+};
+
+Plan plan(int64_t cin, int64_t cout, int64_t tiles) {
   const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
-  int64_t blocks = (tiles + t - 1) / t;
-  blocks = (blocks + threads - 1) / threads * threads;  // every thread the same number of blocks
-  return std::max<int64_t>(1, (tiles + blocks - 1) / blocks);
+  const int64_t ubytes = 4 * F4::kF * cin * cout;
+  int64_t panel = cout;
+  if (ubytes > kPanelSplitBytes && threads > 1) {
+    // A panel a thread, in whole 64-channel GEMM panels: each thread streams its share of U
+    // once a block instead of all of it (512 -> 512 at 16^2: 37 MB of U for 16 tiles).
+    panel = std::min<int64_t>(cout, (cout + threads - 1) / threads + 63) / 64 * 64;
+    panel = std::max<int64_t>(64, panel);
+    if (panel >= cout) panel = cout;
+  }
+  int64_t t;
+  if (const char* v = std::getenv("PRIORMOTION_WINOGRAD_BLOCK"); v && std::atoll(v) > 0) {
+    t = std::atoll(v);  // measurements only
+  } else if (panel < cout) {
+    // Panels: every thread works on the same block, so it can be large (V is read once per
+    // frequency from L3); U's panel then streams in once for up to 192 tiles.
+    t = std::clamp<int64_t>(8 * kBlockBytes / (4 * F4::kF * (cin + panel)) / 6 * 6, 6, 192);
+  } else {
+    t = std::clamp<int64_t>(kBlockBytes / (4 * F4::kF * (cin + cout)) / 6 * 6, 6, 96);
+    int64_t blocks = (tiles + t - 1) / t;
+    blocks = (blocks + threads - 1) / threads * threads;  // every thread the same number of blocks
+    t = (tiles + blocks - 1) / blocks;
+  }
+  return {std::max<int64_t>(1, std::min(t, tiles)), panel};
 }
 
 #if defined(__x86_64__)
@@ -114,12 +141,14 @@ at::Tensor run(const at::Tensor& x, const at::Tensor& u, const std::optional<at:
   const int64_t B = x.size(0), K = x.size(1), H = x.size(2), W = x.size(3), N = u.size(2);
   at::Tensor out = at::empty({B, N, H, W}, x.options().memory_format(kCL));
   const winograd::Geometry g = winograd::geometry(B, H, W, F4::kM);
+  const Plan pl = plan(K, N, g.tiles);
   const ConvArgs a{B,
                    H,
                    W,
                    K,
                    N,
-                   tiles_per_block(K, N, g.tiles),
+                   pl.tiles_per_block,
+                   pl.panel,
                    x.const_data_ptr<float>(),
                    u.const_data_ptr<float>(),
                    bias ? bias->const_data_ptr<float>() : nullptr,
@@ -187,9 +216,9 @@ bool engine_route(at::ScalarType dtype, int64_t cin, int64_t cout) {
   const char* v = std::getenv("PRIORMOTION_CONV3X3_WINOGRAD");
   const std::string mode = v ? v : "auto";
   if (mode == "0") return false;
-  // Above 256 x 256 channels the transformed weight (36 C_in C_out floats: 37 MB at 512) streams
-  // from memory once a block: 512 -> 512 at 16 x 16 was no faster than oneDNN.
-  if (!kernel_applies(cin, cout) || cin * cout > 256 * 256) return false;
+  // Up to the largest layers measured (512 -> 512 at 16^2, 768 -> 256 at 32^2: 2-2.5x oneDNN with
+  // the transform split in panels, cpu-2core.md, session 28).
+  if (!kernel_applies(cin, cout) || cin * cout > 512 * 512) return false;
   if (dtype == at::kFloat) return true;
   if (dtype != at::kBFloat16 && dtype != at::kHalf) return false;
   if (mode == "1") return true;

@@ -12,21 +12,24 @@ constexpr int kL = Isa::kLanes;
 constexpr int kNV = Isa::kNV;
 #include "common/winograd_core.inc"
 
-// The output transform of one tile (top-left output pixel (b, oy, ox)) with the epilogue
+// The output transform of one tile (top-left output pixel (b, oy, ox)) for the output channels
+// [n0, n0 + W) (m: the tile's row of the block's M, W floats a frequency row) with the epilogue
 // out = act(y + bias + add) for the pixels inside the image. Returns whether any of the
 // transform's outputs (all m^2 pixels, inside the image or not) is not finite: the pass's one
 // check for inf/NaN inputs or overflow (an inf/NaN input always makes some of them non-finite).
 template <typename S, bool kBias, bool kAdd, bool kRelu>
 PM_WG_TARGET bool output_tile(const ConvArgs& a, const winograd::Geometry& g, const float* m,
-                              int64_t mstride, int64_t b, int64_t oy, int64_t ox) {
+                              int64_t mstride, int64_t n0, int64_t W, int64_t b, int64_t oy,
+                              int64_t ox) {
   constexpr int kA = S::kA, kM = S::kM;
   const int64_t N = a.cout;
   const int rows = static_cast<int>(std::min<int64_t>(kM, g.H - oy));
   const int cols = static_cast<int>(std::min<int64_t>(kM, g.W - ox));
   alignas(64) float t[kA][kM][kL];  // t[i] = (m A) row i
   unsigned bad = 0;
-  for (int64_t c = 0; c < N; c += kL) {
-    rows_times_a<S>(m + c, mstride, t);
+  for (int64_t j = 0; j < W; j += kL) {
+    const int64_t c = n0 + j;
+    rows_times_a<S>(m + j, mstride, t);
     const V bias = kBias ? Isa::loadu(a.bias + c) : Isa::zero();
     for (int jj = 0; jj < kM; ++jj) {
       V y[kM];
@@ -45,36 +48,45 @@ PM_WG_TARGET bool output_tile(const ConvArgs& a, const winograd::Geometry& g, co
   return bad != 0;
 }
 
-// Every block of a.tiles_per_block tiles: input transforms into V, the kF GEMMs into M, the output
-// transforms with the epilogue; blocks handed out one at a time from a shared counter (a thread
-// that loses its core on a shared host then delays only the block it holds).
+// Every work item (a block of a.tiles_per_block tiles x a panel of a.panel output channels): the
+// block's input transforms into V (skipped when this thread's previous item had the same block),
+// the kF GEMMs of the panel into M, the output transforms with the epilogue. Items are handed out
+// one at a time from a shared counter (a thread that loses its core on a shared host then delays
+// only the item it holds).
 template <typename S, bool kBias, bool kAdd, bool kRelu>
 bool conv_pass(const ConvArgs& a, const winograd::Geometry& g) {
   constexpr int kM = S::kM, kF = S::kF;
-  const int64_t K = a.cin, N = a.cout, T = a.tiles_per_block;
+  const int64_t K = a.cin, N = a.cout, T = a.tiles_per_block, P = a.panel;
+  const int64_t panels = (N + P - 1) / P;
   // +16 floats: the kF slices of a block are then not 4 KiB apart (L1 set conflicts on the stores).
-  const int64_t vstride = T * K + 16, mstride = T * N + 16;
-  const int64_t blocks = (g.tiles + T - 1) / T;
+  const int64_t vstride = T * K + 16, mstride = T * P + 16;
+  const int64_t blocks = (g.tiles + T - 1) / T, items = blocks * panels;
   std::atomic<bool> bad{false};
   std::atomic<int64_t> next{0};
-  const int64_t workers = std::min<int64_t>(at::get_num_threads(), blocks);
+  const int64_t workers = std::min<int64_t>(at::get_num_threads(), items);
   at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
     float* Vb = winograd::thread_scratch(static_cast<size_t>(kF * (vstride + mstride)));
     float* M = Vb + kF * vstride;
     bool local_bad = false;
-    for (int64_t blk; (blk = next.fetch_add(1, std::memory_order_relaxed)) < blocks;) {
+    int64_t have = -1;  // the block whose transforms V holds
+    for (int64_t item; (item = next.fetch_add(1, std::memory_order_relaxed)) < items;) {
+      const int64_t blk = item / panels, n0 = item % panels * P, W = std::min<int64_t>(P, N - n0);
       const int64_t t0 = blk * T, nt = std::min<int64_t>(T, g.tiles - t0);
-      for (int64_t s = 0; s < nt; ++s) {
-        const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
-                      b = t / (g.tiles_x * g.tiles_y);
-        input_tile<S>(a.x + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1, Vb + s * K, vstride);
+      if (blk != have) {
+        for (int64_t s = 0; s < nt; ++s) {
+          const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
+                        b = t / (g.tiles_x * g.tiles_y);
+          input_tile<S>(a.x + b * g.H * g.W * K, g, K, ty * kM - 1, tx * kM - 1, Vb + s * K,
+                        vstride);
+        }
+        have = blk;
       }
-      block_gemm<S>(Vb, vstride, a.u, M, mstride, nt, K, N);
+      block_gemm_cols<S>(Vb, vstride, a.u, N, n0, W, M, mstride, W, nt, K);
       for (int64_t s = 0; s < nt; ++s) {
         const int64_t t = t0 + s, tx = t % g.tiles_x, ty = (t / g.tiles_x) % g.tiles_y,
                       b = t / (g.tiles_x * g.tiles_y);
-        local_bad |= output_tile<S, kBias, kAdd, kRelu>(a, g, M + s * N, mstride, b, ty * kM,
-                                                        tx * kM);
+        local_bad |= output_tile<S, kBias, kAdd, kRelu>(a, g, M + s * W, mstride, n0, W, b,
+                                                        ty * kM, tx * kM);
       }
     }
     if (local_bad) bad.store(true, std::memory_order_relaxed);
