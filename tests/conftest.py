@@ -106,6 +106,19 @@ def capture_cuda_graph(fn):
     return g, out
 
 
+def step_maps(b: int, t: int, shape: tuple, layout: str, dtype, device, seed: int = 1):
+    """Random maps of t steps as (B, T, *shape) in a layout the FSD decode ops read: "bt" (each map
+    channels-last, maps in (b, t) order), "tb" (a (T, B) buffer transposed: the engine's batched
+    conv over the rollout), "nchw" (plain contiguous: copied once by the op)."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(t * b, *shape, generator=g, dtype=torch.float64).to(device, dtype)
+    if layout == "tb":
+        return x.contiguous(memory_format=torch.channels_last).view(t, b, *shape).transpose(0, 1)
+    if layout == "bt":
+        return x.contiguous(memory_format=torch.channels_last).view(b, t, *shape)
+    return x.view(b, t, *shape)
+
+
 def shared_file(rel: str) -> Path:
     """Path of a file under shared/, or skip the test naming where it was looked for."""
     p = SHARED / rel

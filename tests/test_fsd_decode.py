@@ -6,7 +6,7 @@ import torch.nn.functional as F
 
 from priormotion_rt.ops import fsd_corner_weight, fsd_decode, fsd_decode_reference
 
-from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability
+from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability, step_maps
 
 # Max abs error vs float64 allowed per dtype, relative to the output's scale (values are O(10)).
 TOL = {torch.float32: 1e-5, torch.bfloat16: 2e-2, torch.float16: 3e-3}
@@ -109,17 +109,9 @@ def test_empty_and_opcheck():
 
 
 def _step_corners(b, t, c, h, w, s, layout, dtype, device, seed=1):
-    """Corners of t steps as (B, T, s*s*C, h+1, w+1) in one of the layouts the op reads:
-    "bt" (each map channels-last, maps in (b, t) order), "tb" (a (T, B) buffer transposed: the
-    engine's batched corner conv), "nchw" (plain contiguous: copied once by the op)."""
-    g = torch.Generator().manual_seed(seed)
-    shape = (s * s * c, h + 1, w + 1)
-    x = torch.randn(t * b, *shape, generator=g, dtype=torch.float64).to(device, dtype)
-    if layout == "tb":
-        return x.contiguous(memory_format=torch.channels_last).view(t, b, *shape).transpose(0, 1)
-    if layout == "bt":
-        return x.contiguous(memory_format=torch.channels_last).view(b, t, *shape)
-    return x.view(b, t, *shape)
+    """Corners of t steps as (B, T, s*s*C, h+1, w+1) in one of the layouts the op reads
+    (conftest.step_maps)."""
+    return step_maps(b, t, (s * s * c, h + 1, w + 1), layout, dtype, device, seed)
 
 
 @pytest.mark.parametrize("device", DEVICES)

@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from priormotion_rt.ops import fsd_tapsum_decode, fsd_tapsum_decode_reference, fsd_tapsum_weight
 
-from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability
+from conftest import DEVICES, ISA_CAPABILITIES, run_under_capability, step_maps
 
 # Max abs error vs float64 allowed per dtype, relative to the output's scale (values are O(10));
 # the sums' rounding counts up to 9 times (the module doc), hence wider than fsd_decode's table.
@@ -148,17 +148,9 @@ def test_nan_stays_in_its_pixels(w):
 
 
 def _step_sums(b, t, c, h, w, layout, dtype, device, seed=1):
-    """Sums of t steps as (B, T, 9*C, h, w) in a layout the op reads: "bt" (each map
-    channels-last, maps in (b, t) order), "tb" (a (T, B) buffer transposed: the engine's batched
-    1x1 conv over the rollout), "nchw" (plain contiguous: copied once by the op)."""
-    g = torch.Generator().manual_seed(seed)
-    shape = (9 * c, h, w)
-    x = torch.randn(t * b, *shape, generator=g, dtype=torch.float64).to(device, dtype)
-    if layout == "tb":
-        return x.contiguous(memory_format=torch.channels_last).view(t, b, *shape).transpose(0, 1)
-    if layout == "bt":
-        return x.contiguous(memory_format=torch.channels_last).view(b, t, *shape)
-    return x.view(b, t, *shape)
+    """Sums of t steps as (B, T, 9*C, h, w) in one of the layouts the op reads
+    (conftest.step_maps)."""
+    return step_maps(b, t, (9 * c, h, w), layout, dtype, device, seed)
 
 
 @pytest.mark.parametrize("device", DEVICES)

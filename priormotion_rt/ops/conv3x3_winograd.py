@@ -41,7 +41,8 @@ def conv3x3_winograd_reference(x: torch.Tensor, weight: torch.Tensor, bias: torc
 
 def conv3x3_winograd_weight(weight: torch.Tensor) -> torch.Tensor:
     """(C_out, C_in, 3, 3) float -> (36, C_in, C_out) float32: G w G^T of each filter in float64,
-    rounded once; ValueError-like RuntimeError for inf/NaN weights."""
+    rounded once. RuntimeError for inf/NaN weights (their transform would spread them over whole
+    tiles)."""
     return torch.ops.priormotion.conv3x3_winograd_weight(weight)
 
 
