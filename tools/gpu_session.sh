@@ -81,7 +81,7 @@ if [[ " $MODE " == *" kbench "* ]]; then
 fi
 if [[ " $MODE " == *" envab "* ]]; then
   IFS=';' read -ra aenvs <<< "${ENVAB_ENVS:?MODE=envab needs ENVAB_ENVS}"
-  mkdir -p /tmp/envab
+  rm -rf /tmp/envab; mkdir -p /tmp/envab  # a fresh table: no rows of an earlier call's rounds
   for ((r = 1; r <= ${ENVAB_ROUNDS:-2}; r++)); do
     for i in "${!aenvs[@]}"; do
       e=${aenvs[$i]}; envs=(); [ "$e" = default ] || read -ra envs <<< "$e"
