@@ -548,6 +548,25 @@ def test_cuda_conv3x3_fused_route_is_as_exact_as_cudnn(model, path, precision, m
     _assert_as_exact_as(ours, lib, ref, tols)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "bf16"])
+def test_cuda_sgru_terms_from_the_engine_are_as_exact_as_the_ops(model, path, precision,
+                                                                 monkeypatch):
+    """The rollout's step-invariant terms from the engine's one prepacked conv of Z0 (the default
+    on CUDA: sgru_rollout_terms.h, the terms read in place as channel slices) against the op's own
+    two convs and bias adds ($PRIORMOTION_SGRU_TERMS=op), in a graph-captured batch-2 frame:
+    every output within the table and within twice the op route's error of the float64
+    reference; the report names the route."""
+    bev = _bev(2, seed=37)
+    ref = _reference(model, bev)
+    tols = _tolerances(model, bev, ref, precision, "cuda")
+    (op, rep_op), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                    "PRIORMOTION_SGRU_TERMS", v)
+                                  for v in ("op", "engine"))
+    assert "from the engine's terms" in rep and "from the engine's terms" not in rep_op
+    _assert_as_exact_as(ours, op, ref, tols)
+
+
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
     """The local motion encoder's two forms (CUDA's time-folded 2-D convs with time-banded
     weights, the CPU's Conv3d) compute the same function; forced here on the CPU. The local branch

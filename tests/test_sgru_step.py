@@ -8,6 +8,7 @@ import textwrap
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from conftest import CPU_AVX2, DEVICES, ISA_CAPABILITIES, REPO, cpu_flags, run_under_capability
 from priormotion_rt.models.dspg import SGRU
@@ -939,6 +940,110 @@ def _graph_replays_equal_eager(dtype, warmups: int, refill_z: bool) -> None:
             graph.replay()
             torch.cuda.synchronize()
             assert torch.equal(out, roll())
+
+
+# ------------------------------------------------------------------------------------------------
+# The CUDA rollout from precomputed step-invariant terms (sgru_rollout_terms.h: what the PriorMotion
+# engine runs, its terms one conv of Z0 to 3 * hid channels, read in place as channel slices)
+
+
+def _terms(m, z, extra=0):
+    """The design SGRU's Z0 terms as the engine lays them out: one channels-last conv of z to
+    [gate z | cand z] (+ `extra` unused channels in front), then both as channel slices of it; and
+    the h halves of the weights, channels-last."""
+    lat = z.shape[1]
+    wz = torch.cat([m.gates.weight[:, :lat], m.candidate.weight[:, :lat]])
+    bz = torch.cat([m.gates.bias, m.candidate.bias])
+    if extra:
+        wz = torch.cat([torch.zeros_like(wz[:extra]), wz])
+        bz = torch.cat([torch.zeros_like(bz[:extra]), bz])
+    zt = F.conv2d(z.contiguous(memory_format=CL), wz.contiguous(memory_format=CL), bz, padding=1)
+    zt = zt.contiguous(memory_format=CL)
+    g = m.gates.weight.shape[0]
+    gz, cz = zt[:, extra:extra + g], zt[:, extra + g:]
+    wg, wc = (w[:, lat:].contiguous(memory_format=CL) for w in (m.gates.weight, m.candidate.weight))
+    return gz, cz, wg, wc
+
+
+def _from_terms(h0, gz, cz, wg, wc, steps, candidate="tanh"):
+    import priormotion_rt._C as ext  # the hook lives on the pybind11 module
+    return ext._sgru_rollout_from_terms_cuda(h0, gz, cz, wg, wc, steps, candidate)
+
+
+@cuda_only
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("candidate", ["tanh", "relu"])
+@pytest.mark.parametrize("shape", [(1, 64, 64, 20), (2, 13, 21, 6)], ids=["design", "partial-tiles"])
+def test_cuda_rollout_from_terms_reads_slices_in_place(dtype, candidate, shape, monkeypatch):
+    """Terms as channel slices of one map give the same bits as the same terms made dense, on the
+    fused kernel (fp16/bf16: it reads the slices in place, so no copy kernel runs) and on the
+    per-step path (fp32, and $PRIORMOTION_SGRU_FUSED=0: it makes them dense); the result is
+    sgru_rollout's shape and layout and meets the tolerance table against float64."""
+    b, hh, ww, steps = shape
+    m, m64, z, h0 = _fused_inputs(dtype, b, hh, ww, steps, candidate)
+    h0 = h0.contiguous(memory_format=CL)
+    with torch.no_grad():
+        gz, cz, wg, wc = _terms(m, z)
+        assert not gz.is_contiguous(memory_format=CL) and gz.stride(3) == 192
+        dense = _from_terms(h0, gz.contiguous(memory_format=CL), cz.contiguous(memory_format=CL),
+                            wg, wc, steps, candidate)
+        names, sliced = _kernels_run(lambda: _from_terms(h0, gz, cz, wg, wc, steps, candidate))
+        assert torch.equal(sliced, dense)
+        fused = dtype != torch.float32
+        if not _under_sanitizer():  # (the sanitizer hides kernels from the profiler)
+            assert any(FUSED_KERNEL in n for n in names) == fused, names
+            assert not any("copy" in n and "kernel" in n for n in names), names
+        if fused:
+            monkeypatch.setenv("PRIORMOTION_SGRU_FUSED", "0")
+            per_step = _from_terms(h0, gz, cz, wg, wc, steps, candidate)
+            assert torch.equal(per_step, _from_terms(h0, gz.contiguous(memory_format=CL),
+                                                     cz.contiguous(memory_format=CL), wg, wc,
+                                                     steps, candidate))
+        op = _rollout(m, z, h0, candidate)
+        exact = m64(z.double(), h0.double())
+        ref_err = (m(z, h0).double() - exact).abs().max().item()
+    assert sliced.shape == op.shape == (b, steps, 64, hh, ww) and sliced.stride() == op.stride()
+    bound = (TOL[dtype]["rollout_atol"] if dtype == torch.float32
+             else TOL[dtype]["ratio"] * ref_err + TOL[dtype]["floor"])
+    assert (sliced.double() - exact).abs().max().item() <= bound, ref_err
+    assert (sliced.double() - op.double()).abs().max().item() <= 2 * bound
+
+
+@cuda_only
+def test_cuda_rollout_from_terms_copies_unreadable_slices():
+    """Slices the fused kernel cannot read in place (offsets of 4 and 10 bytes: not 16-byte
+    aligned; pixel strides of 194 and 197: not multiples of 8) are made dense first: the same bits
+    as dense terms."""
+    m, _, z, h0 = _fused_inputs(torch.float16, 1, 16, 24, 3, "tanh")
+    with torch.no_grad():
+        for extra in (2, 5):
+            gz, cz, wg, wc = _terms(m, z, extra=extra)
+            dense = _from_terms(h0, gz.contiguous(memory_format=CL),
+                                cz.contiguous(memory_format=CL), wg, wc, 3)
+            assert torch.equal(_from_terms(h0, gz, cz, wg, wc, 3), dense)
+
+
+@cuda_only
+def test_cuda_rollout_from_terms_bad_inputs():
+    """sgru_step's checks, by argument name; CPU tensors and negative steps are refused; empty
+    maps and zero steps return sgru_rollout's empty shape."""
+    m, _, z, h0 = _fused_inputs(torch.float16, 1, 8, 8, 2, "tanh")
+    gz, cz, wg, wc = _terms(m, z)
+    with pytest.raises(RuntimeError, match="gate_z must be"):
+        _from_terms(h0, cz, cz, wg, wc, 2)
+    with pytest.raises(RuntimeError, match="cand_weight must be"):
+        _from_terms(h0, gz, cz, wg, wg, 2)
+    with pytest.raises(RuntimeError, match="dtype and device"):
+        _from_terms(h0, gz.float(), cz, wg, wc, 2)
+    with pytest.raises(RuntimeError, match="must be a CUDA tensor"):
+        _from_terms(h0.cpu(), gz.cpu(), cz.cpu(), wg.cpu(), wc.cpu(), 2)
+    with pytest.raises(RuntimeError, match="steps must be >= 0"):
+        _from_terms(h0, gz, cz, wg, wc, -1)
+    with pytest.raises(RuntimeError, match="candidate must be"):
+        _from_terms(h0, gz, cz, wg, wc, 2, "sigmoid")
+    assert _from_terms(h0, gz, cz, wg, wc, 0).shape == (1, 0, 64, 8, 8)
+    empty = [t[:0] for t in (h0, gz, cz)]
+    assert _from_terms(*empty, wg, wc, 2).shape == (0, 2, 64, 8, 8)
 
 
 @cuda_only

@@ -17,6 +17,7 @@
 #include "engine/cuda_graph.h"
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
+#include "ops/sgru_step/cuda/sgru_rollout_terms.h"
 
 namespace priormotion::engine::pm_detail {
 namespace {
@@ -74,6 +75,15 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   gate_b_ = gb.to(t.device, t.dtype);
   cand_w_ = cw.to(t.device, t.dtype).contiguous();
   cand_b_ = cb.to(t.device, t.dtype);
+#if PRIORMOTION_WITH_CUDA
+  sgru_terms_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_SGRU_TERMS", "op");
+  if (sgru_terms_) {
+    sgru_z_terms_ = conv(at::cat({gw.slice(1, 0, lat), cw.slice(1, 0, lat)}), at::cat({gb, cb}), 1);
+    const auto cl = at::MemoryFormat::ChannelsLast;
+    gate_wh_ = gw.slice(1, lat).to(t.device, t.dtype).contiguous(cl);
+    cand_wh_ = cw.slice(1, lat).to(t.device, t.dtype).contiguous(cl);
+  }
+#endif
   // FSD: conv1 over [up4(h_t), Bf] = corner conv of h_t (all 16 phases) + a step-invariant base.
   auto [f1w, f1b] = w.fold(p + "fsd.conv1", "", {fsd, hid + fc, 3, 3});
   // The tap-sum route (9 * fsd channels of a 1x1 conv, fsd_tapsum_decode) on the CPU: the corner
@@ -156,8 +166,19 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
     return head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
   });
   // (B, Tf, hid, h, w) over a (Tf, B, h, w, hid) buffer: each step a dense channels-last map.
-  at::Tensor hs = ops::sgru_rollout(z0, dyn_h0[1], gate_w_, gate_b_, cand_w_, cand_b_,
-                                    cfg_.out_seq_len, cfg_.sgru_candidate);
+  at::Tensor hs;
+#if PRIORMOTION_WITH_CUDA
+  if (sgru_terms_) {  // [gate z | cand z] (B, 3 * hid, h, w) channels-last, read in place
+    const at::Tensor zt = sgru_z_terms_(z0, false);
+    const int64_t gates = gate_wh_.size(0);
+    hs = sgru_cuda::sgru_rollout_from_terms_cuda(dyn_h0[1], zt.slice(1, 0, gates), zt.slice(1, gates),
+                                                 gate_wh_, cand_wh_, cfg_.out_seq_len,
+                                                 cfg_.sgru_candidate);
+  }
+#endif
+  if (!hs.defined())
+    hs = ops::sgru_rollout(z0, dyn_h0[1], gate_w_, gate_b_, cand_w_, cand_b_, cfg_.out_seq_len,
+                           cfg_.sgru_candidate);
   base_side.join();
   // The corner conv of many steps in one library call (step by step it was 20 convs of a 64 x 64
   // map each, too small to fill a GPU): the rollout buffer viewed as (Tf * B, hid, h, w)
@@ -195,8 +216,12 @@ std::vector<std::string> DSpG::describe() const {
   std::vector<std::string> r{
       "DSpG branches, latent mu, h0, latent_to_feature, refined heads (32->64 3x3 + "
       "block-diagonal 64->7 1x1): " + head1_.describe(),
-      "DSpG rollout: priormotion::sgru_rollout (Z0 halves once; CUDA fp16/bf16 at hid 64: all "
-      "steps in one persistent kernel unless $PRIORMOTION_SGRU_FUSED=0), FSD: " +
+      std::string(sgru_terms_ ? "DSpG rollout: sgru_rollout from the engine's terms (both Z0 "
+                                "halves as one prepacked conv to 3 * hid channels, bias fused, "
+                                "read in place; $PRIORMOTION_SGRU_TERMS=op: the op's own)"
+                              : "DSpG rollout: priormotion::sgru_rollout (Z0 halves once)") +
+      "; CUDA fp16/bf16 at hid 64: all steps in one persistent kernel unless "
+      "$PRIORMOTION_SGRU_FUSED=0; FSD: " +
       std::string(fsd_tapsum_on_
                       ? "1x1 conv of h_t to the 9 tap-sum maps at 1/4 resolution (CUDA: up to 20 "
                         "maps per call; CPU: per step) + priormotion::fsd_tapsum_decode over those "

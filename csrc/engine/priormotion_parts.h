@@ -164,6 +164,13 @@ class DSpG {
   Branch dynamic_, static_;
   PackedConv mu_, h0_, fsd_base_, fsd_corner_, to_feature_, head1_, head2_;
   at::Tensor gate_w_, gate_b_, cand_w_, cand_b_;  // SGRU, engine dtype
+  // CUDA: the rollout's step-invariant terms from the engine (sgru_rollout_terms.h): both Z0
+  // halves as one conv of Z0 to 3 * hid channels with the biases fused, and the h halves of the
+  // weights, channels-last, laid out once. Off with $PRIORMOTION_SGRU_TERMS=op (the op's per-call
+  // terms: 2 weight re-layouts, 2 convs and 2 bias adds a frame, then 2 more weight copies).
+  bool sgru_terms_ = false;
+  PackedConv sgru_z_terms_;
+  at::Tensor gate_wh_, cand_wh_;
   at::Tensor fsd_w2_, fsd_b2_;                    // FSD 1x1 output conv, float32
   // CUDA fp16/bf16 at FSD's shapes: the corner conv and the decode as one op (fsd_corner_decode,
   // no corners in memory) with this channels-last corner weight; undefined where the corner conv

@@ -1,5 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
-// Test hooks: the PriorMotion engine's TSA passes (engine/tsa_tokens.h) callable on their own, so
+// Test hooks: the PriorMotion engine's TSA passes (engine/tsa_tokens.h) and its CUDA rollout from
+// precomputed terms (ops/sgru_step/cuda/sgru_rollout_terms.h) callable on their own, so
 // tests/test_engine_tsa_tokens.py can check them against a float64 reference and bad inputs at
 // the op level, and compute-sanitizer's racecheck can run over one pass in seconds instead of
 // over whole frames (session 22: no frame case finished in 330 s). Private (underscore) names:
@@ -7,6 +8,7 @@
 #include <torch/extension.h>
 
 #include "engine/tsa_tokens.h"
+#include "ops/sgru_step/cuda/sgru_rollout_terms.h"
 
 void bind_engine_passes(pybind11::module_& m) {
   using namespace priormotion::engine;
@@ -32,5 +34,11 @@ void bind_engine_passes(pybind11::module_& m) {
         pybind11::arg("seq"), pybind11::arg("weight_t"), pybind11::arg("bias"), pybind11::arg("norm_weight"),
         pybind11::arg("norm_bias"), pybind11::arg("eps"),
         "engine/tsa_tokens.h: motion_tokens_ln_cuda in seq's dtype (a test hook).");
+  m.def("_sgru_rollout_from_terms_cuda", &priormotion::sgru_cuda::sgru_rollout_from_terms_cuda,
+        pybind11::arg("h0"), pybind11::arg("gate_z"), pybind11::arg("cand_z"),
+        pybind11::arg("gate_weight_h"), pybind11::arg("cand_weight_h"), pybind11::arg("steps"),
+        pybind11::arg("candidate"),
+        "ops/sgru_step/cuda/sgru_rollout_terms.h: the CUDA rollout from its step-invariant terms, "
+        "as the PriorMotion engine runs it (a test hook).");
 #endif
 }

@@ -240,7 +240,8 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
 #pragma unroll
         for (int nt = 0; nt < 4; ++nt) {
           const int ch = half * kGateN + wn * 32 + nt * 8 + 2 * q;
-          z[nt][hr] = pix < 0 ? 0u : __ldg(reinterpret_cast<const unsigned*>(gz + pix * 2 * kC + ch));
+          z[nt][hr] = pix < 0 ? 0u
+                              : __ldg(reinterpret_cast<const unsigned*>(gz + pix * a.gz_stride + ch));
         }
       }
       if (a.flags && step > 0)
@@ -286,7 +287,8 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
 #pragma unroll
         for (int nt = 0; nt < 2; ++nt) {
           const int ch = half * kCandN + wn * 16 + nt * 8 + 2 * q;
-          zc[nt][hr] = pix < 0 ? 0u : __ldg(reinterpret_cast<const unsigned*>(cz + pix * kC + ch));
+          zc[nt][hr] = pix < 0 ? 0u
+                               : __ldg(reinterpret_cast<const unsigned*>(cz + pix * a.cz_stride + ch));
         }
       }
       if (a.flags)

@@ -19,12 +19,15 @@ namespace priormotion::sgru_cuda {
 
 constexpr int kFusedHid = 64;
 
-// Every activation channels-last dense (B, H, W, C); the weights are the h halves of the gate and
-// candidate convolutions, channels-last (out, 3, 3, hid); every pointer 16-byte aligned.
+// Every activation channels-last (B, H, W, C), dense except the z terms, whose pixels may be
+// gz_stride / cz_stride elements apart (channel slices of one (B, H, W, 192) map: the engine
+// computes both terms as one convolution); the weights are the h halves of the gate and candidate
+// convolutions, channels-last (out, 3, 3, hid); every pointer 16-byte aligned, both strides
+// multiples of 8.
 struct FusedRolloutArgs {
   const void* h0;      // (B, H, W, 64)
-  const void* gz;      // (B, H, W, 128) the gate z term (+ bias), channels [u | r]
-  const void* cz;      // (B, H, W, 64) the candidate z term (+ bias)
+  const void* gz;      // (B, H, W, >= 128) the gate z term (+ bias), channels [u | r]
+  const void* cz;      // (B, H, W, >= 64) the candidate z term (+ bias)
   const void* wg;      // (128, 3, 3, 64)
   const void* wc;      // (64, 3, 3, 64)
   void* out;           // (steps, B, H, W, 64): step t's state, which step t + 1 reads as h
@@ -35,6 +38,7 @@ struct FusedRolloutArgs {
   // cleared with the counter): phases wait only for the neighbour tiles they depend on.
   unsigned* flags;
   int batch, height, width, steps;
+  int gz_stride, cz_stride;  // elements from one pixel of gz / cz to the next (128 / 64 if dense)
 };
 
 // $PRIORMOTION_SGRU_SYNC=neighbors (read at each launch): per-tile flags instead of grid barriers

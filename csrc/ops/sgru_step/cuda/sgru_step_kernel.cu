@@ -28,6 +28,7 @@
 
 #include "ops/sgru_step/cuda/sgru_gate_passes.cuh"
 #include "ops/sgru_step/cuda/sgru_rollout_fused.h"
+#include "ops/sgru_step/cuda/sgru_rollout_terms.h"
 #include "ops/sgru_step/sgru_step.h"
 
 namespace priormotion {
@@ -158,18 +159,38 @@ bool aligned16(const at::Tensor& t) {
   return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
 }
 
+// The pixel stride (elements) of a (B, C, H, W) activation whose pixels are evenly spaced runs of
+// C channels in row-major pixel order: C where it is channels-last dense, more for a channel slice
+// of a wider channels-last map (the engine's one conv for both z terms); 0 for any other layout.
+int64_t pixel_stride(const at::Tensor& t) {
+  if (t.is_contiguous(kCL)) return t.size(1);
+  const int64_t p = t.stride(3);
+  const bool rows = t.stride(1) == 1 && p >= t.size(1) &&
+                    (t.size(2) == 1 || t.stride(2) == p * t.size(3)) &&
+                    (t.size(0) == 1 || t.stride(0) == p * t.size(2) * t.size(3));
+  return rows ? p : 0;
+}
+
+// t itself where the fused kernel can read its pixels in place (16-byte aligned, a pixel stride
+// that is a multiple of 8 elements), else a channels-last dense copy.
+at::Tensor fused_readable(const at::Tensor& t) {
+  const int64_t p = pixel_stride(t);
+  return p > 0 && p % 8 == 0 && p <= (int64_t{1} << 20) && aligned16(t) ? t : t.contiguous(kCL);
+}
+
 // The whole rollout as one fused kernel (sgru_rollout_fused.h) where it applies: fp16/bf16,
-// hid 64, 16-byte aligned dense data, a device that can launch it cooperatively, and not turned
-// off by $PRIORMOTION_SGRU_FUSED=0. Returns false (nothing launched) elsewhere.
-bool run_fused(const at::Tensor& zc, const at::Tensor& h0, const at::Tensor& gz,
-               const at::Tensor& cz, const at::Tensor& wg, const at::Tensor& wc,
-               at::Tensor& out5, int64_t steps, Candidate act, cudaStream_t stream) {
+// hid 64, 16-byte aligned data, a device that can launch it cooperatively, and not turned off by
+// $PRIORMOTION_SGRU_FUSED=0. Returns false (nothing launched) elsewhere.
+bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& cz_in,
+               const at::Tensor& wg, const at::Tensor& wc, at::Tensor& out5, int64_t steps,
+               Candidate act, cudaStream_t stream) {
   const auto dtype = h0.scalar_type();
   if ((dtype != at::kHalf && dtype != at::kBFloat16) || h0.size(1) != sgru_cuda::kFusedHid ||
       steps > 65536 || !sgru_cuda::fused_rollout_requested())  // 32-bit barrier counts
     return false;
   const at::Tensor hc = h0.contiguous(kCL);
-  for (const at::Tensor* t : {&hc, &gz, &cz, &wg, &wc, static_cast<const at::Tensor*>(&out5)})
+  const at::Tensor gz = fused_readable(gz_in), cz = fused_readable(cz_in);
+  for (const at::Tensor* t : {&hc, &wg, &wc, static_cast<const at::Tensor*>(&out5)})
     if (!aligned16(*t)) return false;
   const int64_t B = h0.size(0), H = h0.size(2), W = h0.size(3);
   const int grid = sgru_cuda::fused_rollout_grid(dtype == at::kBFloat16, h0.get_device(), B, H, W);
@@ -187,9 +208,37 @@ bool run_fused(const at::Tensor& zc, const at::Tensor& h0, const at::Tensor& gz,
                                 rh.mutable_data_ptr(), u.mutable_data_ptr<float>(), counter,
                                 neighbours ? counter + 1 : nullptr,
                                 static_cast<int>(B), static_cast<int>(H), static_cast<int>(W),
-                                static_cast<int>(steps)};
+                                static_cast<int>(steps), static_cast<int>(pixel_stride(gz)),
+                                static_cast<int>(pixel_stride(cz))};
   sgru_cuda::launch_fused_rollout(a, dtype == at::kBFloat16, act, grid, stream);
   return true;
+}
+
+// Every step from the step-invariant terms (checked by the callers): the fused kernel where it
+// applies, else the per-step path. -> (B, steps, hid, H, W), a permuted (steps, B, H, W, hid)
+// buffer that the steps write in place (as on CPU).
+at::Tensor rollout_from_terms(const at::Tensor& h0, const at::Tensor& gz, const at::Tensor& cz,
+                              const at::Tensor& wg_in, const at::Tensor& wc_in, int64_t steps,
+                              Candidate act) {
+  const int64_t B = h0.size(0), hid = h0.size(1), H = h0.size(2), W = h0.size(3);
+  // Steps outermost, each step a dense NHWC block: out[:, t] is channels-last contiguous.
+  at::Tensor out5 = at::empty({steps, B, H, W, hid}, h0.options());
+  at::Tensor out = out5.permute({1, 0, 4, 2, 3});
+  if (out.numel() == 0) return out;
+  check_cudnn();
+  const at::Tensor wg = wg_in.contiguous(kCL), wc = wc_in.contiguous(kCL);  // no copy if prepared
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  if (run_fused(h0, gz, cz, wg, wc, out5, steps, act, stream)) return out;
+  const at::Tensor gzd = gz.contiguous(kCL), czd = cz.contiguous(kCL);  // the gate passes' layout
+  const int sms = sm_count(h0);
+  StepBuffers buf = StepBuffers::make(out5.select(0, 0).permute({0, 3, 1, 2}), hid);
+  at::Tensor h = h0.contiguous(kCL);
+  for (int64_t t = 0; t < steps; ++t) {
+    at::Tensor dst = out5.select(0, t).permute({0, 3, 1, 2});  // (B, hid, H, W) NHWC-dense view
+    run_step(h, gzd, czd, wg, wc, buf, dst, act, sms, stream);
+    h = dst;
+  }
+  return out;
 }
 
 // z (B, latent, H, W), h0 (B, hid, H, W), gate_weight (2*hid, latent+hid, 3, 3), gate_bias
@@ -209,35 +258,34 @@ at::Tensor sgru_rollout_cuda(const at::Tensor& z, const at::Tensor& h0,
   if (gate_bias.has_value()) check_cuda({{"gate_bias", &*gate_bias}});
   if (cand_bias.has_value()) check_cuda({{"cand_bias", &*cand_bias}});
   const c10::cuda::CUDAGuard guard(h0.device());
-  const int64_t B = h0.size(0), hid = h0.size(1), H = h0.size(2), W = h0.size(3);
-  const int64_t latent = z.size(1);
-  // Steps outermost, each step a dense NHWC block: out[:, t] is channels-last contiguous.
-  at::Tensor out5 = at::empty({steps, B, H, W, hid}, h0.options());
-  at::Tensor out = out5.permute({1, 0, 4, 2, 3});
-  if (out.numel() == 0) return out;
+  const int64_t hid = h0.size(1), latent = z.size(1);
+  if (steps == 0 || h0.numel() == 0)  // nothing to compute: no cuDNN call on empty maps
+    return rollout_from_terms(h0, h0, h0, gate_weight, cand_weight, steps, act);
   check_cudnn();
-
   // Step-invariant: the Z0 halves of both convolutions with their biases, once per call.
   const at::Tensor zc = z.contiguous(kCL);
   const at::Tensor gz = z_term(zc, gate_weight, gate_bias);
   const at::Tensor cz = z_term(zc, cand_weight, cand_bias);
-  const at::Tensor wg = gate_weight.slice(1, latent, latent + hid).contiguous(kCL);
-  const at::Tensor wc = cand_weight.slice(1, latent, latent + hid).contiguous(kCL);
-
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  if (run_fused(zc, h0, gz, cz, wg, wc, out5, steps, act, stream)) return out;
-  const int sms = sm_count(h0);
-  StepBuffers buf = StepBuffers::make(out5.select(0, 0).permute({0, 3, 1, 2}), hid);
-  at::Tensor h = h0.contiguous(kCL);
-  for (int64_t t = 0; t < steps; ++t) {
-    at::Tensor dst = out5.select(0, t).permute({0, 3, 1, 2});  // (B, hid, H, W) NHWC-dense view
-    run_step(h, gz, cz, wg, wc, buf, dst, act, sms, stream);
-    h = dst;
-  }
-  return out;
+  return rollout_from_terms(h0, gz, cz, gate_weight.slice(1, latent, latent + hid),
+                            cand_weight.slice(1, latent, latent + hid), steps, act);
 }
 
 }  // namespace
+
+at::Tensor sgru_cuda::sgru_rollout_from_terms_cuda(const at::Tensor& h0, const at::Tensor& gate_z,
+                                                   const at::Tensor& cand_z,
+                                                   const at::Tensor& gate_weight_h,
+                                                   const at::Tensor& cand_weight_h, int64_t steps,
+                                                   c10::string_view candidate) {
+  // sgru_step's checks: the terms and the h halves are exactly a step's arguments.
+  const Candidate act = sgru_step_detail::check_step_inputs(h0, gate_z, cand_z, gate_weight_h,
+                                                            cand_weight_h, candidate);
+  TORCH_CHECK(steps >= 0, "steps must be >= 0, got ", steps);
+  check_cuda({{"h", &h0}, {"gate_z", &gate_z}, {"cand_z", &cand_z},
+              {"gate_weight", &gate_weight_h}, {"cand_weight", &cand_weight_h}});
+  const c10::cuda::CUDAGuard guard(h0.device());
+  return rollout_from_terms(h0, gate_z, cand_z, gate_weight_h, cand_weight_h, steps, act);
+}
 
 TORCH_LIBRARY_IMPL(priormotion, CUDA, m) {
   m.impl("sgru_step", &sgru_step_cuda);
