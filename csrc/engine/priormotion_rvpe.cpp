@@ -96,8 +96,8 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   side_streams_ = t.device.is_cuda() && side_streams_requested();
   // The instances' top-k: ATen's stable sort of every cell, or with $PRIORMOTION_TOPK_ATEN=0 (read
   // at construction) priormotion::stable_topk (CUDA: one bitonic-sort launch a sample; the same
-  // cells, so the same bits). Opt-in until racecheck has finished over its kernel and its gain in
-  // the frame is measured (session 19: CUDA tests and memcheck pass on an H100).
+  // cells, so the same bits). Opt-in: tests, memcheck and racecheck are clean, but on an H200 its
+  // kernel took 37 us in the frame against 27 us for ATen's radix sort (session 29).
   topk_aten_ = !env_is("PRIORMOTION_TOPK_ATEN", "0");
   fused_mlp_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_ATTENTION_MLP", "0");
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512/AVX2);
