@@ -19,6 +19,10 @@
 #             $ENVAB_ROUNDS (default 2) rounds; a table of the frame and graph-replay medians, envab.log
 #   ncu       Nsight Compute over one launch of $NCU_KERNEL (regex, default the stem) in
 #             $NCU_SCRIPT (default tools/gpu_ncu_fused.py): details + hottest SASS, ncu.txt
+#   routeab   tools/gpu_route_ab.py over $ROUTEAB_ENVS (';'-separated, e.g. "default;PRIORMOTION_X=1")
+#             and $ROUTEAB_ARGS (e.g. --model motionnet --rounds 8): one engine per environment in
+#             ONE process, rounds of graph replays in turn (no process-to-process spread),
+#             routeab.log and routeab.json
 #   ab        bench_e2e.py with $AB_ARGS in alternating processes, $AB_ROUNDS (default 2) rounds of
 #             the default environment then $AB_ENV (e.g. "PRIORMOTION_STAGING=points"); the
 #             first process also runs $AB_FIRST_IMPLS (e.g. the eager baseline); JSON to $OUT
@@ -103,6 +107,10 @@ for i, e in enumerate(envs):
                 print(f"{e:48s} {name:<18s} {os.path.basename(f)[0]}: {ms:.4f} ({rep:.4f})" if rep else
                       f"{e:48s} {name:<18s} {os.path.basename(f)[0]}: {ms:.4f}")
 PY
+fi
+if [[ " $MODE " == *" routeab "* ]]; then
+  timeout ${ROUTEAB_TIMEOUT:-240} python tools/gpu_route_ab.py --envs "${ROUTEAB_ENVS:?MODE=routeab needs ROUTEAB_ENVS}" \
+    ${ROUTEAB_ARGS:-} --json "$OUT/routeab.json" 2>&1 | grep -v Warning | tee "$OUT/routeab.log"
 fi
 if [[ " $MODE " == *" ab "* ]]; then
   for ((r = 1; r <= ${AB_ROUNDS:-2}; r++)); do
