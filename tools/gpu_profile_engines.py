@@ -35,14 +35,16 @@ from priormotion_rt.models import MotionNet  # noqa: E402
 from priormotion_rt.models.priormotion import build_priormotion  # noqa: E402
 
 
-def engines(name: str, precision: str, graph: bool):
+def engines(name: str, precision: str, graph: bool, device: str = "cuda"):
+    """The engine of the benchmarks' random-weight models (manual_seed(0) MotionNet,
+    build_priormotion(seed=0)) on `device`."""
     if name == "motionnet":
         torch.manual_seed(0)
-        return pm._native._C.MotionNetEngine(dict(MotionNet().eval().state_dict()), precision, "cuda",
+        return pm._native._C.MotionNetEngine(dict(MotionNet().eval().state_dict()), precision, device,
                                              None, graph)
     m = build_priormotion(seed=0).eval()
     sd = {k: v.detach().cpu() for k, v in m.state_dict().items()}
-    return pm._native._C.PriorMotionEngine(m.config.to_dict(), sd, precision, "cuda", graph)
+    return pm._native._C.PriorMotionEngine(m.config.to_dict(), sd, precision, device, graph)
 
 
 def main() -> None:

@@ -30,9 +30,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 import priormotion_rt as pm  # noqa: E402
-from priormotion_rt.models import MotionNet  # noqa: E402
-from priormotion_rt.models.priormotion import build_priormotion  # noqa: E402
+from gpu_profile_engines import engines as build_engine  # noqa: E402
 from priormotion_rt.pointio import load_sample  # noqa: E402
 
 
@@ -69,19 +69,6 @@ class env_set:
                 os.environ[k] = v
 
 
-def build_engine(model: str, precision: str, device: str):
-    """The engine of the benchmarks' random-weight models (bench_e2e's defaults: manual_seed(0)
-    MotionNet, build_priormotion(seed=0)), with a CUDA graph where the device has them."""
-    graph = device == "cuda"
-    if model == "motionnet":
-        torch.manual_seed(0)
-        sd = dict(MotionNet().eval().state_dict())
-        return pm._native._C.MotionNetEngine(sd, precision, device, None, graph)
-    m = build_priormotion(seed=0).eval()
-    sd = {k: v.detach().cpu() for k, v in m.state_dict().items()}
-    return pm._native._C.PriorMotionEngine(m.config.to_dict(), sd, precision, device, graph)
-
-
 def time_frames(fn, frames: int, device: str) -> list[float]:
     """GPU time of each of `frames` back-to-back calls (us): CUDA events between consecutive
     calls, one synchronize at the end, so the queue stays full. On the CPU, wall time."""
@@ -112,7 +99,7 @@ def run(args) -> dict:
         engines, firsts = [], []
         for e in envs:
             with env_set(e):
-                eng = build_engine(args.model, args.precision, dev)
+                eng = build_engine(args.model, args.precision, dev == "cuda", dev)
                 for _ in range(args.warmup):  # the capture and cuDNN's searches happen here
                     out = eng.run_frame(bev)
                 firsts.append([t.float().cpu() for t in out])
