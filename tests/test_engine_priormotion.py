@@ -556,15 +556,39 @@ def test_cuda_sgru_terms_from_the_engine_are_as_exact_as_the_ops(model, path, pr
     on CUDA: sgru_rollout_terms.h, the terms read in place as channel slices) against the op's own
     two convs and bias adds ($PRIORMOTION_SGRU_TERMS=op), in a graph-captured batch-2 frame:
     every output within the table and within twice the op route's error of the float64
-    reference; the report names the route."""
+    reference; the report names the route. The same for the measurement switch
+    $PRIORMOTION_SGRU_TERMS=split (the two terms as two convs)."""
     bev = _bev(2, seed=37)
     ref = _reference(model, bev)
     tols = _tolerances(model, bev, ref, precision, "cuda")
-    (op, rep_op), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
-                                                    "PRIORMOTION_SGRU_TERMS", v)
-                                  for v in ("op", "engine"))
-    assert "from the engine's terms" in rep and "from the engine's terms" not in rep_op
-    _assert_as_exact_as(ours, op, ref, tols)
+    op, rep_op = _cuda_frame_under(monkeypatch, path, precision, bev, "PRIORMOTION_SGRU_TERMS", "op")
+    assert "from the engine's terms" not in rep_op
+    for route in ("engine", "split"):
+        ours, rep = _cuda_frame_under(monkeypatch, path, precision, bev, "PRIORMOTION_SGRU_TERMS",
+                                      route)
+        assert "from the engine's terms" in rep
+        _assert_as_exact_as(ours, op, ref, tols)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
+@pytest.mark.parametrize("chunks", ["2", "3"])
+def test_cuda_fsd_overlap_is_as_exact_as_one_rollout(model, path, precision, chunks, monkeypatch):
+    """$PRIORMOTION_FSD_OVERLAP=k (a measurement switch): the rollout as k launches of consecutive
+    steps (the same kernel from each chunk's last state: the same hidden maps), each chunk's FSD
+    on a side stream beside the next chunk's rollout, in a graph-captured batch-2 frame: the
+    logits, which the FSD does not touch, equal the default's bit for bit; the increments are
+    within the table and within twice the default's error (the corner conv over fewer maps a call
+    may take another cuDNN algorithm); the report names the route."""
+    bev = _bev(2, seed=38)
+    ref = _reference(model, bev)
+    tols = _tolerances(model, bev, ref, precision, "cuda")
+    (one, rep_one), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                      "PRIORMOTION_FSD_OVERLAP", v)
+                                    for v in ("1", chunks))
+    assert f"FSD overlap ($PRIORMOTION_FSD_OVERLAP={chunks})" in rep and "FSD overlap" not in rep_one
+    assert torch.equal(ours[3], one[3]) and torch.equal(ours[4], one[4])
+    _assert_as_exact_as(ours, one, ref, tols)
 
 
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):

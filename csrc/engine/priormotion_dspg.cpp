@@ -77,8 +77,15 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   cand_b_ = cb.to(t.device, t.dtype);
 #if PRIORMOTION_WITH_CUDA
   sgru_terms_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_SGRU_TERMS", "op");
+  if (const char* v = std::getenv("PRIORMOTION_FSD_OVERLAP"); v && sgru_terms_ && side_streams_)
+    fsd_overlap_ = std::max<int64_t>(1, std::atoll(v));
   if (sgru_terms_) {
-    sgru_z_terms_ = conv(at::cat({gw.slice(1, 0, lat), cw.slice(1, 0, lat)}), at::cat({gb, cb}), 1);
+    if (env_is("PRIORMOTION_SGRU_TERMS", "split")) {
+      sgru_z_terms_ = conv(gw.slice(1, 0, lat), gb, 1);
+      sgru_cz_terms_ = conv(cw.slice(1, 0, lat), cb, 1);
+    } else {
+      sgru_z_terms_ = conv(at::cat({gw.slice(1, 0, lat), cw.slice(1, 0, lat)}), at::cat({gb, cb}), 1);
+    }
     const auto cl = at::MemoryFormat::ChannelsLast;
     gate_wh_ = gw.slice(1, lat).to(t.device, t.dtype).contiguous(cl);
     cand_wh_ = cw.slice(1, lat).to(t.device, t.dtype).contiguous(cl);
@@ -166,34 +173,63 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
     return head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
   });
   // (B, Tf, hid, h, w) over a (Tf, B, h, w, hid) buffer: each step a dense channels-last map.
+  const auto slices = [&](at::Tensor inc) -> std::tuple<at::Tensor, at::Tensor, at::Tensor> {
+    heads_side.join();
+    return {inc, y.slice(1, 0, cfg_.num_classes),
+            y.slice(1, cfg_.num_classes, cfg_.num_classes + cfg_.num_states)};
+  };
   at::Tensor hs;
 #if PRIORMOTION_WITH_CUDA
   if (sgru_terms_) {  // [gate z | cand z] (B, 3 * hid, h, w) channels-last, read in place
     const at::Tensor zt = sgru_z_terms_(z0, false);
     const int64_t gates = gate_wh_.size(0);
-    hs = sgru_cuda::sgru_rollout_from_terms_cuda(dyn_h0[1], zt.slice(1, 0, gates), zt.slice(1, gates),
-                                                 gate_wh_, cand_wh_, cfg_.out_seq_len,
-                                                 cfg_.sgru_candidate);
+    const at::Tensor gz = sgru_cz_terms_ ? zt : zt.slice(1, 0, gates);
+    const at::Tensor cz = sgru_cz_terms_ ? (*sgru_cz_terms_)(z0, false) : zt.slice(1, gates);
+    const auto roll = [&](const at::Tensor& h0, int64_t steps) {
+      return sgru_cuda::sgru_rollout_from_terms_cuda(h0, gz, cz, gate_wh_, cand_wh_, steps,
+                                                     cfg_.sgru_candidate);
+    };
+    if (fsd_overlap_ > 1 && !fsd_corner_w_.defined() && cfg_.out_seq_len > 1) {
+      // $PRIORMOTION_FSD_OVERLAP=k: the rollout as k launches of consecutive steps, each chunk's
+      // FSD on a side stream beside the next chunk's rollout (latency-bound at 1 CTA an SM, so
+      // the corner conv's tensor-core work can share its SMs) instead of all of it after.
+      base_side.join();
+      SideStream fsd_side(t_.device, side_streams_);
+      const int64_t steps = cfg_.out_seq_len, k = std::min(fsd_overlap_, steps);
+      std::vector<at::Tensor> incs;
+      at::Tensor h = dyn_h0[1];
+      for (int64_t c = 0, t0 = 0; c < k; ++c) {
+        const int64_t n = (steps - t0) / (k - c);  // the remaining steps evenly over the chunks
+        const at::Tensor part = roll(h, n);        // (B, n, hid, h, w)
+        h = part.select(1, n - 1);
+        incs.push_back(fsd_side.run([&] { return fsd(part, base); }));
+        t0 += n;
+      }
+      fsd_side.join();
+      return slices(at::cat(incs, 1));
+    }
+    hs = roll(dyn_h0[1], cfg_.out_seq_len);
   }
 #endif
   if (!hs.defined())
     hs = ops::sgru_rollout(z0, dyn_h0[1], gate_w_, gate_b_, cand_w_, cand_b_, cfg_.out_seq_len,
                            cfg_.sgru_candidate);
   base_side.join();
-  // The corner conv of many steps in one library call (step by step it was 20 convs of a 64 x 64
-  // map each, too small to fill a GPU): the rollout buffer viewed as (Tf * B, hid, h, w)
-  // channels-last (no copy), whole steps per call, at most corner_maps() maps alive at once; then
-  // one fsd_decode over those steps' corners, viewed (B, steps, ...) in place: on CUDA one launch
-  // (it was one per step, then a stack), and the output is (B, steps, 2, H, W) already.
-  const int64_t bsz = hs.size(0), steps = cfg_.out_seq_len;
-  if (fsd_corner_w_.defined()) {  // one launch, the rollout buffer read in place
-    at::Tensor inc = ops::fsd_corner_decode(hs, fsd_corner_w_, base, fsd_w2_, fsd_b2_, kUp);
-    heads_side.join();
-    return {inc, y.slice(1, 0, cfg_.num_classes),
-            y.slice(1, cfg_.num_classes, cfg_.num_classes + cfg_.num_states)};
-  }
+  if (fsd_corner_w_.defined())  // one launch, the rollout buffer read in place
+    return slices(ops::fsd_corner_decode(hs, fsd_corner_w_, base, fsd_w2_, fsd_b2_, kUp));
+  return slices(fsd(hs, base));
+}
+
+// The FSD's increments (B, n, 2, H, W) of hidden maps hs (B, n, hid, h, w) over a (n, B, h, w, hid)
+// buffer. The corner conv (or the tap-sum 1x1) of many steps in one library call (step by step it
+// was 20 convs of a 64 x 64 map each, too small to fill a GPU): the buffer viewed as
+// (n * B, hid, h, w) channels-last (no copy), whole steps per call, at most corner_maps() maps
+// alive at once; then one decode over those steps' maps, viewed (B, steps, ...) in place: on CUDA
+// one launch (it was one per step, then a stack), and its output is (B, steps, 2, H, W) already.
+at::Tensor DSpG::fsd(const at::Tensor& hs, const at::Tensor& base) {
+  const int64_t bsz = hs.size(0), steps = hs.size(1);
   const at::Tensor maps = hs.transpose(0, 1).flatten(0, 1);
-  const int64_t per_call = std::max<int64_t>(1, corner_maps(features.is_cuda()) / bsz);
+  const int64_t per_call = std::max<int64_t>(1, corner_maps(hs.is_cuda()) / bsz);
   std::vector<at::Tensor> chunks;
   for (int64_t t0 = 0; t0 < steps; t0 += per_call) {
     const int64_t n = std::min(per_call, steps - t0);
@@ -206,10 +242,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
             ? ops::fsd_tapsum_decode(by_sample(fsd_tapsum_(step_maps, false)), base, fsd_w2_, fsd_b2_, kUp)
             : ops::fsd_decode(by_sample(fsd_corner_(step_maps, false)), base, fsd_w2_, fsd_b2_, kUp));
   }
-  at::Tensor inc = chunks.size() == 1 ? chunks[0] : at::cat(chunks, 1);  // (B, Tf, 2, H, W)
-  heads_side.join();
-  return {inc, y.slice(1, 0, cfg_.num_classes),
-          y.slice(1, cfg_.num_classes, cfg_.num_classes + cfg_.num_states)};
+  return chunks.size() == 1 ? chunks[0] : at::cat(chunks, 1);  // (B, n, 2, H, W)
 }
 
 std::vector<std::string> DSpG::describe() const {
@@ -237,6 +270,10 @@ std::vector<std::string> DSpG::describe() const {
   if (side_streams_)
     r.push_back("DSpG side streams: the FSD base from the start, the dynamic body and h0 beside "
                 "the static body, the refined heads beside the rollout and the FSD decode");
+  if (fsd_overlap_ > 1 && !fsd_corner_w_.defined())
+    r.push_back("DSpG FSD overlap ($PRIORMOTION_FSD_OVERLAP=" + std::to_string(fsd_overlap_) +
+                "): the rollout in that many launches, each chunk's FSD on a side stream beside "
+                "the next chunk's rollout");
   return r;
 }
 

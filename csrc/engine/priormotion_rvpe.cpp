@@ -287,12 +287,23 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
 
   // Vector prior: instances, their LSTM states, and the PCA of the cells (bf_down) over them.
   const std::vector<at::Tensor> vec = vector_side.run([&] {
+    // The PCA's queries depend on the features only: with side streams (CUDA) on a stream of their
+    // own beside the instance path (the vector branch's longest chain: sort, ~20 index kernels,
+    // gathers, the LSTM), which they followed on one stream (~22 us at the end of RVpE's longest
+    // branch on an H200, session 29). The same launches either way, so the same bits.
+    SideStream query_side(t_.device, side_streams_);
+    const std::vector<at::Tensor> bq = query_side.run([&] {
+      at::Tensor bf_down = bf_down_(features, true);  // (B, D, h, w) channels-last
+      at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d})));
+      return std::vector<at::Tensor>{bf_down, q.view({b, h * w, d})};
+    });
     at::Tensor valid;
     at::Tensor p_v = instances(m0f, cls_p, st_p.select(1, 1), valid);  // (B, Nins, Hv) float32
-    at::Tensor bf_down = bf_down_(features, true);                    // (B, D, h, w) channels-last
     const int64_t n_ins = p_v.size(1), hv = p_v.size(2);
-    at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d}))).view({b, h * w, d});
     at::Tensor kv = pca_kv_(pca_norm_kv_(p_v.to(dt).reshape({b * n_ins, hv}))).view({b, n_ins, 2 * d});
+    query_side.join();  // into the vector branch's stream
+    const at::Tensor& bf_down = bq[0];
+    const at::Tensor& q = bq[1];
     at::Tensor pa = ops::window_attention_pca(q, kv.slice(2, 0, d), kv.slice(2, d), cfg_.pca_heads, valid);
     // Zero (not out_proj's bias) for a sample without valid instances, as the reference.
     at::Tensor pca = pca_out_(pa.reshape({n, d})).view({b, h, w, d}) *
@@ -406,8 +417,9 @@ std::vector<std::string> RVpE::describe() const {
                 "priormotion::attention_mlp launch each (TSA; the Swin blocks where their hidden "
                 "width fits the kernel too)");
   if (side_streams_)
-    r.push_back("RVpE branches: the vector prior (instances, LSTM, PCA) and the local branch each "
-                "on a side stream beside the global one (TSA, SSA), joined before the integration");
+    r.push_back("RVpE branches: the vector prior (instances, LSTM, PCA; the PCA's queries on a "
+                "stream of their own beside the instances) and the local branch each on a side "
+                "stream beside the global one (TSA, SSA), joined before the integration");
   r.push_back(std::string("RVpE instances: float32 peak score + ") +
               (topk_aten_ ? "stable at::sort top-k" : "priormotion::stable_topk") +
               " (fixed size, no host sync) + gathers; LSTM in float32: "
