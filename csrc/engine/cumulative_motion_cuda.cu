@@ -49,24 +49,31 @@ __global__ void cumulative_motion_kernel(const TI* __restrict__ in, float* __res
   }
 }
 
-// The engine's case: C = 2 and each cell's T * 2 increments one contiguous run (the heads' output
-// is a channels-last (B, T * 2, H, W) map), T known at compile time. One thread per cell reads its
-// run with 16-byte loads, all issued before the first sum (the generic kernel's 2 * T dependent
-// scalar loads per thread kept the H200 at ~20 us more a frame than ATen's four passes, session
-// 16), writes m0f plane by plane (coalesced across x) and a cells-last m0 as 16-byte stores of its
-// run. Same sums in the same order as the generic kernel, so the same bits.
-template <typename TI, typename TO, int T>
-__global__ void cumulative_motion_cells_kernel(const TI* __restrict__ in, float* __restrict__ m0f,
+// The engine's case: C = 2, T known at compile time, and each cell's T * 2 increments one
+// contiguous run at channels [C0, C0 + 2T) of a cell of CELL contiguous channels: the heads'
+// output is a channels-last map (CUDA: 48 channels, the class logits at 0..4, the motion at 5..44,
+// the state logits at 45..46), so the run starts C0 = 5 elements into a 16-byte-aligned cell; a
+// dense (B, H, W, T, C) buffer is C0 = 0, CELL = 2T. One thread per cell reads the 16-byte vectors
+// that cover its run, all issued before the first sum, writes m0f plane by plane (coalesced across
+// x) and a cells-last m0 as 16-byte stores of its run. Same sums in the same order as the generic
+// kernel, so the same bits. (Session 17's version took only C0 = 0, CELL = 2T, which the engine's
+// views never are: its frames ran the generic kernel, 2T dependent scalar loads a thread, and were
+// slower than ATen's four passes.)
+template <typename TI, typename TO, int T, int C0, int CELL>
+__global__ void cumulative_motion_cells_kernel(const TI* __restrict__ cell0, float* __restrict__ m0f,
                                                TO* __restrict__ m0, int64_t cells, int64_t plane,
                                                bool m0_cells_last) {
   constexpr int L = 2 * T;  // one cell's run
-  static_assert((L * sizeof(TI)) % 16 == 0 && (L * sizeof(TO)) % 16 == 0, "whole 16-byte vectors");
-  constexpr int NI = L * sizeof(TI) / 16, NO = L * sizeof(TO) / 16;
+  constexpr int EV = 16 / sizeof(TI);  // elements a vector
+  static_assert((CELL * sizeof(TI)) % 16 == 0 && (L * sizeof(TO)) % 16 == 0 && C0 + L <= CELL,
+                "16-byte-aligned cells that hold the run; whole 16-byte output vectors");
+  constexpr int V0 = C0 / EV, NI = (C0 + L + EV - 1) / EV - V0, OFF = C0 - V0 * EV;
+  constexpr int NO = L * sizeof(TO) / 16;
   for (int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; i < cells;
        i += static_cast<int64_t>(gridDim.x) * blockDim.x) {
     const int64_t b = i / plane, yx = i - b * plane;
-    union { uint4 v[NI]; TI e[L]; } src;
-    const uint4* ip = reinterpret_cast<const uint4*>(in + i * L);
+    union { uint4 v[NI]; TI e[NI * EV]; } src;
+    const uint4* ip = reinterpret_cast<const uint4*>(cell0 + i * CELL) + V0;
 #pragma unroll
     for (int v = 0; v < NI; ++v) src.v[v] = __ldg(ip + v);
     union { uint4 v[NO]; TO e[L]; } dst;
@@ -74,8 +81,8 @@ __global__ void cumulative_motion_cells_kernel(const TI* __restrict__ in, float*
     float* fp = m0f + b * L * plane + yx;
 #pragma unroll
     for (int t = 0; t < T; ++t) {
-      acc0 += static_cast<float>(src.e[2 * t]);
-      acc1 += static_cast<float>(src.e[2 * t + 1]);
+      acc0 += static_cast<float>(src.e[OFF + 2 * t]);
+      acc1 += static_cast<float>(src.e[OFF + 2 * t + 1]);
       fp[(2 * t) * plane] = acc0;
       fp[(2 * t + 1) * plane] = acc1;
       dst.e[2 * t] = static_cast<TO>(acc0);
@@ -95,6 +102,9 @@ __global__ void cumulative_motion_cells_kernel(const TI* __restrict__ in, float*
 }
 
 constexpr int kEngineSteps = 20;  // the engines' out_seq_len (checked when a checkpoint loads)
+// The CUDA heads' map (MotionNetEngine): 48 channels a cell, the motion from channel 5 (after the
+// 5 class logits).
+constexpr int kHeadsCell = 48, kHeadsMotion0 = 5;
 
 }  // namespace
 
@@ -122,22 +132,40 @@ std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, 
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, inc.device().index()));
   const int blocks = static_cast<int>(std::min<int64_t>((n + kThreads - 1) / kThreads, sms * 8));
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  // The run-per-cell layout of the fast kernel: (B, H, W, T, C) contiguous underneath, 16-byte
-  // aligned (every run then is: 40 elements of 2 or 4 bytes are whole vectors).
+  // The run-per-cell layouts of the fast kernel: cells of `cell` contiguous channels, the run
+  // `c0` elements into each, cells 16-byte aligned (then so is every cell: 48 or 40 elements of
+  // 2 or 4 bytes are whole vectors): the heads' 48-channel map (c0 = 5) or a dense run (c0 = 0).
   const int64_t run = g.T * g.C;
-  const bool cells = g.C == 2 && g.T == kEngineSteps && g.sc == 1 && g.st == 2 && g.sx == run &&
-                     g.sy == g.W * run && (g.B == 1 || g.sb == g.H * g.W * run) &&
-                     reinterpret_cast<uintptr_t>(inc.const_data_ptr()) % 16 == 0 &&
-                     reinterpret_cast<uintptr_t>(m0.const_data_ptr()) % 16 == 0;
+  // The kernel reads whole cells, so they must lie inside inc's storage (the c0 elements before
+  // inc's first value too), not only be laid out so.
+  const auto cells_of = [&](int64_t cell, int64_t c0) {
+    const int64_t first = inc.storage_offset() - c0;  // element of the first cell's channel 0
+    const auto base = reinterpret_cast<uintptr_t>(inc.const_data_ptr()) - c0 * inc.element_size();
+    return g.C == 2 && g.T == kEngineSteps && g.sc == 1 && g.st == 2 && g.sx == cell &&
+           g.sy == g.W * cell && (g.B == 1 || g.sb == g.H * g.W * cell) && base % 16 == 0 &&
+           first >= 0 &&
+           (first + n * cell) * static_cast<int64_t>(inc.element_size()) <=
+               static_cast<int64_t>(inc.storage().nbytes()) &&
+           reinterpret_cast<uintptr_t>(m0.const_data_ptr()) % 16 == 0;
+  };
+  const int cells = cells_of(kHeadsCell, kHeadsMotion0) ? 1 : cells_of(run, 0) ? 2 : 0;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, inc.scalar_type(), "cumulative_motion", [&] {
     using TI = scalar_t;
     const auto go = [&](auto out_tag) {
       using TO = decltype(out_tag);
       TO* out = m0.is_same(m0f) ? nullptr : static_cast<TO*>(m0.mutable_data_ptr());
-      if (cells) {
-        cumulative_motion_cells_kernel<TI, TO, kEngineSteps><<<blocks, kThreads, 0, stream>>>(
-            inc.const_data_ptr<TI>(), m0f.mutable_data_ptr<float>(), out, n, g.H * g.W,
-            m0_cells_last);
+      if (cells == 1) {  // the cells start kHeadsMotion0 elements before inc's first value
+        cumulative_motion_cells_kernel<TI, TO, kEngineSteps, kHeadsMotion0, kHeadsCell>
+            <<<blocks, kThreads, 0, stream>>>(inc.const_data_ptr<TI>() - kHeadsMotion0,
+                                              m0f.mutable_data_ptr<float>(), out, n, g.H * g.W,
+                                              m0_cells_last);
+        return;
+      }
+      if (cells == 2) {
+        cumulative_motion_cells_kernel<TI, TO, kEngineSteps, 0, 2 * kEngineSteps>
+            <<<blocks, kThreads, 0, stream>>>(inc.const_data_ptr<TI>(),
+                                              m0f.mutable_data_ptr<float>(), out, n, g.H * g.W,
+                                              m0_cells_last);
         return;
       }
       cumulative_motion_kernel<TI, TO><<<blocks, kThreads, 0, stream>>>(

@@ -7,6 +7,7 @@
 // these are not ops and not part of the runtime's interface.
 #include <torch/extension.h>
 
+#include "engine/cumulative_motion.h"
 #include "engine/tsa_tokens.h"
 #include "ops/sgru_step/cuda/sgru_rollout_terms.h"
 
@@ -34,6 +35,13 @@ void bind_engine_passes(pybind11::module_& m) {
         pybind11::arg("seq"), pybind11::arg("weight_t"), pybind11::arg("bias"), pybind11::arg("norm_weight"),
         pybind11::arg("norm_bias"), pybind11::arg("eps"),
         "engine/tsa_tokens.h: motion_tokens_ln_cuda in seq's dtype (a test hook).");
+  m.def("_engine_cumulative_motion_cuda",
+        [](const at::Tensor& inc, const at::Tensor& dtype_like, bool m0_cells_last) {
+          return cumulative_motion_cuda(inc, dtype_like.scalar_type(), m0_cells_last);
+        },
+        pybind11::arg("inc"), pybind11::arg("dtype_like"), pybind11::arg("m0_cells_last"),
+        "engine/cumulative_motion.h: cumulative_motion_cuda, m0 in dtype_like's dtype (a test "
+        "hook).");
   m.def("_sgru_rollout_from_terms_cuda", &priormotion::sgru_cuda::sgru_rollout_from_terms_cuda,
         pybind11::arg("h0"), pybind11::arg("gate_z"), pybind11::arg("cand_z"),
         pybind11::arg("gate_weight_h"), pybind11::arg("cand_weight_h"), pybind11::arg("steps"),
