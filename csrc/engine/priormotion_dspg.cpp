@@ -196,11 +196,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
       base_side.join();
       SideStream fsd_side(t_.device, side_streams_);
       const int64_t steps = cfg_.out_seq_len, k = std::min(fsd_overlap_, steps);
-      std::vector<at::Tensor> incs;
+      // Every chunk's hidden maps stay referenced until the join: the side stream reads them
+      // after the host has moved on, and a buffer freed earlier could be handed to the next
+      // chunk's allocations on the main stream while it is still being read.
+      std::vector<at::Tensor> incs, parts;
+      parts.reserve(k);
       at::Tensor h = dyn_h0[1];
       for (int64_t c = 0, t0 = 0; c < k; ++c) {
         const int64_t n = (steps - t0) / (k - c);  // the remaining steps evenly over the chunks
-        const at::Tensor part = roll(h, n);        // (B, n, hid, h, w)
+        parts.push_back(roll(h, n));               // (B, n, hid, h, w)
+        const at::Tensor& part = parts.back();
         h = part.select(1, n - 1);
         incs.push_back(fsd_side.run([&] { return fsd(part, base); }));
         t0 += n;
