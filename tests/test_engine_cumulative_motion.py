@@ -93,3 +93,55 @@ def test_other_layouts_give_atens_bits(src, case):
         if case != "dense-run" and not _under_sanitizer():
             assert not any("cumulative_motion_cells_kernel" in n for n in names), names
         _check(inc, torch.float16, cells_last)
+
+
+def _front(heads, dst, cells_last, cls=None, st=None):
+    inc = heads[:, 5:45].unflatten(1, (20, 2))
+    cls = heads[:, 0:5] if cls is None else cls
+    st = heads[:, 45:47] if st is None else st
+    return inc, cls, st, _native._C._engine_heads_front_cuda(inc, cls, st, torch.empty(0, dtype=dst),
+                                                             cells_last)
+
+
+@pytest.mark.parametrize("src", DTYPES, ids=lambda d: str(d)[6:])
+@pytest.mark.parametrize("cells_last", [True, False])
+@pytest.mark.parametrize("values", ["normal", "large", "nonfinite"])
+def test_heads_front_softmaxes_have_atens_bits(src, cells_last, values):
+    """The softmaxes of the class (channels 0..4) and state (45..46) logits in the M0 pass:
+    probs = cat(softmax(cls, 1, float32), softmax(st, 1, float32)) with ATen's bits, also for
+    logits large enough to overflow a plain exp and for NaN / +-inf (NaN in the same cells), and
+    M0 as before; one kernel (the run-per-cell one) runs."""
+    heads = _heads(src, seed=3)
+    if values == "large":
+        heads = (heads.float() * 30).to(src)
+    elif values == "nonfinite":
+        heads[0, 1, 2, 3] = float("nan")
+        heads[1, 0, 4, 5] = float("inf")
+        heads[0, 45, 6, 7] = float("-inf")
+        heads[1, :5, 8, 9] = float("-inf")  # every class -inf: 0 / 0 in both
+    dst = torch.float16
+    names, (inc, cls, st, (probs, m0f, m0)) = _kernels(lambda: _front(heads, dst, cells_last))
+    if not _under_sanitizer():
+        assert sum("cumulative_motion_cells_kernel" in n for n in names) == 1, names
+    ref = torch.cat([torch.softmax(cls, 1, dtype=torch.float32),
+                     torch.softmax(st, 1, dtype=torch.float32)], 1)
+    assert probs.shape == ref.shape and probs.is_contiguous()
+    torch.testing.assert_close(probs, ref, rtol=0, atol=0, equal_nan=True)
+    ref_m0 = torch.cumsum(inc, 1, dtype=torch.float32)
+    torch.testing.assert_close(m0f, ref_m0, rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(m0, ref_m0.to(dst), rtol=0, atol=0, equal_nan=True)
+
+
+@pytest.mark.parametrize("case", ["other-map", "shifted", "states-3", "classes-4"])
+def test_heads_front_without_the_heads_views_leaves_the_softmaxes_to_aten(case):
+    """Logits that are not the channels around inc's run of the same map: no probs (None), M0
+    still ATen's bits."""
+    heads = _heads(torch.float16, seed=4)
+    other = _heads(torch.float16, seed=5)
+    cls, st = {"other-map": (other[:, 0:5], other[:, 45:47]),
+               "shifted": (heads[:, 1:6], heads[:, 45:47]),
+               "states-3": (heads[:, 0:5], heads[:, 45:48]),
+               "classes-4": (heads[:, 1:5], heads[:, 45:47])}[case]
+    inc, _, _, (probs, m0f, m0) = _front(heads, torch.float16, True, cls, st)
+    assert probs is None
+    assert torch.equal(m0f, torch.cumsum(inc, 1, dtype=torch.float32))

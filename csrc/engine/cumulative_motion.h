@@ -5,6 +5,7 @@
 
 #include <ATen/core/Tensor.h>
 
+#include <tuple>
 #include <utility>
 
 namespace priormotion::engine {
@@ -33,5 +34,17 @@ bool cumulative_motion_cpu_pass();
 // is never m0f (also for dtype float32).
 std::pair<at::Tensor, at::Tensor> cumulative_motion_cuda(const at::Tensor& inc, at::ScalarType dtype,
                                                          bool m0_cells_last = false);
+
+// cumulative_motion_cuda, and where cls_logits (B, 5, H, W) and state_logits (B, 2, H, W) are
+// the class and state channels of the same CUDA heads map as inc (channels 0..4 and 45..46 of its
+// 48-channel cells) their softmaxes in float32 in the same pass: (probs, m0f, m0) with probs
+// (B, 7, H, W) float32 contiguous = cat(softmax(cls_logits, 1), softmax(state_logits, 1)), the
+// bits of ATen's softmax(x, 1, float32) (its kernel for these sizes, in channel order). probs is
+// undefined where the views are not that layout (the caller runs ATen's softmaxes then).
+std::tuple<at::Tensor, at::Tensor, at::Tensor> heads_front_cuda(const at::Tensor& inc,
+                                                                const at::Tensor& cls_logits,
+                                                                const at::Tensor& state_logits,
+                                                                at::ScalarType dtype,
+                                                                bool m0_cells_last);
 
 }  // namespace priormotion::engine

@@ -264,20 +264,30 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   const int64_t h = hh / kDown, w = ww / kDown, n = b * h * w;
   const int64_t ncs = cfg_.num_classes + cfg_.num_states;
   // Probabilities and M0 (cumulative) in float32: cheap, and they feed the float32 instance path.
-  at::Tensor cls_p = at::softmax(cls_logits, 1, at::kFloat);  // (B, 5, H, W)
-  at::Tensor st_p = at::softmax(state_logits, 1, at::kFloat);  // (B, 2, H, W)
-  at::Tensor m0f, m0;  // (B, Tf, 2, H, W) float32 and dt
+  at::Tensor cls_p, st_p, cs;  // (B, 5, H, W), (B, 2, H, W) and both as (B, 7, H, W), float32
+  at::Tensor m0f, m0;          // (B, Tf, 2, H, W) float32 and dt
   if (m0_fused_ && inc.is_cpu()) {
     std::tie(m0f, m0) = cumulative_motion_cpu(inc, dt);
 #if PRIORMOTION_WITH_CUDA
   } else if (m0_fused_ && inc.is_cuda()) {
-    std::tie(m0f, m0) = cumulative_motion_cuda(inc, dt, /*m0_cells_last=*/lm_2d_);
+    // With the heads' map (the engine's own stage 1): both softmaxes in the same pass, written as
+    // one (B, 7, H, W) map whose channel slices are cls_p and st_p (no cat); ATen's bits.
+    std::tie(cs, m0f, m0) =
+        heads_front_cuda(inc, cls_logits, state_logits, dt, /*m0_cells_last=*/lm_2d_);
+    if (cs.defined()) {
+      cls_p = cs.slice(1, 0, cls_logits.size(1));
+      st_p = cs.slice(1, cls_logits.size(1));
+    }
 #endif
   } else {
     m0f = at::cumsum(inc, 1, at::kFloat);
     m0 = m0f.to(dt);
   }
-  at::Tensor cs = at::cat({cls_p, st_p}, 1);  // (B, 7, H, W)
+  if (!cs.defined()) {
+    cls_p = at::softmax(cls_logits, 1, at::kFloat);
+    st_p = at::softmax(state_logits, 1, at::kFloat);
+    cs = at::cat({cls_p, st_p}, 1);
+  }  // (B, 7, H, W)
 
   // Three branches meet only at the integration: the vector prior (instances, LSTM, PCA), the
   // local raster branch and the global one (TSA, SSA). With side streams (CUDA) the first two run
@@ -401,7 +411,8 @@ std::vector<std::string> RVpE::describe() const {
               "; LayerNorm priormotion::layer_norm_rows");
   r.push_back(std::string("RVpE M0: ") +
               (m0_fused_ ? (cpu ? "one CPU pass (engine/cumulative_motion.h, ATen's bits)"
-                                : "one CUDA pass (engine/cumulative_motion_cuda.cu, ATen's bits)")
+                                : "one CUDA pass, with the class/state softmaxes on the heads' "
+                                  "map (engine/cumulative_motion_cuda.cu, ATen's bits)")
                          : "at::cumsum (float64 accumulation on the CPU) + cast") +
               "; motion tokens and TSA mean over time: " +
               (tsa_fused_ ? "one vector pass each (engine/tsa_tokens.h: AVX-512 or AVX2)"

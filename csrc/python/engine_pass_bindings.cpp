@@ -42,6 +42,14 @@ void bind_engine_passes(pybind11::module_& m) {
         pybind11::arg("inc"), pybind11::arg("dtype_like"), pybind11::arg("m0_cells_last"),
         "engine/cumulative_motion.h: cumulative_motion_cuda, m0 in dtype_like's dtype (a test "
         "hook).");
+  m.def("_engine_heads_front_cuda",
+        [](const at::Tensor& inc, const at::Tensor& cls, const at::Tensor& st,
+           const at::Tensor& dtype_like, bool m0_cells_last) {
+          return heads_front_cuda(inc, cls, st, dtype_like.scalar_type(), m0_cells_last);
+        },
+        pybind11::arg("inc"), pybind11::arg("cls_logits"), pybind11::arg("state_logits"),
+        pybind11::arg("dtype_like"), pybind11::arg("m0_cells_last"),
+        "engine/cumulative_motion.h: heads_front_cuda (probs or None, m0f, m0) (a test hook).");
   m.def("_sgru_rollout_from_terms_cuda", &priormotion::sgru_cuda::sgru_rollout_from_terms_cuda,
         pybind11::arg("h0"), pybind11::arg("gate_z"), pybind11::arg("cand_z"),
         pybind11::arg("gate_weight_h"), pybind11::arg("cand_weight_h"), pybind11::arg("steps"),
