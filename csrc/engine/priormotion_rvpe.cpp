@@ -94,6 +94,9 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
+  // The PCA's queries on a stream of their own inside the vector branch (operator()); off with
+  // $PRIORMOTION_PCA_QUERY_SIDE=0 (a measurement switch: the same launches on one stream).
+  query_side_ = side_streams_ && !env_is("PRIORMOTION_PCA_QUERY_SIDE", "0");
   // The instances' top-k: ATen's stable sort of every cell, or with $PRIORMOTION_TOPK_ATEN=0 (read
   // at construction) priormotion::stable_topk (CUDA: one bitonic-sort launch a sample; the same
   // cells, so the same bits). Opt-in: tests, memcheck and racecheck are clean, but on an H200 its
@@ -301,7 +304,7 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
     // own beside the instance path (the vector branch's longest chain: sort, ~20 index kernels,
     // gathers, the LSTM), which they followed on one stream (~22 us at the end of RVpE's longest
     // branch on an H200, session 29). The same launches either way, so the same bits.
-    SideStream query_side(t_.device, side_streams_);
+    SideStream query_side(t_.device, query_side_);
     const std::vector<at::Tensor> bq = query_side.run([&] {
       at::Tensor bf_down = bf_down_(features, true);  // (B, D, h, w) channels-last
       at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d})));
@@ -428,9 +431,11 @@ std::vector<std::string> RVpE::describe() const {
                 "priormotion::attention_mlp launch each (TSA; the Swin blocks where their hidden "
                 "width fits the kernel too)");
   if (side_streams_)
-    r.push_back("RVpE branches: the vector prior (instances, LSTM, PCA; the PCA's queries on a "
-                "stream of their own beside the instances) and the local branch each on a side "
-                "stream beside the global one (TSA, SSA), joined before the integration");
+    r.push_back(std::string("RVpE branches: the vector prior (instances, LSTM, PCA") +
+                (query_side_ ? "; the PCA's queries on a stream of their own beside the instances"
+                             : "") +
+                ") and the local branch each on a side stream beside the global one (TSA, SSA), "
+                "joined before the integration");
   r.push_back(std::string("RVpE instances: float32 peak score + ") +
               (topk_aten_ ? "stable at::sort top-k" : "priormotion::stable_topk") +
               " (fixed size, no host sync) + gathers; LSTM in float32: "
