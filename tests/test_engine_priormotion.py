@@ -359,6 +359,25 @@ def test_side_streams_change_no_bit(path, device, precision, cuda_graph, monkeyp
         assert_frames_repeat(side, bev, serial.run_frame(bev), device)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+def test_cuda_instance_inputs_change_no_bit(path, precision, monkeypatch):
+    """The instances' LSTM inputs in one CUDA pass (engine/instance_inputs.h, the default) against
+    ATen's ~20 ops ($PRIORMOTION_INSTANCE_INPUTS_ATEN=1): the same float32 operations in the same
+    order, so a batch-2 frame is the same bit for bit; the report names the route."""
+    bev = _bev(2, seed=39)
+    frames = []
+    for v in ("1", "0"):
+        monkeypatch.setenv("PRIORMOTION_INSTANCE_INPUTS_ATEN", v)
+        eng = _engine(path, precision, "cuda")
+        with torch.inference_mode():
+            frames.append(([t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())))
+    (aten, rep_aten), (ours, rep) = frames
+    assert "LSTM inputs in one CUDA pass" in rep and "LSTM inputs in one CUDA pass" not in rep_aten
+    for a, b in zip(aten, ours):
+        assert torch.equal(a, b)
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("precision", ["fp16", "fp32"])
 def test_instance_topk_changes_no_bit(path, device, precision, monkeypatch):

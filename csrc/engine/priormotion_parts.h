@@ -123,6 +123,7 @@ class RVpE {
   }
   bool side_streams_ = false;  // CUDA: the vector and local branches beside the global one
   bool query_side_ = false;  // CUDA: the PCA's queries beside the instance path (operator())
+  bool instance_inputs_cuda_ = false;  // CUDA: the LSTM inputs in one pass (instances())
   // CUDA: each attention block's tail (proj, residual, LN2, MLP, residual) as one
   // ops::attention_mlp launch where its kernel applies; $PRIORMOTION_ATTENTION_MLP=0 (read at
   // construction) keeps the ATen ops, for measurements.

@@ -28,6 +28,7 @@
 
 #include "engine/cuda_graph.h"
 #include "engine/cumulative_motion.h"
+#include "engine/instance_inputs.h"
 #include "engine/priormotion_parts.h"
 #include "engine/tsa_tokens.h"
 #include "ops/attention_mlp/attention_mlp.h"
@@ -102,6 +103,12 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // cells, so the same bits). Opt-in: tests, memcheck and racecheck are clean, but on an H200 its
   // kernel took 37 us in the frame against 27 us for ATen's radix sort (session 29).
   topk_aten_ = !env_is("PRIORMOTION_TOPK_ATEN", "0");
+  // CUDA: the instances' LSTM inputs (cells, gathers, means, positions) in one launch
+  // (engine/instance_inputs.h, ATen's bits); $PRIORMOTION_INSTANCE_INPUTS_ATEN=1 keeps ATen's ops.
+#if PRIORMOTION_WITH_CUDA
+  instance_inputs_cuda_ = t.device.is_cuda() && cuda_built() &&
+                          !env_is("PRIORMOTION_INSTANCE_INPUTS_ATEN", "1");
+#endif
   fused_mlp_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_ATTENTION_MLP", "0");
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512/AVX2);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
@@ -208,6 +215,15 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
     index = at::cat({index, at::zeros({b, n_ins - n}, index.options())}, 1);
     valid = at::cat({valid, at::zeros({b, n_ins - n}, valid.options())}, 1);
   }
+  const double cell = cfg_.cell_size, scale = cfg_.position_scale;
+#if PRIORMOTION_WITH_CUDA
+  if (instance_inputs_cuda_ && m0.is_cuda()) {  // everything up to the LSTM in one launch
+    const at::Tensor x = instance_inputs_cuda(m0, probs, index, kDown, blk, cell, scale);
+    const at::Tensor h =
+        std::get<0>(ops::lstm_final_state(x, lstm_wih_, lstm_whh_, lstm_bih_, lstm_bhh_));
+    return h.view({b, n_ins, h.size(1)});
+  }
+#endif
   // The central blk x blk cells of each instance's 4x4 footprint at full resolution.
   const int64_t off = (kDown - blk) / 2, nc = blk * blk;
   at::Tensor d = at::arange(blk, index.options());
@@ -230,7 +246,6 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
                       .mean(-1)
                       .transpose(1, 2);  // (B, Nins, 5)
   // Cell centres in metres (x along H, y along W, origin at the grid centre), as the reference.
-  const double cell = cfg_.cell_size, scale = cfg_.position_scale;
   at::Tensor centre = at::stack({(rows.to(at::kFloat) + 0.5 - hh / 2.0) * cell,
                                  (cols.to(at::kFloat) + 0.5 - ww / 2.0) * cell},
                                 -1) /
@@ -438,7 +453,9 @@ std::vector<std::string> RVpE::describe() const {
                 "joined before the integration");
   r.push_back(std::string("RVpE instances: float32 peak score + ") +
               (topk_aten_ ? "stable at::sort top-k" : "priormotion::stable_topk") +
-              " (fixed size, no host sync) + gathers; LSTM in float32: "
+              (instance_inputs_cuda_ ? " (fixed size, no host sync) + the LSTM inputs in one CUDA "
+                                       "pass (engine/instance_inputs.h); LSTM in float32: "
+                                     : " (fixed size, no host sync) + gathers; LSTM in float32: ") +
               "priormotion::lstm_final_state (CUDA: all steps in one kernel; CPU: ATen's LSTM layer)");
   return r;
 }

@@ -8,6 +8,7 @@
 #include <torch/extension.h>
 
 #include "engine/cumulative_motion.h"
+#include "engine/instance_inputs.h"
 #include "engine/tsa_tokens.h"
 #include "ops/sgru_step/cuda/sgru_rollout_terms.h"
 
@@ -50,6 +51,10 @@ void bind_engine_passes(pybind11::module_& m) {
         pybind11::arg("inc"), pybind11::arg("cls_logits"), pybind11::arg("state_logits"),
         pybind11::arg("dtype_like"), pybind11::arg("m0_cells_last"),
         "engine/cumulative_motion.h: heads_front_cuda (probs or None, m0f, m0) (a test hook).");
+  m.def("_engine_instance_inputs_cuda", &instance_inputs_cuda, pybind11::arg("m0f"),
+        pybind11::arg("probs"), pybind11::arg("index"), pybind11::arg("down"), pybind11::arg("blk"),
+        pybind11::arg("cell"), pybind11::arg("scale"),
+        "engine/instance_inputs.h: instance_inputs_cuda (a test hook).");
   m.def("_sgru_rollout_from_terms_cuda", &priormotion::sgru_cuda::sgru_rollout_from_terms_cuda,
         pybind11::arg("h0"), pybind11::arg("gate_z"), pybind11::arg("cand_z"),
         pybind11::arg("gate_weight_h"), pybind11::arg("cand_weight_h"), pybind11::arg("steps"),
