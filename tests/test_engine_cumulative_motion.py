@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""The CUDA engine's M0 pass (engine/cumulative_motion_cuda.cu, PRIORMOTION_M0_ATEN=0) on its own,
+"""The CUDA engine's M0 pass (engine/cumulative_motion_cuda.cu, the CUDA default) on its own,
 through the test hook _C._engine_cumulative_motion_cuda: the bits of ATen's cumsum(inc, 1,
 float32) and its cast for the layouts the engine hands it (the motion channels 5..44 of the heads'
 48-channel channels-last map, read in place by the run-per-cell kernel) and for others (the

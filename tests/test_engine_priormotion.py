@@ -360,22 +360,19 @@ def test_side_streams_change_no_bit(path, device, precision, cuda_graph, monkeyp
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
 def test_cuda_instance_inputs_change_no_bit(path, precision, monkeypatch):
     """The instances' LSTM inputs in one CUDA pass (engine/instance_inputs.h, the default) against
     ATen's ~20 ops ($PRIORMOTION_INSTANCE_INPUTS_ATEN=1): the same float32 operations in the same
-    order, so a batch-2 frame is the same bit for bit; the report names the route."""
+    order (the means' too), so a graph-captured batch-2 frame is the same bit for bit; the report
+    names the route."""
     bev = _bev(2, seed=39)
-    frames = []
-    for v in ("1", "0"):
-        monkeypatch.setenv("PRIORMOTION_INSTANCE_INPUTS_ATEN", v)
-        eng = _engine(path, precision, "cuda")
-        with torch.inference_mode():
-            frames.append(([t.cpu() for t in eng.run_frame(bev)], "\n".join(eng.report())))
-    (aten, rep_aten), (ours, rep) = frames
+    (aten, rep_aten), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                        "PRIORMOTION_INSTANCE_INPUTS_ATEN", v)
+                                      for v in "10")
     assert "LSTM inputs in one CUDA pass" in rep and "LSTM inputs in one CUDA pass" not in rep_aten
     for a, b in zip(aten, ours):
-        assert torch.equal(a, b)
+        assert torch.equal(a, b), (a.double() - b.double()).abs().max()
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -575,39 +572,15 @@ def test_cuda_sgru_terms_from_the_engine_are_as_exact_as_the_ops(model, path, pr
     on CUDA: sgru_rollout_terms.h, the terms read in place as channel slices) against the op's own
     two convs and bias adds ($PRIORMOTION_SGRU_TERMS=op), in a graph-captured batch-2 frame:
     every output within the table and within twice the op route's error of the float64
-    reference; the report names the route. The same for the measurement switch
-    $PRIORMOTION_SGRU_TERMS=split (the two terms as two convs)."""
+    reference; the report names the route."""
     bev = _bev(2, seed=37)
     ref = _reference(model, bev)
     tols = _tolerances(model, bev, ref, precision, "cuda")
-    op, rep_op = _cuda_frame_under(monkeypatch, path, precision, bev, "PRIORMOTION_SGRU_TERMS", "op")
-    assert "from the engine's terms" not in rep_op
-    for route in ("engine", "split"):
-        ours, rep = _cuda_frame_under(monkeypatch, path, precision, bev, "PRIORMOTION_SGRU_TERMS",
-                                      route)
-        assert "from the engine's terms" in rep
-        _assert_as_exact_as(ours, op, ref, tols)
-
-
-@pytest.mark.cuda
-@pytest.mark.parametrize("precision", ["fp32", "fp16"])
-@pytest.mark.parametrize("chunks", ["2", "3"])
-def test_cuda_fsd_overlap_is_as_exact_as_one_rollout(model, path, precision, chunks, monkeypatch):
-    """$PRIORMOTION_FSD_OVERLAP=k (a measurement switch): the rollout as k launches of consecutive
-    steps (the same kernel from each chunk's last state: the same hidden maps), each chunk's FSD
-    on a side stream beside the next chunk's rollout, in a graph-captured batch-2 frame: the
-    logits, which the FSD does not touch, equal the default's bit for bit; the increments are
-    within the table and within twice the default's error (the corner conv over fewer maps a call
-    may take another cuDNN algorithm); the report names the route."""
-    bev = _bev(2, seed=38)
-    ref = _reference(model, bev)
-    tols = _tolerances(model, bev, ref, precision, "cuda")
-    (one, rep_one), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
-                                                      "PRIORMOTION_FSD_OVERLAP", v)
-                                    for v in ("1", chunks))
-    assert f"FSD overlap ($PRIORMOTION_FSD_OVERLAP={chunks})" in rep and "FSD overlap" not in rep_one
-    assert torch.equal(ours[3], one[3]) and torch.equal(ours[4], one[4])
-    _assert_as_exact_as(ours, one, ref, tols)
+    (op, rep_op), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                    "PRIORMOTION_SGRU_TERMS", v)
+                                  for v in ("op", "engine"))
+    assert "from the engine's terms" in rep and "from the engine's terms" not in rep_op
+    _assert_as_exact_as(ours, op, ref, tols)
 
 
 def test_time_folded_local_motion_equals_the_conv3d_form(model, path, tmp_path, monkeypatch):
@@ -673,7 +646,8 @@ def test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops(model, path, precision, m
 
     (aten, rep_aten), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
                                                         "PRIORMOTION_TSA_ATEN", v) for v in "10")
-    assert "one CUDA pass" in rep and "one CUDA pass" not in rep_aten
+    route = "tokens + TSA's first LayerNorm in one CUDA pass"
+    assert route in rep and route not in rep_aten
     if precision == "fp32":
         for a, b in zip(aten[2:], ours[2:]):
             assert (a - b).abs().max() <= 1e-5 * a.abs().max(), (a - b).abs().max()

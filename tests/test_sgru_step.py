@@ -992,7 +992,8 @@ def test_cuda_rollout_from_terms_reads_slices_in_place(dtype, candidate, shape, 
         fused = dtype != torch.float32
         if not _under_sanitizer():  # (the sanitizer hides kernels from the profiler)
             assert any(FUSED_KERNEL in n for n in names) == fused, names
-            assert not any("copy" in n and "kernel" in n for n in names), names
+            # (the per-step path makes the terms dense, so only the fused kernel reads in place)
+            assert any("copy" in n and "kernel" in n for n in names) == (not fused), names
         if fused:
             monkeypatch.setenv("PRIORMOTION_SGRU_FUSED", "0")
             per_step = _from_terms(h0, gz, cz, wg, wc, steps, candidate)

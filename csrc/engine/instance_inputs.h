@@ -15,8 +15,8 @@ namespace priormotion::engine {
 // cell k = (row r0 + k / blk, column c0 + k % blk): -> (B * N, T, 2 * blk^2 + ncls + 2) float32,
 // per step [the cells' positions (centre + displacement) / scale as (x, y) pairs, the cells' mean
 // class probabilities, their mean displacement]: RVpE::instances' ATen route, with its bits for
-// blk <= 2 (the design's 2; larger blocks' means may differ from ATen's by float32 round-off: its
-// reduction may sum 9 or 16 values in 4-wide vector accumulators).
+// blk <= 2 (the design's 2: the means add the cells in ATen's reduction order); for larger blocks
+// the same order is followed as far as it is known, so at worst float32 round-off of ATen's.
 at::Tensor instance_inputs_cuda(const at::Tensor& m0f, const at::Tensor& probs,
                                 const at::Tensor& index, int64_t down, int64_t blk, double cell,
                                 double scale);

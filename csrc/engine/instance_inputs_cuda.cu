@@ -7,7 +7,7 @@
 // One thread per (sample, instance, step) writes its LSTM input row; the float32 operations are
 // ATen's, in its order: centre = (((float)row + 0.5f) - H / 2) * cell, positions and displacements
 // divided by scale as ATen's CUDA division by a scalar does it (x * (1 / scale), the reciprocal in
-// float32), means as the sum in cell order times (1 / nc).
+// float32); means as ATen's CUDA mean: the cells summed in its order (aten_sum), times 1 / nc.
 #include <ATen/ops/empty.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
@@ -32,6 +32,24 @@ struct Params {
 
 constexpr int kMaxCells = 16;  // blk <= 4 (the pattern grid's downsampling)
 
+// The cells' sum in ATen's CUDA reduction order (Reduce.cuh over a short contiguous last
+// dimension: block.x = w, the largest power of two <= n; thread j sums cells j and j + w; lanes
+// then fold with offsets w / 2, ..., 2, 1). So 4 cells are (x0 + x2) + (x1 + x3): on an H100
+// (session 30, tools/gpu_reduce_order.py) that order, of the 18 ways to add 4 values, is the one
+// that gives every ATen mean; a running sum and (x0 + x1) + (x2 + x3) were 1 ulp off at times.
+__device__ __forceinline__ float aten_sum(float (&v)[kMaxCells], int n) {
+  int w = 1;
+  while (2 * w <= n) w *= 2;
+  for (int j = 0; j < w; ++j) {
+    float leaf = __fadd_rn(0.0f, v[j]);  // each accumulator starts at 0
+    if (j + w < n) leaf = __fadd_rn(leaf, __fadd_rn(0.0f, v[j + w]));
+    v[j] = leaf;
+  }
+  for (int offset = w / 2; offset > 0; offset /= 2)
+    for (int j = 0; j < offset; ++j) v[j] = __fadd_rn(v[j], v[j + offset]);
+  return v[0];
+}
+
 __global__ void instance_inputs_kernel(const float* __restrict__ m0f, const float* __restrict__ probs,
                                        const int64_t* __restrict__ index, float* __restrict__ out,
                                        Params p) {
@@ -42,9 +60,8 @@ __global__ void instance_inputs_kernel(const float* __restrict__ m0f, const floa
     const int64_t idx = index[b * p.i_sb + n * p.i_sn];
     const int64_t r0 = idx / p.w_low * p.down + p.off, c0 = idx % p.w_low * p.down + p.off;
     float* o = out + r * width;
-    // Sums from 0 in cell order, as ATen's reduction (0 + x0 + x1 ...); __f*_rn: no FMA
-    // contraction, ATen rounds the two scaled terms before adding them.
-    float dsum_x = 0.0f, dsum_y = 0.0f;
+    // __f*_rn: no FMA contraction; ATen rounds the two scaled terms before adding them.
+    float vx[kMaxCells], vy[kMaxCells];
     for (int64_t k = 0; k < nc; ++k) {
       const int64_t y = r0 + k / p.blk, x = c0 + k % p.blk;
       const float* mp = m0f + b * p.m_sb + t * p.m_st + y * p.m_sy + x * p.m_sx;
@@ -54,19 +71,20 @@ __global__ void instance_inputs_kernel(const float* __restrict__ m0f, const floa
       const float cy = __fmul_rn(__fsub_rn(__fadd_rn(static_cast<float>(x), 0.5f), p.half_w), p.cell);
       o[2 * k] = __fadd_rn(__fmul_rn(cx, p.inv_scale), __fmul_rn(dx, p.inv_scale));
       o[2 * k + 1] = __fadd_rn(__fmul_rn(cy, p.inv_scale), __fmul_rn(dy, p.inv_scale));
-      dsum_x = __fadd_rn(dsum_x, dx);
-      dsum_y = __fadd_rn(dsum_y, dy);
+      vx[k] = dx;
+      vy[k] = dy;
     }
+    const int cells = static_cast<int>(nc);
     for (int64_t c = 0; c < p.ncls; ++c) {
-      float s = 0.0f;
+      float v[kMaxCells];
       for (int64_t k = 0; k < nc; ++k) {
         const int64_t y = r0 + k / p.blk, x = c0 + k % p.blk;
-        s = __fadd_rn(s, probs[b * p.p_sb + c * p.p_sc + y * p.p_sy + x * p.p_sx]);
+        v[k] = probs[b * p.p_sb + c * p.p_sc + y * p.p_sy + x * p.p_sx];
       }
-      o[2 * nc + c] = __fmul_rn(s, p.inv_nc);
+      o[2 * nc + c] = __fmul_rn(aten_sum(v, cells), p.inv_nc);
     }
-    o[2 * nc + p.ncls] = __fmul_rn(dsum_x, p.inv_nc);
-    o[2 * nc + p.ncls + 1] = __fmul_rn(dsum_y, p.inv_nc);
+    o[2 * nc + p.ncls] = __fmul_rn(aten_sum(vx, cells), p.inv_nc);
+    o[2 * nc + p.ncls + 1] = __fmul_rn(aten_sum(vy, cells), p.inv_nc);
   }
 }
 

@@ -77,15 +77,10 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   cand_b_ = cb.to(t.device, t.dtype);
 #if PRIORMOTION_WITH_CUDA
   sgru_terms_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_SGRU_TERMS", "op");
-  if (const char* v = std::getenv("PRIORMOTION_FSD_OVERLAP"); v && sgru_terms_ && side_streams_)
-    fsd_overlap_ = std::max<int64_t>(1, std::atoll(v));
   if (sgru_terms_) {
-    if (env_is("PRIORMOTION_SGRU_TERMS", "split")) {
-      sgru_z_terms_ = conv(gw.slice(1, 0, lat), gb, 1);
-      sgru_cz_terms_ = conv(cw.slice(1, 0, lat), cb, 1);
-    } else {
-      sgru_z_terms_ = conv(at::cat({gw.slice(1, 0, lat), cw.slice(1, 0, lat)}), at::cat({gb, cb}), 1);
-    }
+    // One conv for both z terms: two (PRIORMOTION_SGRU_TERMS=split, session 29's branch) were
+    // 11-36 us slower a frame (H100, session 30, 6/6 in-process rounds).
+    sgru_z_terms_ = conv(at::cat({gw.slice(1, 0, lat), cw.slice(1, 0, lat)}), at::cat({gb, cb}), 1);
     const auto cl = at::MemoryFormat::ChannelsLast;
     gate_wh_ = gw.slice(1, lat).to(t.device, t.dtype).contiguous(cl);
     cand_wh_ = cw.slice(1, lat).to(t.device, t.dtype).contiguous(cl);
@@ -183,37 +178,12 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   if (sgru_terms_) {  // [gate z | cand z] (B, 3 * hid, h, w) channels-last, read in place
     const at::Tensor zt = sgru_z_terms_(z0, false);
     const int64_t gates = gate_wh_.size(0);
-    const at::Tensor gz = sgru_cz_terms_ ? zt : zt.slice(1, 0, gates);
-    const at::Tensor cz = sgru_cz_terms_ ? (*sgru_cz_terms_)(z0, false) : zt.slice(1, gates);
-    const auto roll = [&](const at::Tensor& h0, int64_t steps) {
-      return sgru_cuda::sgru_rollout_from_terms_cuda(h0, gz, cz, gate_wh_, cand_wh_, steps,
-                                                     cfg_.sgru_candidate);
-    };
-    if (fsd_overlap_ > 1 && !fsd_corner_w_.defined() && cfg_.out_seq_len > 1) {
-      // $PRIORMOTION_FSD_OVERLAP=k: the rollout as k launches of consecutive steps, each chunk's
-      // FSD on a side stream beside the next chunk's rollout (latency-bound at 1 CTA an SM, so
-      // the corner conv's tensor-core work can share its SMs) instead of all of it after.
-      base_side.join();
-      SideStream fsd_side(t_.device, side_streams_);
-      const int64_t steps = cfg_.out_seq_len, k = std::min(fsd_overlap_, steps);
-      // Every chunk's hidden maps stay referenced until the join: the side stream reads them
-      // after the host has moved on, and a buffer freed earlier could be handed to the next
-      // chunk's allocations on the main stream while it is still being read.
-      std::vector<at::Tensor> incs, parts;
-      parts.reserve(k);
-      at::Tensor h = dyn_h0[1];
-      for (int64_t c = 0, t0 = 0; c < k; ++c) {
-        const int64_t n = (steps - t0) / (k - c);  // the remaining steps evenly over the chunks
-        parts.push_back(roll(h, n));               // (B, n, hid, h, w)
-        const at::Tensor& part = parts.back();
-        h = part.select(1, n - 1);
-        incs.push_back(fsd_side.run([&] { return fsd(part, base); }));
-        t0 += n;
-      }
-      fsd_side.join();
-      return slices(at::cat(incs, 1));
-    }
-    hs = roll(dyn_h0[1], cfg_.out_seq_len);
+    // (The rollout as k launches with each chunk's FSD on a side stream beside the next chunk's
+    // rollout, PRIORMOTION_FSD_OVERLAP=k on session 29's branch, was 41-83 us slower a frame for
+    // k = 2 and 4: H100, session 30, 6/6 in-process rounds. The FSD tail runs after the rollout.)
+    hs = sgru_cuda::sgru_rollout_from_terms_cuda(dyn_h0[1], zt.slice(1, 0, gates), zt.slice(1, gates),
+                                                 gate_wh_, cand_wh_, cfg_.out_seq_len,
+                                                 cfg_.sgru_candidate);
   }
 #endif
   if (!hs.defined())
@@ -275,10 +245,6 @@ std::vector<std::string> DSpG::describe() const {
   if (side_streams_)
     r.push_back("DSpG side streams: the FSD base from the start, the dynamic body and h0 beside "
                 "the static body, the refined heads beside the rollout and the FSD decode");
-  if (fsd_overlap_ > 1 && !fsd_corner_w_.defined())
-    r.push_back("DSpG FSD overlap ($PRIORMOTION_FSD_OVERLAP=" + std::to_string(fsd_overlap_) +
-                "): the rollout in that many launches, each chunk's FSD on a side stream beside "
-                "the next chunk's rollout");
   return r;
 }
 

@@ -174,12 +174,6 @@ class DSpG {
   // terms: 2 weight re-layouts, 2 convs and 2 bias adds a frame, then 2 more weight copies).
   bool sgru_terms_ = false;
   PackedConv sgru_z_terms_;
-  // $PRIORMOTION_SGRU_TERMS=split (a measurement switch): the gate and candidate terms as two
-  // convs (sgru_z_terms_ the gate's, this the candidate's), each dense.
-  std::optional<PackedConv> sgru_cz_terms_;
-  // $PRIORMOTION_FSD_OVERLAP=k (CUDA, a measurement switch): the rollout as k launches, each
-  // chunk's FSD beside the next chunk's rollout. 1 (the default): one launch, the FSD after it.
-  int64_t fsd_overlap_ = 1;
   at::Tensor gate_wh_, cand_wh_;
   at::Tensor fsd_w2_, fsd_b2_;                    // FSD 1x1 output conv, float32
   // CUDA fp16/bf16 at FSD's shapes: the corner conv and the decode as one op (fsd_corner_decode,

@@ -85,13 +85,14 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   lm_2d_ = t.device.is_cuda();
   if (const char* env = std::getenv("PRIORMOTION_LOCAL_MOTION_2D")) lm_2d_ = std::string(env) == "1";
   // M0 in one pass (engine/cumulative_motion.h, the same bits as ATen's cumsum + cast on the same
-  // device). CPU: the default (PRIORMOTION_M0_ATEN=1 keeps ATen's). CUDA: only with
-  // PRIORMOTION_M0_ATEN=0: in the H200 A/B of session 16 its one-thread-per-cell kernel left
-  // PriorMotion frames ~20 us slower than ATen's four passes (tests compare the two either way).
-  // (The CPU pass needs AVX-512; cumulative_motion_cpu runs ATen's path without it, and the
-  // report says so.)
-  m0_fused_ = t.device.is_cpu() ? !env_is("PRIORMOTION_M0_ATEN", "1") && cpu_m0_pass_runs()
-                                : t.device.is_cuda() && cuda_built() && env_is("PRIORMOTION_M0_ATEN", "0");
+  // device); the default on both, PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
+  // CUDA: the pass also writes the class/state softmaxes; since its run-per-cell kernel reads the
+  // heads' 48-channel cells in place, the frame's replay is 21-58 us faster than with ATen's
+  // passes (H100, session 30, 6/6 in-process rounds; sessions 16-17 had measured the generic
+  // kernel, slower). (The CPU pass needs AVX-512; cumulative_motion_cpu runs ATen's path without
+  // it, and the report says so.)
+  m0_fused_ = !env_is("PRIORMOTION_M0_ATEN", "1") &&
+              (t.device.is_cpu() ? cpu_m0_pass_runs() : t.device.is_cuda() && cuda_built());
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
@@ -104,7 +105,8 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // kernel took 37 us in the frame against 27 us for ATen's radix sort (session 29).
   topk_aten_ = !env_is("PRIORMOTION_TOPK_ATEN", "0");
   // CUDA: the instances' LSTM inputs (cells, gathers, means, positions) in one launch
-  // (engine/instance_inputs.h, ATen's bits); $PRIORMOTION_INSTANCE_INPUTS_ATEN=1 keeps ATen's ops.
+  // (engine/instance_inputs.h, ATen's bits), 23-36 us faster a frame (H100, session 30);
+  // $PRIORMOTION_INSTANCE_INPUTS_ATEN=1 keeps ATen's ops.
 #if PRIORMOTION_WITH_CUDA
   instance_inputs_cuda_ = t.device.is_cuda() && cuda_built() &&
                           !env_is("PRIORMOTION_INSTANCE_INPUTS_ATEN", "1");
@@ -142,8 +144,9 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
                w.f64(p + "motion_tokens.time_embedding", {tf, d}))
                   .to(t.device, t.dtype);
   tsa_ = AttentionBlock(w, p + "tsa", d, cfg.tsa_mlp_hidden, t);
-  // Opt-in ($PRIORMOTION_TSA_ATEN=0) until its CUDA test and compute-sanitizer have run on a GPU
-  // (written in session 19, compile-checked only).
+  // Opt-in ($PRIORMOTION_TSA_ATEN=0): tests and the sanitizers pass, but the frame does not gain
+  // (H100, session 30, in-process A/B: 4 of 6 rounds faster, median 1 us; H200, session 29:
+  // slower in both rounds): RVpE's two branches end together, so one of them alone gains nothing.
 #if PRIORMOTION_WITH_CUDA
   tsa_cuda_ = env_is("PRIORMOTION_TSA_ATEN", "0") && cuda_built() &&
               tsa_tokens_cuda_supported(t.device, t.dtype, d);
