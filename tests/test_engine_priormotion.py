@@ -359,6 +359,22 @@ def test_side_streams_change_no_bit(path, device, precision, cuda_graph, monkeyp
         assert_frames_repeat(side, bev, serial.run_frame(bev), device)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp32", "fp16"])
+def test_cuda_instance_inputs_change_no_bit(path, precision, monkeypatch):
+    """The instances' LSTM inputs in one CUDA pass (engine/instance_inputs.h, the default) against
+    ATen's ~20 ops ($PRIORMOTION_INSTANCE_INPUTS_ATEN=1): the same float32 operations in the same
+    order (the means' too), so a graph-captured batch-2 frame is the same bit for bit; the report
+    names the route."""
+    bev = _bev(2, seed=39)
+    (aten, rep_aten), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                        "PRIORMOTION_INSTANCE_INPUTS_ATEN", v)
+                                      for v in "10")
+    assert "LSTM inputs in one CUDA pass" in rep and "LSTM inputs in one CUDA pass" not in rep_aten
+    for a, b in zip(aten, ours):
+        assert torch.equal(a, b), (a.double() - b.double()).abs().max()
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("precision", ["fp16", "fp32"])
 def test_instance_topk_changes_no_bit(path, device, precision, monkeypatch):
@@ -630,7 +646,8 @@ def test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops(model, path, precision, m
 
     (aten, rep_aten), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
                                                         "PRIORMOTION_TSA_ATEN", v) for v in "10")
-    assert "one CUDA pass" in rep and "one CUDA pass" not in rep_aten
+    route = "tokens + TSA's first LayerNorm in one CUDA pass"
+    assert route in rep and route not in rep_aten
     if precision == "fp32":
         for a, b in zip(aten[2:], ours[2:]):
             assert (a - b).abs().max() <= 1e-5 * a.abs().max(), (a - b).abs().max()

@@ -122,6 +122,8 @@ class RVpE {
     return t_.device.is_cpu() && t_.dtype != at::kFloat && !tsa_fused_;
   }
   bool side_streams_ = false;  // CUDA: the vector and local branches beside the global one
+  bool query_side_ = false;  // CUDA: the PCA's queries beside the instance path (operator())
+  bool instance_inputs_cuda_ = false;  // CUDA: the LSTM inputs in one pass (instances())
   // CUDA: each attention block's tail (proj, residual, LN2, MLP, residual) as one
   // ops::attention_mlp launch where its kernel applies; $PRIORMOTION_ATTENTION_MLP=0 (read at
   // construction) keeps the ATen ops, for measurements.
@@ -157,6 +159,8 @@ class DSpG {
   Branch branch(Weights& w, const std::string& p, int64_t in, int64_t width, int64_t blocks,
                 int64_t out);
   at::Tensor run_body(Branch& b, const at::Tensor& x);
+  // The FSD's increments (B, n, 2, H, W) of the hidden maps hs (B, n, hid, h, w) and the base.
+  at::Tensor fsd(const at::Tensor& hs, const at::Tensor& base);
 
   PriorMotionConfig cfg_;
   Target t_;

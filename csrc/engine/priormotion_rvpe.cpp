@@ -28,6 +28,7 @@
 
 #include "engine/cuda_graph.h"
 #include "engine/cumulative_motion.h"
+#include "engine/instance_inputs.h"
 #include "engine/priormotion_parts.h"
 #include "engine/tsa_tokens.h"
 #include "ops/attention_mlp/attention_mlp.h"
@@ -84,21 +85,32 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   lm_2d_ = t.device.is_cuda();
   if (const char* env = std::getenv("PRIORMOTION_LOCAL_MOTION_2D")) lm_2d_ = std::string(env) == "1";
   // M0 in one pass (engine/cumulative_motion.h, the same bits as ATen's cumsum + cast on the same
-  // device). CPU: the default (PRIORMOTION_M0_ATEN=1 keeps ATen's). CUDA: only with
-  // PRIORMOTION_M0_ATEN=0: in the H200 A/B of session 16 its one-thread-per-cell kernel left
-  // PriorMotion frames ~20 us slower than ATen's four passes (tests compare the two either way).
-  // (The CPU pass needs AVX-512; cumulative_motion_cpu runs ATen's path without it, and the
-  // report says so.)
-  m0_fused_ = t.device.is_cpu() ? !env_is("PRIORMOTION_M0_ATEN", "1") && cpu_m0_pass_runs()
-                                : t.device.is_cuda() && cuda_built() && env_is("PRIORMOTION_M0_ATEN", "0");
+  // device); the default on both, PRIORMOTION_M0_ATEN=1 keeps ATen's (tests compare the two).
+  // CUDA: the pass also writes the class/state softmaxes; since its run-per-cell kernel reads the
+  // heads' 48-channel cells in place, the frame's replay is 21-58 us faster than with ATen's
+  // passes (H100, session 30, 6/6 in-process rounds; sessions 16-17 had measured the generic
+  // kernel, slower). (The CPU pass needs AVX-512; cumulative_motion_cpu runs ATen's path without
+  // it, and the report says so.)
+  m0_fused_ = !env_is("PRIORMOTION_M0_ATEN", "1") &&
+              (t.device.is_cpu() ? cpu_m0_pass_runs() : t.device.is_cuda() && cuda_built());
   // The vector and local branches on side streams beside the global one (CUDA; on unless
   // $PRIORMOTION_SIDE_STREAMS=0, engine/cuda_graph.h: side_streams_requested).
   side_streams_ = t.device.is_cuda() && side_streams_requested();
+  // The PCA's queries on a stream of their own inside the vector branch (operator()); off with
+  // $PRIORMOTION_PCA_QUERY_SIDE=0 (a measurement switch: the same launches on one stream).
+  query_side_ = side_streams_ && !env_is("PRIORMOTION_PCA_QUERY_SIDE", "0");
   // The instances' top-k: ATen's stable sort of every cell, or with $PRIORMOTION_TOPK_ATEN=0 (read
   // at construction) priormotion::stable_topk (CUDA: one bitonic-sort launch a sample; the same
   // cells, so the same bits). Opt-in: tests, memcheck and racecheck are clean, but on an H200 its
   // kernel took 37 us in the frame against 27 us for ATen's radix sort (session 29).
   topk_aten_ = !env_is("PRIORMOTION_TOPK_ATEN", "0");
+  // CUDA: the instances' LSTM inputs (cells, gathers, means, positions) in one launch
+  // (engine/instance_inputs.h, ATen's bits), 23-36 us faster a frame (H100, session 30);
+  // $PRIORMOTION_INSTANCE_INPUTS_ATEN=1 keeps ATen's ops.
+#if PRIORMOTION_WITH_CUDA
+  instance_inputs_cuda_ = t.device.is_cuda() && cuda_built() &&
+                          !env_is("PRIORMOTION_INSTANCE_INPUTS_ATEN", "1");
+#endif
   fused_mlp_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_ATTENTION_MLP", "0");
   // The token embedding and the mean over time around the TSA in one pass each (CPU, AVX-512/AVX2);
   // PRIORMOTION_TSA_ATEN=1 keeps ATen's ops (tests compare the two).
@@ -132,8 +144,9 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
                w.f64(p + "motion_tokens.time_embedding", {tf, d}))
                   .to(t.device, t.dtype);
   tsa_ = AttentionBlock(w, p + "tsa", d, cfg.tsa_mlp_hidden, t);
-  // Opt-in ($PRIORMOTION_TSA_ATEN=0) until its CUDA test and compute-sanitizer have run on a GPU
-  // (written in session 19, compile-checked only).
+  // Opt-in ($PRIORMOTION_TSA_ATEN=0): tests and the sanitizers pass, but the frame does not gain
+  // (H100, session 30, in-process A/B: 4 of 6 rounds faster, median 1 us; H200, session 29:
+  // slower in both rounds): RVpE's two branches end together, so one of them alone gains nothing.
 #if PRIORMOTION_WITH_CUDA
   tsa_cuda_ = env_is("PRIORMOTION_TSA_ATEN", "0") && cuda_built() &&
               tsa_tokens_cuda_supported(t.device, t.dtype, d);
@@ -205,6 +218,15 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
     index = at::cat({index, at::zeros({b, n_ins - n}, index.options())}, 1);
     valid = at::cat({valid, at::zeros({b, n_ins - n}, valid.options())}, 1);
   }
+  const double cell = cfg_.cell_size, scale = cfg_.position_scale;
+#if PRIORMOTION_WITH_CUDA
+  if (instance_inputs_cuda_ && m0.is_cuda()) {  // everything up to the LSTM in one launch
+    const at::Tensor x = instance_inputs_cuda(m0, probs, index, kDown, blk, cell, scale);
+    const at::Tensor h =
+        std::get<0>(ops::lstm_final_state(x, lstm_wih_, lstm_whh_, lstm_bih_, lstm_bhh_));
+    return h.view({b, n_ins, h.size(1)});
+  }
+#endif
   // The central blk x blk cells of each instance's 4x4 footprint at full resolution.
   const int64_t off = (kDown - blk) / 2, nc = blk * blk;
   at::Tensor d = at::arange(blk, index.options());
@@ -227,7 +249,6 @@ at::Tensor RVpE::instances(const at::Tensor& m0, const at::Tensor& probs,
                       .mean(-1)
                       .transpose(1, 2);  // (B, Nins, 5)
   // Cell centres in metres (x along H, y along W, origin at the grid centre), as the reference.
-  const double cell = cfg_.cell_size, scale = cfg_.position_scale;
   at::Tensor centre = at::stack({(rows.to(at::kFloat) + 0.5 - hh / 2.0) * cell,
                                  (cols.to(at::kFloat) + 0.5 - ww / 2.0) * cell},
                                 -1) /
@@ -264,20 +285,30 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   const int64_t h = hh / kDown, w = ww / kDown, n = b * h * w;
   const int64_t ncs = cfg_.num_classes + cfg_.num_states;
   // Probabilities and M0 (cumulative) in float32: cheap, and they feed the float32 instance path.
-  at::Tensor cls_p = at::softmax(cls_logits, 1, at::kFloat);  // (B, 5, H, W)
-  at::Tensor st_p = at::softmax(state_logits, 1, at::kFloat);  // (B, 2, H, W)
-  at::Tensor m0f, m0;  // (B, Tf, 2, H, W) float32 and dt
+  at::Tensor cls_p, st_p, cs;  // (B, 5, H, W), (B, 2, H, W) and both as (B, 7, H, W), float32
+  at::Tensor m0f, m0;          // (B, Tf, 2, H, W) float32 and dt
   if (m0_fused_ && inc.is_cpu()) {
     std::tie(m0f, m0) = cumulative_motion_cpu(inc, dt);
 #if PRIORMOTION_WITH_CUDA
   } else if (m0_fused_ && inc.is_cuda()) {
-    std::tie(m0f, m0) = cumulative_motion_cuda(inc, dt, /*m0_cells_last=*/lm_2d_);
+    // With the heads' map (the engine's own stage 1): both softmaxes in the same pass, written as
+    // one (B, 7, H, W) map whose channel slices are cls_p and st_p (no cat); ATen's bits.
+    std::tie(cs, m0f, m0) =
+        heads_front_cuda(inc, cls_logits, state_logits, dt, /*m0_cells_last=*/lm_2d_);
+    if (cs.defined()) {
+      cls_p = cs.slice(1, 0, cls_logits.size(1));
+      st_p = cs.slice(1, cls_logits.size(1));
+    }
 #endif
   } else {
     m0f = at::cumsum(inc, 1, at::kFloat);
     m0 = m0f.to(dt);
   }
-  at::Tensor cs = at::cat({cls_p, st_p}, 1);  // (B, 7, H, W)
+  if (!cs.defined()) {
+    cls_p = at::softmax(cls_logits, 1, at::kFloat);
+    st_p = at::softmax(state_logits, 1, at::kFloat);
+    cs = at::cat({cls_p, st_p}, 1);
+  }  // (B, 7, H, W)
 
   // Three branches meet only at the integration: the vector prior (instances, LSTM, PCA), the
   // local raster branch and the global one (TSA, SSA). With side streams (CUDA) the first two run
@@ -287,12 +318,23 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
 
   // Vector prior: instances, their LSTM states, and the PCA of the cells (bf_down) over them.
   const std::vector<at::Tensor> vec = vector_side.run([&] {
+    // The PCA's queries depend on the features only: with side streams (CUDA) on a stream of their
+    // own beside the instance path (the vector branch's longest chain: sort, ~20 index kernels,
+    // gathers, the LSTM), which they followed on one stream (~22 us at the end of RVpE's longest
+    // branch on an H200, session 29). The same launches either way, so the same bits.
+    SideStream query_side(t_.device, query_side_);
+    const std::vector<at::Tensor> bq = query_side.run([&] {
+      at::Tensor bf_down = bf_down_(features, true);  // (B, D, h, w) channels-last
+      at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d})));
+      return std::vector<at::Tensor>{bf_down, q.view({b, h * w, d})};
+    });
     at::Tensor valid;
     at::Tensor p_v = instances(m0f, cls_p, st_p.select(1, 1), valid);  // (B, Nins, Hv) float32
-    at::Tensor bf_down = bf_down_(features, true);                    // (B, D, h, w) channels-last
     const int64_t n_ins = p_v.size(1), hv = p_v.size(2);
-    at::Tensor q = pca_q_(pca_norm_q_(bf_down.permute({0, 2, 3, 1}).reshape({n, d}))).view({b, h * w, d});
     at::Tensor kv = pca_kv_(pca_norm_kv_(p_v.to(dt).reshape({b * n_ins, hv}))).view({b, n_ins, 2 * d});
+    query_side.join();  // into the vector branch's stream
+    const at::Tensor& bf_down = bq[0];
+    const at::Tensor& q = bq[1];
     at::Tensor pa = ops::window_attention_pca(q, kv.slice(2, 0, d), kv.slice(2, d), cfg_.pca_heads, valid);
     // Zero (not out_proj's bias) for a sample without valid instances, as the reference.
     at::Tensor pca = pca_out_(pa.reshape({n, d})).view({b, h, w, d}) *
@@ -390,7 +432,8 @@ std::vector<std::string> RVpE::describe() const {
               "; LayerNorm priormotion::layer_norm_rows");
   r.push_back(std::string("RVpE M0: ") +
               (m0_fused_ ? (cpu ? "one CPU pass (engine/cumulative_motion.h, ATen's bits)"
-                                : "one CUDA pass (engine/cumulative_motion_cuda.cu, ATen's bits)")
+                                : "one CUDA pass, with the class/state softmaxes on the heads' "
+                                  "map (engine/cumulative_motion_cuda.cu, ATen's bits)")
                          : "at::cumsum (float64 accumulation on the CPU) + cast") +
               "; motion tokens and TSA mean over time: " +
               (tsa_fused_ ? "one vector pass each (engine/tsa_tokens.h: AVX-512 or AVX2)"
@@ -406,11 +449,16 @@ std::vector<std::string> RVpE::describe() const {
                 "priormotion::attention_mlp launch each (TSA; the Swin blocks where their hidden "
                 "width fits the kernel too)");
   if (side_streams_)
-    r.push_back("RVpE branches: the vector prior (instances, LSTM, PCA) and the local branch each "
-                "on a side stream beside the global one (TSA, SSA), joined before the integration");
+    r.push_back(std::string("RVpE branches: the vector prior (instances, LSTM, PCA") +
+                (query_side_ ? "; the PCA's queries on a stream of their own beside the instances"
+                             : "") +
+                ") and the local branch each on a side stream beside the global one (TSA, SSA), "
+                "joined before the integration");
   r.push_back(std::string("RVpE instances: float32 peak score + ") +
               (topk_aten_ ? "stable at::sort top-k" : "priormotion::stable_topk") +
-              " (fixed size, no host sync) + gathers; LSTM in float32: "
+              (instance_inputs_cuda_ ? " (fixed size, no host sync) + the LSTM inputs in one CUDA "
+                                       "pass (engine/instance_inputs.h); LSTM in float32: "
+                                     : " (fixed size, no host sync) + gathers; LSTM in float32: ") +
               "priormotion::lstm_final_state (CUDA: all steps in one kernel; CPU: ATen's LSTM layer)");
   return r;
 }
