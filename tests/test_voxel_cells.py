@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from conftest import DEVICES, REPO
+from priormotion_rt import _native
 from priormotion_rt.ops.voxel_cells import (cell_strides, has_kernel, voxel_cells,
                                             voxel_cells_reference)
 from priormotion_rt.ops.voxel_scatter import (DEFAULT_EXTENTS, DEFAULT_VOXEL_SIZE, output_shape,
@@ -528,3 +529,52 @@ def test_conformance_grid(backend, conformance_sweeps):
     f = cells(pts, dtype=torch.int64, layout="frames", backend=backend)
     assert torch.equal(grid_of(f, (5, 13, 256, 256)),
                        torch.from_numpy(bev).permute(0, 3, 1, 2).to(torch.uint8))
+
+
+# ---- the raw-points graph's prologue kernel (mark_mapped_cells_cuda) over device memory ----
+# The engine runs it on mapped page-locked host memory (PRIORMOTION_POINTS_GRAPH=1), which
+# compute-sanitizer's racecheck cannot follow; the hook runs the same kernel on a device copy.
+
+def _staged(cells, seq, table):
+    head = torch.tensor([len(cells), seq, *table, 0], dtype=torch.int64)  # MappedCellsHeader
+    body = torch.tensor(cells, dtype=torch.int32)
+    raw = torch.cat([head.view(torch.uint8), body.view(torch.uint8)])
+    return raw.cuda()
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not (torch.cuda.is_available() and _native.available()
+                         and hasattr(_native._C, "_mark_mapped_cells_cuda")),
+                    reason="needs a GPU and a CUDA build of the extension")
+@pytest.mark.parametrize("n", [0, 3, 4, 37, 140_001])
+def test_cuda_mark_mapped_cells_on_device_memory(n):
+    """The grid is zeroed then 1 at each staged cell (negative and out-of-grid offsets skipped,
+    duplicates harmless), the table is copied, the last block publishes the header's seq and
+    resets the block counter for the next launch (two launches in a row)."""
+    g = torch.Generator().manual_seed(n)
+    numel = 256 * 256 * 13
+    cells = torch.randint(-5, numel + 5, (n,), generator=g, dtype=torch.int32).tolist()
+    grid = torch.full((numel,), 7, dtype=torch.uint8, device="cuda")  # stale values: zeroed first
+    table = torch.zeros(5, dtype=torch.int64, device="cuda")
+    done = torch.zeros(1, dtype=torch.int32, device="cuda")
+    consumed = torch.zeros(1, dtype=torch.int64, device="cuda")
+    for seq in (11, 12):
+        rows = [c + seq for c in cells]  # a different cloud each launch
+        _native._C._mark_mapped_cells_cuda(_staged(rows, seq, [seq, 2, 3, 4, 5]), grid, table,
+                                           done, consumed)
+        torch.cuda.synchronize()
+        exp = torch.zeros(numel, dtype=torch.uint8)
+        idx = torch.tensor([c for c in rows if 0 <= c < numel], dtype=torch.int64)
+        exp[idx] = 1
+        assert torch.equal(grid.cpu(), exp)
+        assert table.tolist() == [seq, 2, 3, 4, 5]
+        assert consumed.item() == seq and done.item() == 0
+    # no table (the engine passes none without fresh outputs), and a header that overstates
+    # its cells is refused before the kernel reads past the buffer
+    _native._C._mark_mapped_cells_cuda(_staged([1, 2], 13, [0] * 5), grid, None, done, consumed)
+    torch.cuda.synchronize()
+    assert consumed.item() == 13 and grid[1].item() == 1 and int(grid.sum()) == 2
+    bad = _staged([1, 2], 14, [0] * 5)
+    bad[:8] = torch.tensor([1000], dtype=torch.int64).view(torch.uint8).cuda()
+    with pytest.raises(RuntimeError, match="counts 1000 cells"):
+        _native._C._mark_mapped_cells_cuda(bad, grid, None, done, consumed)

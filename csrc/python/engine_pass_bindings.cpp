@@ -1,16 +1,18 @@
 // SPDX-License-Identifier: Apache-2.0
-// Test hooks: the PriorMotion engine's TSA passes (engine/tsa_tokens.h) and its CUDA rollout from
-// precomputed terms (ops/sgru_step/cuda/sgru_rollout_terms.h) callable on their own, so
+// Test hooks: the PriorMotion engine's TSA passes (engine/tsa_tokens.h), its CUDA rollout from
+// precomputed terms (ops/sgru_step/cuda/sgru_rollout_terms.h) and other CUDA passes callable on their own, so
 // tests/test_engine_tsa_tokens.py can check them against a float64 reference and bad inputs at
 // the op level, and compute-sanitizer's racecheck can run over one pass in seconds instead of
 // over whole frames (session 22: no frame case finished in 330 s). Private (underscore) names:
 // these are not ops and not part of the runtime's interface.
 #include <torch/extension.h>
 
+#include "common/check.h"
 #include "engine/cumulative_motion.h"
 #include "engine/instance_inputs.h"
 #include "engine/tsa_tokens.h"
 #include "ops/sgru_step/cuda/sgru_rollout_terms.h"
+#include "ops/voxel_cells/voxel_cells.h"
 
 void bind_engine_passes(pybind11::module_& m) {
   using namespace priormotion::engine;
@@ -61,5 +63,45 @@ void bind_engine_passes(pybind11::module_& m) {
         pybind11::arg("candidate"),
         "ops/sgru_step/cuda/sgru_rollout_terms.h: the CUDA rollout from its step-invariant terms, "
         "as the PriorMotion engine runs it (a test hook).");
+  // The raw-points graph's prologue kernel over device memory: the engine hands it mapped
+  // page-locked host memory, which compute-sanitizer's racecheck cannot follow (session 28: the
+  // tool faults, "1 hazard" that is its own failure), so this checks the same kernel code.
+  m.def("_mark_mapped_cells_cuda",
+        [](const at::Tensor& staged, const at::Tensor& grid, const std::optional<at::Tensor>& table,
+           const at::Tensor& done_blocks, const at::Tensor& consumed) {
+          using Header = priormotion::voxel_cells_detail::MappedCellsHeader;
+          TORCH_CHECK(staged.is_cuda() && staged.scalar_type() == at::kByte && staged.dim() == 1 &&
+                          staged.is_contiguous() &&
+                          staged.numel() >= static_cast<int64_t>(sizeof(Header)) &&
+                          reinterpret_cast<uintptr_t>(staged.data_ptr()) % 16 == 0,
+                      "staged must be a 16-byte aligned contiguous uint8 CUDA tensor holding a "
+                      "64-byte header and its cells, got ", priormotion::describe(staged));
+          TORCH_CHECK(grid.device() == staged.device(), "grid must be on staged's device, got ",
+                      priormotion::describe(grid));
+          TORCH_CHECK(!table || (table->device() == staged.device() &&
+                                 table->scalar_type() == at::kLong && table->numel() >= 5 &&
+                                 table->is_contiguous()),
+                      "table must be None or a contiguous int64 tensor of >= 5 on staged's device");
+          TORCH_CHECK(done_blocks.device() == staged.device() &&
+                          done_blocks.scalar_type() == at::kInt && done_blocks.numel() == 1,
+                      "done_blocks must be one int32 on staged's device, got ", priormotion::describe(done_blocks));
+          TORCH_CHECK(consumed.device() == staged.device() && consumed.scalar_type() == at::kLong &&
+                          consumed.numel() == 1,
+                      "consumed must be one int64 on staged's device, got ", priormotion::describe(consumed));
+          // (The header's count is read by the kernel: the hook checks it fits the tensor.)
+          const int64_t count = staged.narrow(0, 0, 8).view(at::kLong).cpu().item<int64_t>();
+          TORCH_CHECK(count >= 0 && static_cast<int64_t>(sizeof(Header)) + 4 * count <= staged.numel(),
+                      "staged's header counts ", count, " cells, more than its ", staged.numel(),
+                      " bytes hold");
+          priormotion::voxel_cells_detail::mark_mapped_cells_cuda(
+              static_cast<const Header*>(staged.const_data_ptr()), grid,
+              table ? table->mutable_data_ptr() : nullptr,
+              reinterpret_cast<unsigned int*>(done_blocks.mutable_data_ptr<int32_t>()),
+              reinterpret_cast<uint64_t*>(consumed.mutable_data_ptr<int64_t>()));
+        },
+        pybind11::arg("staged"), pybind11::arg("grid"), pybind11::arg("table"),
+        pybind11::arg("done_blocks"), pybind11::arg("consumed"),
+        "ops/voxel_cells: mark_mapped_cells_cuda, the raw-points graph's prologue, over a device "
+        "copy of the staging (a test hook for compute-sanitizer).");
 #endif
 }
