@@ -214,16 +214,22 @@ bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& 
   return true;
 }
 
+// The rollout's output for h0 (B, hid, H, W): a (steps, B, H, W, hid) buffer, steps outermost and
+// each step a dense NHWC block (so out[:, t] is channels-last contiguous), and its
+// (B, steps, hid, H, W) view.
+std::pair<at::Tensor, at::Tensor> rollout_buffer(const at::Tensor& h0, int64_t steps) {
+  at::Tensor out5 = at::empty({steps, h0.size(0), h0.size(2), h0.size(3), h0.size(1)}, h0.options());
+  return {out5, out5.permute({1, 0, 4, 2, 3})};
+}
+
 // Every step from the step-invariant terms (checked by the callers): the fused kernel where it
 // applies, else the per-step path. -> (B, steps, hid, H, W), a permuted (steps, B, H, W, hid)
 // buffer that the steps write in place (as on CPU).
 at::Tensor rollout_from_terms(const at::Tensor& h0, const at::Tensor& gz, const at::Tensor& cz,
                               const at::Tensor& wg_in, const at::Tensor& wc_in, int64_t steps,
                               Candidate act) {
-  const int64_t B = h0.size(0), hid = h0.size(1), H = h0.size(2), W = h0.size(3);
-  // Steps outermost, each step a dense NHWC block: out[:, t] is channels-last contiguous.
-  at::Tensor out5 = at::empty({steps, B, H, W, hid}, h0.options());
-  at::Tensor out = out5.permute({1, 0, 4, 2, 3});
+  const int64_t hid = h0.size(1);
+  auto [out5, out] = rollout_buffer(h0, steps);
   if (out.numel() == 0) return out;
   check_cudnn();
   const at::Tensor wg = wg_in.contiguous(kCL), wc = wc_in.contiguous(kCL);  // no copy if prepared
@@ -260,7 +266,7 @@ at::Tensor sgru_rollout_cuda(const at::Tensor& z, const at::Tensor& h0,
   const c10::cuda::CUDAGuard guard(h0.device());
   const int64_t hid = h0.size(1), latent = z.size(1);
   if (steps == 0 || h0.numel() == 0)  // nothing to compute: no cuDNN call on empty maps
-    return rollout_from_terms(h0, h0, h0, gate_weight, cand_weight, steps, act);
+    return rollout_buffer(h0, steps).second;
   check_cudnn();
   // Step-invariant: the Z0 halves of both convolutions with their biases, once per call.
   const at::Tensor zc = z.contiguous(kCL);
