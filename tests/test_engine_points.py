@@ -183,9 +183,9 @@ def test_cuda_points_graph_frames_back_to_back(mn_engine, monkeypatch, model):
     sync (the host waits for the last frame's prologue before it bins again), clouds of different
     sizes (one beyond the buffer's first 65,536 cells: reallocated, the graph captured again),
     poses, a batch of 2, fresh and reused outputs, a device sweep (the old path): each equals
-    run_frame of its own grid, and the old path (the default until racecheck has run over the
-    new one: $PRIORMOTION_POINTS_GRAPH=1 asks for it)."""
-    monkeypatch.setenv("PRIORMOTION_POINTS_GRAPH", "1")
+    run_frame of its own grid, and the old path ($PRIORMOTION_POINTS_GRAPH=0 asks for it; the new
+    one is the default since racecheck ran clean over its kernel, session 31)."""
+    monkeypatch.delenv("PRIORMOTION_POINTS_GRAPH", raising=False)
     if model == "motionnet":
         eng = mn_engine("cuda", "fp16")
     else:
@@ -218,7 +218,7 @@ def test_cuda_points_graph_frames_back_to_back(mn_engine, monkeypatch, model):
     mixed[1] = mixed[1].cuda()
     for g, w in zip(eng.run_points([mixed]), eng.run_frame(grids[2][None].bool())):
         assert torch.equal(g, w)
-    monkeypatch.delenv("PRIORMOTION_POINTS_GRAPH")
+    monkeypatch.setenv("PRIORMOTION_POINTS_GRAPH", "0")
     for g, w in zip(eng.run_points([_t(clouds[3])], tfs[3]), got[3]):
         assert torch.equal(g, w)
 
@@ -245,8 +245,8 @@ def test_bad_points_name_the_sample_and_sweep(mn_engine, monkeypatch, device):
             eng.voxelize(samples, tf)
         with pytest.raises(RuntimeError, match=match):
             eng.run_points(samples, tf)
-        if device == "cuda":  # the staged-in-the-graph path checks the same way
-            monkeypatch.setenv("PRIORMOTION_POINTS_GRAPH", "1")
+        if device == "cuda":  # the old path (voxelize + run) checks the same way
+            monkeypatch.setenv("PRIORMOTION_POINTS_GRAPH", "0")
             with pytest.raises(RuntimeError, match=match):
                 eng.run_points(samples, tf)
             monkeypatch.delenv("PRIORMOTION_POINTS_GRAPH")

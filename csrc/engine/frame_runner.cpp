@@ -203,13 +203,15 @@ FrameRunner::Graphed FrameRunner::capture(const EngineOptions& opt, at::IntArray
 }
 
 namespace {
-// $PRIORMOTION_POINTS_GRAPH (read at each call): "1" takes the staged-in-the-graph path; unset or
-// anything else keeps run_points on voxelize(for_run) + run. Opt-in: it passes its tests and
-// memcheck on an H100 and made MotionNet's frame faster in 4 of 5 rounds (session 25: medians
-// 0.530 against 0.560 ms), but racecheck over it has not finished yet.
+// $PRIORMOTION_POINTS_GRAPH (read at each call): "0" keeps run_points on voxelize(for_run) + run;
+// unset or anything else takes the staged-in-the-graph path. The default since session 31: it
+// passes its tests, memcheck (H100, session 25) and racecheck (its prologue kernel over device
+// memory, _C._mark_mapped_cells_cuda: racecheck cannot follow reads of mapped host memory), and it
+// made MotionNet's frame faster in 3 of 3 rounds (session 31: 0.482/0.506/0.470 against
+// 0.491/0.516/0.498 ms); PriorMotion's was within the spread (session 28).
 bool points_graph_on() {
   const char* v = std::getenv("PRIORMOTION_POINTS_GRAPH");
-  return v != nullptr && std::strcmp(v, "1") == 0;
+  return v == nullptr || std::strcmp(v, "0") != 0;
 }
 }  // namespace
 

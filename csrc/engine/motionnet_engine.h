@@ -105,8 +105,8 @@ class FrameRunner {
   // graph, whose first kernel clears the grid, marks the cells read over the bus and sets the
   // output table (enqueue_prologue): no copy, memset, mark or table-copy calls a frame. The same
   // bits as voxelize(for_run) + run. nullopt (nothing done) where it does not apply (the CPU, no
-  // graphs, sweeps or poses on the device) or is not asked for (opt-in: $PRIORMOTION_POINTS_GRAPH=1
-  // until racecheck has run over it): the caller then takes that way.
+  // graphs, sweeps or poses on the device) or is turned off ($PRIORMOTION_POINTS_GRAPH=0): the
+  // caller then takes that way.
   std::optional<Frame> run_points(const EngineOptions& opt, const std::vector<Sweeps>& samples,
                                   const std::optional<at::Tensor>& transforms,
                                   std::optional<c10::Stream> stream, bool copy_outputs,
