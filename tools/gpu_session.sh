@@ -8,7 +8,8 @@
 #             $TESTS; -k $SAN_K,
 #             default "not bad_inputs and not opcheck": those cases raise or trace, no kernels)
 #   bench     the kernel benchmark suite and the frame benchmarks
-#   e2e       bench/bench_e2e.py with $E2E_ARGS (its own --json under bench/out), JSON copied to $OUT
+#   e2e       bench/bench_e2e.py with $E2E_ARGS (its own --json under bench/out), JSON copied to $OUT;
+#             e2e_full.log grows line by line (autotune tables dropped), e2e.log holds the tails
 #   profile   tools/gpu_profile_engines.py (an engine frame's kernels by GPU time), $PROFILE_ARGS
 #   breakdown tools/gpu_e2e_breakdown.py (an end-to-end frame's host time), both models, batch 1, 8
 #             ($BREAKDOWN_MODELS, $BREAKDOWN_BATCHES; more flags in $BREAKDOWN_ARGS)
@@ -69,7 +70,11 @@ if [[ " $MODE " == *" e2e "* ]]; then
   IFS=';' read -ra parts <<< "${E2E_ARGS:---no-compile --json bench/out/e2e_eager.json}"
   for a in "${parts[@]}"; do
     echo "== bench_e2e $a"
-    timeout ${E2E_TIMEOUT:-540} python bench/bench_e2e.py --device cuda $a 2>&1 | tail -${E2E_TAIL:-40}
+    # Every line but Inductor's autotuning tables also goes to e2e_full.log as it comes, so a run
+    # killed by its limit (a cold max-autotune compile) still says how far it got (session 31).
+    timeout ${E2E_TIMEOUT:-540} python bench/bench_e2e.py --device cuda $a 2>&1 \
+      | grep --line-buffered -v -E "AUTOTUNE|^ *triton_|^strides:|^dtypes:|SingleProcess AUTOTUNE" \
+      | tee -a "$OUT/e2e_full.log" | tail -${E2E_TAIL:-40}
   done 2>&1 | tee -a "$OUT/e2e.log"
   cp bench/out/e2e_*.json "$OUT/" 2>/dev/null
 fi
