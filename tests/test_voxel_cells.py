@@ -532,7 +532,7 @@ def test_conformance_grid(backend, conformance_sweeps):
 
 
 # ---- the raw-points graph's prologue kernel (mark_mapped_cells_cuda) over device memory ----
-# The engine runs it on mapped page-locked host memory (the default; PRIORMOTION_POINTS_GRAPH=0 is off), which
+# The engine runs it on mapped page-locked host memory (its default raw-points path), which
 # compute-sanitizer's racecheck cannot follow; the hook runs the same kernel on a device copy.
 
 def _staged(cells, seq, table):

@@ -73,7 +73,7 @@ if [[ " $MODE " == *" e2e "* ]]; then
     # Every line but Inductor's autotuning tables also goes to e2e_full.log as it comes, so a run
     # killed by its limit (a cold max-autotune compile) still says how far it got (session 31).
     timeout ${E2E_TIMEOUT:-540} python bench/bench_e2e.py --device cuda $a 2>&1 \
-      | grep --line-buffered -v -E "AUTOTUNE|^ *triton_|^strides:|^dtypes:|SingleProcess AUTOTUNE" \
+      | grep --line-buffered -v -E "AUTOTUNE|^ *triton_|^strides:|^dtypes:" \
       | tee -a "$OUT/e2e_full.log" | tail -${E2E_TAIL:-40}
   done 2>&1 | tee -a "$OUT/e2e.log"
   cp bench/out/e2e_*.json "$OUT/" 2>/dev/null

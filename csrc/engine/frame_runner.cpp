@@ -207,8 +207,8 @@ namespace {
 // unset or anything else takes the staged-in-the-graph path. The default since session 31: it
 // passes its tests, memcheck (H100, session 25) and racecheck (its prologue kernel over device
 // memory, _C._mark_mapped_cells_cuda: racecheck cannot follow reads of mapped host memory), and it
-// made MotionNet's frame faster in 3 of 3 rounds (session 31: 0.482/0.506/0.470 against
-// 0.491/0.516/0.498 ms); PriorMotion's was within the spread (session 28).
+// made MotionNet's frame faster in 5 of 6 rounds by 9-28 us (H100, session 31; 11 of 13 rounds
+// with sessions 25 and 28); PriorMotion's was within the spread (sessions 28 and 31).
 bool points_graph_on() {
   const char* v = std::getenv("PRIORMOTION_POINTS_GRAPH");
   return v == nullptr || std::strcmp(v, "0") != 0;
