@@ -363,6 +363,26 @@ def test_skip_maxima_on_a_side_stream_change_no_bit(net, device, precision, cuda
 
 
 @pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+def test_cuda_graph_priorities_change_no_bit(net, precision, monkeypatch):
+    """$PRIORMOTION_GRAPH_PRIORITY=1: the capture and the side stream marked critical run at high
+    priority, the graph is instantiated with its nodes' priorities and launched by the engine
+    itself. Scheduling only: the frames (captured, then replayed on a caller's stream) equal the
+    default engine's bit for bit, and the report says which way the graph runs."""
+    bev = _bev(2, 64, 48, seed=14)
+    monkeypatch.delenv("PRIORMOTION_GRAPH_PRIORITY", raising=False)
+    base = _engine(net.state_dict(), precision, "cuda")
+    with torch.inference_mode():
+        want = [t.clone() for t in base.run_frame(bev.cuda())]
+    assert not any("per-node stream priorities" in line for line in base.report())
+    monkeypatch.setenv("PRIORMOTION_GRAPH_PRIORITY", "1")
+    eng = _engine(net.state_dict(), precision, "cuda")
+    with torch.inference_mode():
+        assert_frames_repeat(eng, bev, want, "cuda")
+    assert any("per-node stream priorities" in line for line in eng.report()), eng.report()
+
+
+@pytest.mark.cuda
 def test_cuda_frame_runs_on_the_callers_stream(net):
     eng = _engine(net.state_dict(), "fp16", "cuda")
     bev = _bev(1, 32, 32).cuda()

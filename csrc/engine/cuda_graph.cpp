@@ -28,9 +28,23 @@ bool cuda_built() { return true; }
 
 struct CudaGraphRunner::Impl {
   at::cuda::CUDAGraph graph{/*keep_graph=*/true};  // its nodes stay readable (final_kernel_nodes)
+  // With graph_priority_requested(): our own executable graph, instantiated with the per-node
+  // priorities that capture copied from the streams (torch's instantiate() drops them).
+  cudaGraphExec_t exec = nullptr;
   std::vector<at::Tensor> outputs;
   c10::Device device{at::kCUDA};
+  ~Impl() {
+    if (exec) (void)cudaGraphExecDestroy(exec);  // before the graph and its memory pool go
+  }
 };
+
+namespace {
+// A pool stream of the capture's critical path (high priority) under graph_priority_requested(),
+// else a default-priority one, as before that switch.
+at::cuda::CUDAStream pool_stream(c10::DeviceIndex device, bool critical, bool priorities) {
+  return at::cuda::getStreamFromPool(/*isHighPriority=*/critical && priorities, device);
+}
+}  // namespace
 
 CudaGraphRunner::CudaGraphRunner(const Fn& fn, c10::Device device, int warmup)
     : impl_(std::make_unique<Impl>()) {
@@ -40,7 +54,9 @@ CudaGraphRunner::CudaGraphRunner(const Fn& fn, c10::Device device, int warmup)
   // Capture needs a stream other than the legacy default one; it is ordered after the caller's
   // current stream (whose work may have produced the static inputs) and the caller's stream after it.
   at::cuda::CUDAStream caller = at::cuda::getCurrentCUDAStream(device.index());
-  at::cuda::CUDAStream side = at::cuda::getStreamFromPool(false, device.index());
+  // The capture stream carries the frame's critical path (side branches fork from it).
+  const bool priorities = graph_priority_requested();
+  at::cuda::CUDAStream side = pool_stream(device.index(), /*critical=*/true, priorities);
   at::cuda::CUDAEvent ready;
   ready.record(caller);
   ready.block(side);
@@ -59,7 +75,12 @@ CudaGraphRunner::CudaGraphRunner(const Fn& fn, c10::Device device, int warmup)
       throw;
     }
     impl_->graph.capture_end();
-    impl_->graph.instantiate();  // keep_graph: capture_end leaves that to us
+    if (priorities) {
+      C10_CUDA_CHECK(cudaGraphInstantiateWithFlags(&impl_->exec, impl_->graph.raw_cuda_graph(),
+                                                   cudaGraphInstantiateFlagUseNodePriority));
+    } else {
+      impl_->graph.instantiate();  // keep_graph: capture_end leaves that to us
+    }
   }
   at::cuda::CUDAEvent done;
   done.record(side);
@@ -70,11 +91,17 @@ CudaGraphRunner::~CudaGraphRunner() = default;
 
 const std::vector<at::Tensor>& CudaGraphRunner::replay() {
   c10::cuda::CUDAGuard guard(impl_->device);
-  impl_->graph.replay();  // on the current stream
+  if (impl_->exec) {  // the frame's graph draws no random numbers: no generator prologue to run
+    C10_CUDA_CHECK(cudaGraphLaunch(impl_->exec, at::cuda::getCurrentCUDAStream(impl_->device.index())));
+  } else {
+    impl_->graph.replay();  // on the current stream
+  }
   return impl_->outputs;
 }
 
 const std::vector<at::Tensor>& CudaGraphRunner::outputs() const { return impl_->outputs; }
+
+bool CudaGraphRunner::node_priorities() const { return impl_->exec != nullptr; }
 
 std::vector<void*> CudaGraphRunner::final_kernel_nodes() const {
   cudaGraph_t g = impl_->graph.raw_cuda_graph();
@@ -160,11 +187,12 @@ struct SideStream::Impl {
   bool pending = false;
 };
 
-SideStream::SideStream(c10::Device device, bool enabled) : impl_(std::make_unique<Impl>()) {
+SideStream::SideStream(c10::Device device, bool enabled, bool critical)
+    : impl_(std::make_unique<Impl>()) {
   impl_->cuda = enabled && device.is_cuda();
   if (!impl_->cuda) return;
   impl_->main = at::cuda::getCurrentCUDAStream(device.index());
-  impl_->side = at::cuda::getStreamFromPool(/*isHighPriority=*/false, device.index());
+  impl_->side = pool_stream(device.index(), critical, graph_priority_requested());
 }
 
 SideStream::~SideStream() {
@@ -214,11 +242,12 @@ const std::vector<at::Tensor>& CudaGraphRunner::outputs() const {
   C10_THROW_ERROR(Error, "CUDA graphs: this priormotion build has no CUDA");
 }
 std::vector<void*> CudaGraphRunner::final_kernel_nodes() const { return {}; }
+bool CudaGraphRunner::node_priorities() const { return false; }
 struct PinnedStaging::Impl {};
 PinnedStaging::PinnedStaging() = default;
 PinnedStaging::~PinnedStaging() = default;
 struct SideStream::Impl {};  // no CUDA streams: the work runs in place
-SideStream::SideStream(c10::Device, bool) {}
+SideStream::SideStream(c10::Device, bool, bool) {}
 SideStream::~SideStream() = default;
 std::vector<at::Tensor> SideStream::run(const std::function<std::vector<at::Tensor>()>& fn) {
   return fn();
@@ -235,6 +264,11 @@ void PinnedStaging::copy(at::Tensor&, const at::Tensor&) {
 }
 
 #endif
+
+bool graph_priority_requested() {
+  const char* v = std::getenv("PRIORMOTION_GRAPH_PRIORITY");  // not cached: read per capture
+  return v != nullptr && std::string(v) == "1";
+}
 
 bool side_streams_requested() {
   const char* v = std::getenv("PRIORMOTION_SIDE_STREAMS");

@@ -31,6 +31,16 @@
 // with them); join() makes the current stream wait for everything run so far. A capture must not
 // end with side work unjoined: the destructor joins what is left. Disabled (or on the CPU), run()
 // calls fn in place and join() does nothing: the same launches in the same order.
+//
+// Priorities ($PRIORMOTION_GRAPH_PRIORITY=1, read at each capture and SideStream; opt-in until
+// measured): at batch 1 a frame's parallel branches leave SMs idle one by one, so when several
+// branches' kernels are ready at once the block scheduler decides which chain waits. Under the
+// switch the capture stream and the side streams marked `critical` (the branches as long as the
+// frame's own) are high-priority pool streams, the other side streams default ones; capture
+// copies each stream's priority into its kernel nodes, and the runner instantiates the graph with
+// cudaGraphInstantiateFlagUseNodePriority (torch's instantiate() would run every node at the
+// launch stream's priority) and launches that executable itself. Scheduling only: the same
+// kernels on the same data, so the same bits.
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -51,6 +61,9 @@ bool cuda_built();
 // construction; the CPU ignores it.
 bool side_streams_requested();
 
+// $PRIORMOTION_GRAPH_PRIORITY=1: per-node priorities in the engines' CUDA graphs (see the top).
+bool graph_priority_requested();
+
 class CudaGraphRunner {
  public:
   using Fn = std::function<std::vector<at::Tensor>()>;
@@ -65,6 +78,8 @@ class CudaGraphRunner {
   // The captured graph's kernel launches that no other node depends on (cudaGraphNode_t handles,
   // valid while this runner lives): what may write the frame's outputs last.
   std::vector<void*> final_kernel_nodes() const;
+  // Whether the graph runs with its nodes' captured priorities (graph_priority_requested()).
+  bool node_priorities() const;
 
  private:
   struct Impl;
@@ -108,7 +123,9 @@ class StreamHandoff {
 
 class SideStream {
  public:
-  explicit SideStream(c10::Device device, bool enabled = true);
+  // critical: this branch is as long as the frame's own (a high-priority stream under
+  // graph_priority_requested(); otherwise ignored).
+  explicit SideStream(c10::Device device, bool enabled = true, bool critical = false);
   ~SideStream();
   SideStream(const SideStream&) = delete;
   SideStream& operator=(const SideStream&) = delete;

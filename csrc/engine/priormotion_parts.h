@@ -187,6 +187,10 @@ class DSpG {
   // construction picks either on any device.
   bool fsd_tapsum_on_ = false;
   PackedConv fsd_tapsum_;
+  // Where the refined heads' side branch forks off the rollout's chain ($PRIORMOTION_HEADS_FORK).
+  enum class HeadsFork { kAfterZ0, kAfterTerms, kAfterRollout };
+  HeadsFork heads_fork_ = HeadsFork::kAfterZ0;
+  bool split_cuda_ = false;  // the bodies' inputs by dspg_split_cuda
 };
 
 // fsd_corner_weight (ops/fsd_decode.py) of a (C, Cin, 3, 3) float64 weight for nearest x scale.

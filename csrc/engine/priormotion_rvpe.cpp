@@ -314,7 +314,9 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   // local raster branch and the global one (TSA, SSA). With side streams (CUDA) the first two run
   // beside the third, each a chain of small launches that leaves most SMs idle; the same launches
   // either way, so the same bits.
-  SideStream vector_side(t_.device, side_streams_), local_side(t_.device, side_streams_);
+  // The vector branch is as long as the global one (the frame's own stream): both critical under
+  // $PRIORMOTION_GRAPH_PRIORITY=1; the local branch and the PCA's queries are not.
+  SideStream vector_side(t_.device, side_streams_, /*critical=*/true), local_side(t_.device, side_streams_);
 
   // Vector prior: instances, their LSTM states, and the PCA of the cells (bf_down) over them.
   const std::vector<at::Tensor> vec = vector_side.run([&] {
