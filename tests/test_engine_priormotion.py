@@ -378,14 +378,17 @@ def test_cuda_instance_inputs_change_no_bit(path, precision, monkeypatch):
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("precision", ["fp16", "fp32"])
 def test_instance_topk_changes_no_bit(path, device, precision, monkeypatch):
-    """The instances' top-k by priormotion::stable_topk ($PRIORMOTION_TOPK_ATEN=0) against ATen's
-    stable sort of every cell (the default): the same cells, so the same frames bit for bit, on a
-    LiDAR-like grid and on an empty one (every cell a tied zero-score peak: the first 64 cells by
-    index); the report names the route."""
+    """The instances' top-k by priormotion::stable_topk ($PRIORMOTION_TOPK_ATEN=0; CUDA's default)
+    against ATen's stable sort of every cell ($PRIORMOTION_TOPK_ATEN=1; the CPU's default): the
+    same cells, so the same frames bit for bit, on a LiDAR-like grid and on an empty one (every
+    cell a tied zero-score peak: the first 64 cells by index); the report names the route, and
+    each device's default is the route said."""
     if device == "cpu" and precision == "fp16":
         pytest.skip("fp16 engines are CUDA-only here")
+    monkeypatch.delenv("PRIORMOTION_TOPK_ATEN", raising=False)
+    assert ("stable_topk" in "\n".join(_engine(path, precision, device).report())) == (device == "cuda")
     for bev in (_bev(2, seed=36), torch.zeros(1, 5, 64, 64, 13, dtype=torch.bool)):
-        monkeypatch.delenv("PRIORMOTION_TOPK_ATEN", raising=False)
+        monkeypatch.setenv("PRIORMOTION_TOPK_ATEN", "1")
         aten = _engine(path, precision, device)
         monkeypatch.setenv("PRIORMOTION_TOPK_ATEN", "0")
         ours = _engine(path, precision, device)
@@ -637,8 +640,8 @@ def test_m0_pass_equals_atens_cumsum(model, path, monkeypatch, device, precision
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "bf16"])
 def test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops(model, path, precision, monkeypatch):
     """The CUDA engine's token embedding + TSA's first LayerNorm in one pass
-    (engine/tsa_tokens_cuda.cu, PRIORMOTION_TSA_ATEN=0; opt-in until this test has run on a GPU)
-    against ATen's linear + add + layer_norm_rows (PRIORMOTION_TSA_ATEN=1, the CUDA default):
+    (engine/tsa_tokens_cuda.cu; CUDA's default since session 32, PRIORMOTION_TSA_ATEN=0 here)
+    against ATen's linear + add + layer_norm_rows (PRIORMOTION_TSA_ATEN=1):
     fp32 frames agree to round-off; fp16/bf16 frames within the table and within twice the ATen
     route's error of float64 (plus half the table's floor); the report names the route."""
     bev = _bev(2, seed=37)

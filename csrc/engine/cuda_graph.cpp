@@ -39,8 +39,8 @@ struct CudaGraphRunner::Impl {
 };
 
 namespace {
-// A pool stream of the capture's critical path (high priority) under graph_priority_requested(),
-// else a default-priority one, as before that switch.
+// A pool stream of the capture's critical path (high priority) while graph priorities are on,
+// else a default-priority one.
 at::cuda::CUDAStream pool_stream(c10::DeviceIndex device, bool critical, bool priorities) {
   return at::cuda::getStreamFromPool(/*isHighPriority=*/critical && priorities, device);
 }
@@ -267,7 +267,7 @@ void PinnedStaging::copy(at::Tensor&, const at::Tensor&) {
 
 bool graph_priority_requested() {
   const char* v = std::getenv("PRIORMOTION_GRAPH_PRIORITY");  // not cached: read per capture
-  return v != nullptr && std::string(v) == "1";
+  return v == nullptr || std::string(v) != "0";
 }
 
 bool side_streams_requested() {

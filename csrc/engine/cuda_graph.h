@@ -32,15 +32,16 @@
 // end with side work unjoined: the destructor joins what is left. Disabled (or on the CPU), run()
 // calls fn in place and join() does nothing: the same launches in the same order.
 //
-// Priorities ($PRIORMOTION_GRAPH_PRIORITY=1, read at each capture and SideStream; opt-in until
-// measured): at batch 1 a frame's parallel branches leave SMs idle one by one, so when several
-// branches' kernels are ready at once the block scheduler decides which chain waits. Under the
-// switch the capture stream and the side streams marked `critical` (the branches as long as the
-// frame's own) are high-priority pool streams, the other side streams default ones; capture
-// copies each stream's priority into its kernel nodes, and the runner instantiates the graph with
+// Priorities (the default; $PRIORMOTION_GRAPH_PRIORITY=0, read at each capture and SideStream,
+// turns them off): at batch 1 a frame's parallel branches leave SMs idle one by one, so when
+// several branches' kernels are ready at once the block scheduler decides which chain waits. The
+// capture stream and the side streams marked `critical` (the branches as long as the frame's own)
+// are high-priority pool streams, the other side streams default ones; capture copies each
+// stream's priority into its kernel nodes, and the runner instantiates the graph with
 // cudaGraphInstantiateFlagUseNodePriority (torch's instantiate() would run every node at the
 // launch stream's priority) and launches that executable itself. Scheduling only: the same
-// kernels on the same data, so the same bits.
+// kernels on the same data, so the same bits. PriorMotion's replay on an H200 (session 32,
+// in-process A/B): 31.5 us faster (6 of 6 rounds); MotionNet unchanged (+0.1 us).
 #pragma once
 
 #include <ATen/core/Tensor.h>
@@ -61,7 +62,7 @@ bool cuda_built();
 // construction; the CPU ignores it.
 bool side_streams_requested();
 
-// $PRIORMOTION_GRAPH_PRIORITY=1: per-node priorities in the engines' CUDA graphs (see the top).
+// Per-node priorities in the engines' CUDA graphs (see the top); $PRIORMOTION_GRAPH_PRIORITY=0: off.
 bool graph_priority_requested();
 
 class CudaGraphRunner {
@@ -123,7 +124,7 @@ class StreamHandoff {
 
 class SideStream {
  public:
-  // critical: this branch is as long as the frame's own (a high-priority stream under
+  // critical: this branch is as long as the frame's own (a high-priority stream while
   // graph_priority_requested(); otherwise ignored).
   explicit SideStream(c10::Device device, bool enabled = true, bool critical = false);
   ~SideStream();

@@ -197,7 +197,7 @@ FrameRunner::Graphed FrameRunner::capture(const EngineOptions& opt, at::IntArray
   g.fresh_by_heads = g.heads && writes_fresh(*g.graph, *g.heads);
   log_.push_back("CUDA graph captured for " + what + ", one replay per frame" +
                  (opt.cudnn_benchmark ? "; cuDNN algorithms benchmarked during the warm-up" : "") +
-                 (g.graph->node_priorities() ? "; per-node stream priorities ($PRIORMOTION_GRAPH_PRIORITY=1)" : "") +
+                 (g.graph->node_priorities() ? "; per-node stream priorities ($PRIORMOTION_GRAPH_PRIORITY=0: off)" : "") +
                  (g.fresh_by_heads ? "; fresh outputs written by its last kernel itself"
                                    : "; fresh outputs are clones of the graph's buffers"));
   return g;

@@ -111,16 +111,10 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
       env_is("PRIORMOTION_FSD_FUSED", "1"))
     fsd_corner_w_ = corner_w.to(t.device, t.dtype).contiguous(at::MemoryFormat::ChannelsLast);
   fsd_base_ = conv(f1w.slice(1, hid), f1b, 1);
-  // $PRIORMOTION_HEADS_FORK=terms | rollout (measurement switches, CUDA side streams): fork the
-  // refined heads after the z terms' conv or after the rollout instead of right after Z0. In
-  // session 32's H100 trace the heads' 3x3 conv was still resident when the rollout's cooperative
-  // launch was ready, which waited ~12 us for SMs. Only the order of independent launches changes.
-  // The bodies' inputs in one CUDA pass (engine/dspg_split.h); $PRIORMOTION_DSPG_SPLIT_ATEN=1
-  // keeps ATen's three launches (the tests compare the two).
+  // The bodies' inputs in one CUDA pass (engine/dspg_split.h), 6 us faster a replay than ATen's
+  // three launches (H200, session 32: 6 of 6 in-process rounds); $PRIORMOTION_DSPG_SPLIT_ATEN=1
+  // keeps those (the tests compare the two).
   split_cuda_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_DSPG_SPLIT_ATEN", "1");
-  heads_fork_ = env_is("PRIORMOTION_HEADS_FORK", "terms")     ? HeadsFork::kAfterTerms
-                : env_is("PRIORMOTION_HEADS_FORK", "rollout") ? HeadsFork::kAfterRollout
-                                                              : HeadsFork::kAfterZ0;
   auto [f2w, f2b] = w.fold(p + "fsd.conv2", "", {2, fsd, 1, 1});
   fsd_w2_ = f2w.reshape({2, fsd}).to(t.device, at::kFloat).contiguous();
   fsd_b2_ = f2b.to(t.device, at::kFloat);
@@ -162,8 +156,8 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   // With side streams (CUDA): the FSD base (of the features only) from the start, the dynamic body
   // and h0 beside the static body, and the refined heads (of Z0 only) beside the rollout and the
   // FSD decode, a chain of small launches. The same launches either way, so the same bits.
-  // The dynamic body is as long as the static one (the frame's own stream): both critical under
-  // $PRIORMOTION_GRAPH_PRIORITY=1; the FSD base and the refined heads are not.
+  // The dynamic body is as long as the static one (the frame's own stream): both critical for the
+  // graph's priorities (cuda_graph.h); the FSD base and the refined heads are not.
   SideStream base_side(t_.device, side_streams_), body_side(t_.device, side_streams_, /*critical=*/true),
       heads_side(t_.device, side_streams_);
   const at::Tensor base = base_side.run([&] { return fsd_base_(features, false); });  // (B, fsd, H, W)
@@ -184,16 +178,15 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   const at::Tensor& dyn = dyn_h0[0];
   at::Tensor split = static_.proj ? (*static_.proj)(sta, false, dyn) : dyn + sta;
   at::Tensor z0 = mu_(split, false);  // (B, latent, h, w): Z0 = mu
-  // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads, on a side stream forked at
-  // heads_fork_ (HeadsFork: where in the rollout's chain they start).
-  at::Tensor y;
-  const auto run_heads = [&] {
-    y = heads_side.run([&] {
-      at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
-      return head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
-    });
-  };
-  if (heads_fork_ == HeadsFork::kAfterZ0) run_heads();
+  // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads. (In session 32's H100 trace the
+  // heads' 3x3 conv was still resident when the rollout's cooperative launch became ready, which
+  // waited ~12 us for SMs. Forking the heads after the z terms' conv took 14.6 us off an H200
+  // replay, but nothing on top of the graph's priorities (cuda_graph.h), which give the rollout's
+  // chain the SMs first; forking them after the rollout gained nothing. So they fork here.)
+  const at::Tensor y = heads_side.run([&] {
+    at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
+    return head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
+  });
   // (B, Tf, hid, h, w) over a (Tf, B, h, w, hid) buffer: each step a dense channels-last map.
   const auto slices = [&](at::Tensor inc) -> std::tuple<at::Tensor, at::Tensor, at::Tensor> {
     heads_side.join();
@@ -204,7 +197,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
 #if PRIORMOTION_WITH_CUDA
   if (sgru_terms_) {  // [gate z | cand z] (B, 3 * hid, h, w) channels-last, read in place
     const at::Tensor zt = sgru_z_terms_(z0, false);
-    if (heads_fork_ == HeadsFork::kAfterTerms) run_heads();
     const int64_t gates = gate_wh_.size(0);
     // (The rollout as k launches with each chunk's FSD on a side stream beside the next chunk's
     // rollout, PRIORMOTION_FSD_OVERLAP=k on session 29's branch, was 41-83 us slower a frame for
@@ -217,7 +209,6 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   if (!hs.defined())
     hs = ops::sgru_rollout(z0, dyn_h0[1], gate_w_, gate_b_, cand_w_, cand_b_, cfg_.out_seq_len,
                            cfg_.sgru_candidate);
-  if (!y.defined()) run_heads();  // kAfterRollout (or kAfterTerms without the engine's terms)
   base_side.join();
   if (fsd_corner_w_.defined())  // one launch, the rollout buffer read in place
     return slices(ops::fsd_corner_decode(hs, fsd_corner_w_, base, fsd_w2_, fsd_b2_, kUp));
@@ -274,12 +265,8 @@ std::vector<std::string> DSpG::describe() const {
   if (split_cuda_)
     r.push_back("DSpG split: prior * P and prior * (1 - P) in one CUDA pass (engine/dspg_split.h)");
   if (side_streams_)
-    r.push_back(std::string("DSpG side streams: the FSD base from the start, the dynamic body and h0 "
-                            "beside the static body, the refined heads beside the rollout and the "
-                            "FSD decode") +
-                (heads_fork_ == HeadsFork::kAfterTerms     ? " (forked after the z terms)"
-                 : heads_fork_ == HeadsFork::kAfterRollout ? " (forked after the rollout)"
-                                                           : ""));
+    r.push_back("DSpG side streams: the FSD base from the start, the dynamic body and h0 beside "
+                "the static body, the refined heads beside the rollout and the FSD decode");
   return r;
 }
 

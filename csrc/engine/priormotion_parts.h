@@ -110,7 +110,7 @@ class RVpE {
   bool lm_2d_ = false;  // the local motion convs in their time-folded 2-D form (CUDA)
   bool m0_fused_ = false;  // M0 by cumulative_motion_cpu / _cuda, else ATen's cumsum + cast
   bool tsa_fused_ = false;  // motion tokens / time mean by engine/tsa_tokens.h (CPU)
-  // CUDA, with $PRIORMOTION_TSA_ATEN=0: the motion tokens and TSA's first LayerNorm in one pass
+  // CUDA, unless $PRIORMOTION_TSA_ATEN=1: the motion tokens and TSA's first LayerNorm in one pass
   // (engine/tsa_tokens.h: motion_tokens_ln_cuda) with these float32 copies of the parameters;
   // otherwise ATen's linear + add and layer_norm_rows.
   bool tsa_cuda_ = false;
@@ -128,7 +128,7 @@ class RVpE {
   // ops::attention_mlp launch where its kernel applies; $PRIORMOTION_ATTENTION_MLP=0 (read at
   // construction) keeps the ATen ops, for measurements.
   bool fused_mlp_ = false;
-  bool topk_aten_ = true;  // the instances' top-k by ATen's stable sort (unless $PRIORMOTION_TOPK_ATEN=0)
+  bool topk_aten_ = true;  // the instances' top-k by ATen's stable sort (the CPU's default), else stable_topk
   at::Tensor tok_weight_, tok_bias_;  // motion tokens: Linear(2 -> D) and bias + time embedding
   AttentionBlock tsa_;
   Linear ssa_proj_;
@@ -187,9 +187,6 @@ class DSpG {
   // construction picks either on any device.
   bool fsd_tapsum_on_ = false;
   PackedConv fsd_tapsum_;
-  // Where the refined heads' side branch forks off the rollout's chain ($PRIORMOTION_HEADS_FORK).
-  enum class HeadsFork { kAfterZ0, kAfterTerms, kAfterRollout };
-  HeadsFork heads_fork_ = HeadsFork::kAfterZ0;
   bool split_cuda_ = false;  // the bodies' inputs by dspg_split_cuda
 };
 

@@ -99,11 +99,15 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // The PCA's queries on a stream of their own inside the vector branch (operator()); off with
   // $PRIORMOTION_PCA_QUERY_SIDE=0 (a measurement switch: the same launches on one stream).
   query_side_ = side_streams_ && !env_is("PRIORMOTION_PCA_QUERY_SIDE", "0");
-  // The instances' top-k: ATen's stable sort of every cell, or with $PRIORMOTION_TOPK_ATEN=0 (read
-  // at construction) priormotion::stable_topk (CUDA: one bitonic-sort launch a sample; the same
-  // cells, so the same bits). Opt-in: tests, memcheck and racecheck are clean, but on an H200 its
-  // kernel took 37 us in the frame against 27 us for ATen's radix sort (session 29).
-  topk_aten_ = !env_is("PRIORMOTION_TOPK_ATEN", "0");
+  // The instances' top-k: priormotion::stable_topk (CUDA: one bitonic-sort launch a sample) or
+  // ATen's stable sort of every cell; the same cells, so the same bits. CUDA's default is the op
+  // ($PRIORMOTION_TOPK_ATEN=1: ATen's): its kernel alone was slower than ATen's radix sort (37
+  // against 27 us on an H200, session 29), but with the graph's priorities it is the chain's
+  // shorter launch sequence that counts: 12 us off the replay on top of the other RVpE routes
+  // (H200, session 32, 6 of 6 in-process rounds). The CPU keeps ATen's ($PRIORMOTION_TOPK_ATEN=0:
+  // the op), unmeasured there.
+  topk_aten_ = t.device.is_cuda() ? env_is("PRIORMOTION_TOPK_ATEN", "1")
+                                  : !env_is("PRIORMOTION_TOPK_ATEN", "0");
   // CUDA: the instances' LSTM inputs (cells, gathers, means, positions) in one launch
   // (engine/instance_inputs.h, ATen's bits), 23-36 us faster a frame (H100, session 30);
   // $PRIORMOTION_INSTANCE_INPUTS_ATEN=1 keeps ATen's ops.
@@ -144,11 +148,12 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
                w.f64(p + "motion_tokens.time_embedding", {tf, d}))
                   .to(t.device, t.dtype);
   tsa_ = AttentionBlock(w, p + "tsa", d, cfg.tsa_mlp_hidden, t);
-  // Opt-in ($PRIORMOTION_TSA_ATEN=0): tests and the sanitizers pass, but the frame does not gain
-  // (H100, session 30, in-process A/B: 4 of 6 rounds faster, median 1 us; H200, session 29:
-  // slower in both rounds): RVpE's two branches end together, so one of them alone gains nothing.
+  // CUDA's default ($PRIORMOTION_TSA_ATEN=1 keeps ATen's linear + add + LayerNorm). Alone it did
+  // not gain (H100, session 30: median 1 us; H200, session 29: slower): RVpE's two branches end
+  // together. With the graph's priorities and the vector branch's routes it takes 14-17 us more
+  // off the replay (H200, session 32, 6 of 6 in-process rounds).
 #if PRIORMOTION_WITH_CUDA
-  tsa_cuda_ = env_is("PRIORMOTION_TSA_ATEN", "0") && cuda_built() &&
+  tsa_cuda_ = !env_is("PRIORMOTION_TSA_ATEN", "1") && cuda_built() &&
               tsa_tokens_cuda_supported(t.device, t.dtype, d);
 #endif
   if (tsa_cuda_ || tokens_in_float32()) {  // the dtype-rounded parameters, as the CPU pass reads them
@@ -314,8 +319,8 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   // local raster branch and the global one (TSA, SSA). With side streams (CUDA) the first two run
   // beside the third, each a chain of small launches that leaves most SMs idle; the same launches
   // either way, so the same bits.
-  // The vector branch is as long as the global one (the frame's own stream): both critical under
-  // $PRIORMOTION_GRAPH_PRIORITY=1; the local branch and the PCA's queries are not.
+  // The vector branch is as long as the global one (the frame's own stream): both critical for the
+  // graph's priorities (cuda_graph.h); the local branch and the PCA's queries are not.
   SideStream vector_side(t_.device, side_streams_, /*critical=*/true), local_side(t_.device, side_streams_);
 
   // Vector prior: instances, their LSTM states, and the PCA of the cells (bf_down) over them.

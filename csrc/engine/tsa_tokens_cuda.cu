@@ -7,9 +7,9 @@
 // 8 lanes a row (8 channels each, 16-byte stores), 4 rows a warp; the row's LayerNorm sums over
 // the 8 lanes by shuffles. The token is the CPU pass's float32 expression (engine/tsa_tokens.cpp:
 // fma(s1, w1, s0 * w0) + bias, rounded once), the LayerNorm layer_norm_rows' formula on the
-// rounded tokens. The engine takes it only with $PRIORMOTION_TSA_ATEN=0 until its CUDA test
-// (test_engine_priormotion.py: test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops) and
-// compute-sanitizer have run on a GPU: written in session 19, compile-checked only.
+// rounded tokens. The engine's CUDA default since session 32 ($PRIORMOTION_TSA_ATEN=1: ATen's
+// ops); its test is test_engine_priormotion.py: test_cuda_tsa_tokens_pass_is_as_exact_as_atens_ops,
+// memcheck- and racecheck-clean (sessions 20-25).
 #include <ATen/ops/empty.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>

@@ -12,11 +12,12 @@
 //
 // The recurrence is a chain of T dependent steps, so its time is a step's latency times T. R = 4
 // rows a block (four independent FMA chains a thread) suits many rows; PriorMotion's 64 instances
-// at batch 1 made only 16 blocks on 132 SMs, each issuing 4 rows' work a step. With
-// PRIORMOTION_LSTM_ROWS=auto (read at each call; opt-in until its CUDA tests have run on a GPU:
-// written in session 20 without one) R = 1 (one block a row, a quarter of the instructions a
-// step) where the rows fit 2 blocks an SM, and x_{t+1} is loaded into registers during step t,
-// so no step waits on global memory. Neither changes an operation or its order: the same bits.
+// at batch 1 made only 16 blocks on 132 SMs, each issuing 4 rows' work a step. So by default
+// (read at each call; PRIORMOTION_LSTM_ROWS=4 keeps the fixed R = 4 route without prefetch)
+// R = 1 (one block a row, a quarter of the instructions a step) where the rows fit 2 blocks an SM,
+// and x_{t+1} is loaded into registers during step t, so no step waits on global memory: 29
+// against 50 us in PriorMotion's H200 frame (session 29), and 16 us off its replay with the
+// graph's priorities (session 32). Neither changes an operation or its order: the same bits.
 //
 // Shapes outside the instantiations (H not in {16, 32, 64}, or W_ih^T over 48 KB of shared
 // memory) take the composite path: the input product of all steps as one GEMM, then per step the
@@ -151,12 +152,12 @@ bool fused_supported(int64_t H, int64_t in) {
   return (H == 16 || H == 32 || H == 64) && smem_bytes(H, in, kMaxRows) <= kMaxSmemBytes;
 }
 
-// PRIORMOTION_LSTM_ROWS=auto: the x prefetch, and R = 1 where one block a row still leaves at
-// most 2 blocks an SM (see the top). Otherwise the kernel as tested on H100 and H200: R = 4.
+// The default: the x prefetch, and R = 1 where one block a row still leaves at most 2 blocks an
+// SM (see the top). PRIORMOTION_LSTM_ROWS=4: R = 4 without prefetch, session 19's kernel.
 // (The prefetch holds kXPerThread elements a thread: R * I <= kXPerThread * 4H.)
 bool tuned_route(int64_t H, int64_t in) {
   const char* v = std::getenv("PRIORMOTION_LSTM_ROWS");
-  return v != nullptr && std::strcmp(v, "auto") == 0 && kMaxRows * in <= kXPerThread * 4 * H;
+  return !(v != nullptr && std::strcmp(v, "4") == 0) && kMaxRows * in <= kXPerThread * 4 * H;
 }
 int rows_per_block(int64_t n, bool tuned) {
   const int sms = at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
