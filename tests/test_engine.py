@@ -365,17 +365,18 @@ def test_skip_maxima_on_a_side_stream_change_no_bit(net, device, precision, cuda
 @pytest.mark.cuda
 @pytest.mark.parametrize("precision", ["fp16", "fp32"])
 def test_cuda_graph_priorities_change_no_bit(net, precision, monkeypatch):
-    """$PRIORMOTION_GRAPH_PRIORITY=1: the capture and the side stream marked critical run at high
-    priority, the graph is instantiated with its nodes' priorities and launched by the engine
-    itself. Scheduling only: the frames (captured, then replayed on a caller's stream) equal the
-    default engine's bit for bit, and the report says which way the graph runs."""
+    """Graph priorities (the default; $PRIORMOTION_GRAPH_PRIORITY=0 turns them off): the capture
+    runs at high priority, the graph is instantiated with its nodes' priorities and launched by
+    the engine itself. Scheduling only: the frames (captured, then replayed on a caller's stream)
+    equal those of an engine without them bit for bit, and the report says which way each graph
+    runs."""
     bev = _bev(2, 64, 48, seed=14)
-    monkeypatch.delenv("PRIORMOTION_GRAPH_PRIORITY", raising=False)
-    base = _engine(net.state_dict(), precision, "cuda")
+    monkeypatch.setenv("PRIORMOTION_GRAPH_PRIORITY", "0")
+    plain = _engine(net.state_dict(), precision, "cuda")
     with torch.inference_mode():
-        want = [t.clone() for t in base.run_frame(bev.cuda())]
-    assert not any("per-node stream priorities" in line for line in base.report())
-    monkeypatch.setenv("PRIORMOTION_GRAPH_PRIORITY", "1")
+        want = [t.clone() for t in plain.run_frame(bev.cuda())]
+    assert not any("per-node stream priorities" in line for line in plain.report())
+    monkeypatch.delenv("PRIORMOTION_GRAPH_PRIORITY")
     eng = _engine(net.state_dict(), precision, "cuda")
     with torch.inference_mode():
         assert_frames_repeat(eng, bev, want, "cuda")

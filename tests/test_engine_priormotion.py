@@ -701,35 +701,26 @@ def test_cpu_tsa_passes_agree_with_atens_ops(model, path, monkeypatch):
 @pytest.mark.cuda
 @pytest.mark.parametrize("precision", ["fp32", "fp16", "bf16"])
 def test_cuda_scheduling_switches_change_no_bit(path, precision, monkeypatch):
-    """Switches that only reorder or re-prioritise independent launches, and DSpG's split pass:
-    per-node graph priorities ($PRIORMOTION_GRAPH_PRIORITY=1: the critical streams high, the
-    graph instantiated with its nodes' priorities), the refined heads forked after the z terms or
-    after the rollout ($PRIORMOTION_HEADS_FORK=terms|rollout), and DSpG's two bodies' inputs in one
-    CUDA pass (the default) against ATen's broadcasts ($PRIORMOTION_DSPG_SPLIT_ATEN=1). Every
-    graph-captured batch-2 frame (replayed twice, on a caller's stream) equals the default
-    engine's bit for bit, and the report names the setting."""
-    switches = ("PRIORMOTION_GRAPH_PRIORITY", "PRIORMOTION_HEADS_FORK", "PRIORMOTION_DSPG_SPLIT_ATEN")
-    for var in switches:
+    """Per-node graph priorities (the default: the critical streams high, the graph instantiated
+    with its nodes' priorities; $PRIORMOTION_GRAPH_PRIORITY=0 turns them off) reorder independent
+    launches only, and DSpG's two bodies' inputs in one CUDA pass (the default) equal ATen's
+    broadcasts ($PRIORMOTION_DSPG_SPLIT_ATEN=1). Every graph-captured batch-2 frame (replayed
+    twice, on a caller's stream) equals the default engine's bit for bit, and the report names
+    each setting."""
+    for var in ("PRIORMOTION_GRAPH_PRIORITY", "PRIORMOTION_DSPG_SPLIT_ATEN"):
         monkeypatch.delenv(var, raising=False)
     bev = _bev(2, seed=41)
     base = _engine(path, precision, "cuda")
-    rep = "\n".join(base.report())
-    assert "DSpG split: prior * P and prior * (1 - P) in one CUDA pass" in rep
-    assert "per-node stream priorities" not in rep and "forked after" not in rep
     with torch.inference_mode():
         want = [t.clone() for t in base.run_frame(bev.cuda())]
-    cases = (("PRIORMOTION_GRAPH_PRIORITY", "1", "per-node stream priorities"),
-             ("PRIORMOTION_HEADS_FORK", "terms", "forked after the z terms"),
-             ("PRIORMOTION_HEADS_FORK", "rollout", "forked after the rollout"),
-             ("PRIORMOTION_DSPG_SPLIT_ATEN", "1", None))
-    for var, value, says in cases:
+    rep = "\n".join(base.report())
+    assert "DSpG split: prior * P and prior * (1 - P) in one CUDA pass" in rep
+    assert "per-node stream priorities" in rep
+    for var, value, gone in (("PRIORMOTION_GRAPH_PRIORITY", "0", "per-node stream priorities"),
+                             ("PRIORMOTION_DSPG_SPLIT_ATEN", "1", "DSpG split")):
         monkeypatch.setenv(var, value)
         eng = _engine(path, precision, "cuda")
         with torch.inference_mode():
             assert_frames_repeat(eng, bev, want, "cuda", runs=2)
-        rep = "\n".join(eng.report())
-        if says is None:
-            assert "DSpG split" not in rep
-        else:
-            assert says in rep, (var, value)
+        assert gone not in "\n".join(eng.report()), (var, value)
         monkeypatch.delenv(var)
