@@ -13,8 +13,10 @@
 #include <algorithm>
 #include <cstdlib>
 #include <string>
+#include <tuple>
 
 #include "engine/cuda_graph.h"
+#include "engine/dspg_split.h"
 #include "engine/priormotion_parts.h"
 #include "ops/ops.h"
 #include "ops/sgru_step/cuda/sgru_rollout_terms.h"
@@ -109,6 +111,10 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
       env_is("PRIORMOTION_FSD_FUSED", "1"))
     fsd_corner_w_ = corner_w.to(t.device, t.dtype).contiguous(at::MemoryFormat::ChannelsLast);
   fsd_base_ = conv(f1w.slice(1, hid), f1b, 1);
+  // The bodies' inputs in one CUDA pass (engine/dspg_split.h), 6 us faster a replay than ATen's
+  // three launches (H200, session 32: 6 of 6 in-process rounds); $PRIORMOTION_DSPG_SPLIT_ATEN=1
+  // keeps those (the tests compare the two).
+  split_cuda_ = t.device.is_cuda() && cuda_built() && !env_is("PRIORMOTION_DSPG_SPLIT_ATEN", "1");
   auto [f2w, f2b] = w.fold(p + "fsd.conv2", "", {2, fsd, 1, 1});
   fsd_w2_ = f2w.reshape({2, fsd}).to(t.device, at::kFloat).contiguous();
   fsd_b2_ = f2b.to(t.device, at::kFloat);
@@ -150,19 +156,33 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
   // With side streams (CUDA): the FSD base (of the features only) from the start, the dynamic body
   // and h0 beside the static body, and the refined heads (of Z0 only) beside the rollout and the
   // FSD decode, a chain of small launches. The same launches either way, so the same bits.
-  SideStream base_side(t_.device, side_streams_), body_side(t_.device, side_streams_),
+  // The dynamic body is as long as the static one (the frame's own stream): both critical for the
+  // graph's priorities (cuda_graph.h); the FSD base and the refined heads are not.
+  SideStream base_side(t_.device, side_streams_), body_side(t_.device, side_streams_, /*critical=*/true),
       heads_side(t_.device, side_streams_);
   const at::Tensor base = base_side.run([&] { return fsd_base_(features, false); });  // (B, fsd, H, W)
   // Dynamic/static split; the static projection adds the dynamic output as a fused post-op.
+  // On CUDA both products in one pass before the fork (engine/dspg_split.h, ATen's bits), else
+  // ATen's broadcasts, each on its branch's stream.
+  at::Tensor dyn_in, sta_in;
+#if PRIORMOTION_WITH_CUDA
+  if (split_cuda_ && dspg_split_cuda_applies(r.prior, r.p_moving))
+    std::tie(dyn_in, sta_in) = dspg_split_cuda(r.prior, r.p_moving);
+#endif
   const std::vector<at::Tensor> dyn_h0 = body_side.run([&] {
-    return std::vector<at::Tensor>{run_body(dynamic_, r.prior * r.p_moving), h0_(r.prior, false)};
+    return std::vector<at::Tensor>{
+        run_body(dynamic_, dyn_in.defined() ? dyn_in : r.prior * r.p_moving), h0_(r.prior, false)};
   });
-  at::Tensor sta = run_body(static_, r.prior * at::rsub(r.p_moving, 1));
+  at::Tensor sta = run_body(static_, sta_in.defined() ? sta_in : r.prior * at::rsub(r.p_moving, 1));
   body_side.join();
   const at::Tensor& dyn = dyn_h0[0];
   at::Tensor split = static_.proj ? (*static_.proj)(sta, false, dyn) : dyn + sta;
   at::Tensor z0 = mu_(split, false);  // (B, latent, h, w): Z0 = mu
-  // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads.
+  // B' = Bf + up4(latent_to_feature(Z0)), then the refined heads. (In session 32's H100 trace the
+  // heads' 3x3 conv was still resident when the rollout's cooperative launch became ready, which
+  // waited ~12 us for SMs. Forking the heads after the z terms' conv took 14.6 us off an H200
+  // replay, but nothing on top of the graph's priorities (cuda_graph.h), which give the rollout's
+  // chain the SMs first; forking them after the rollout gained nothing. So they fork here.)
   const at::Tensor y = heads_side.run([&] {
     at::Tensor up = at::upsample_nearest2d(to_feature_(z0, false), {hh, ww});
     return head2_(head1_(features + up, true), false);  // (B, 7 or 8, H, W) channels-last
@@ -242,6 +262,8 @@ std::vector<std::string> DSpG::describe() const {
                       : "2x2 corner conv of h_t at 1/4 resolution (CUDA: up to 20 maps per call; "
                         "CPU: per step) + priormotion::fsd_decode over those steps in one pass "
                         "(phase pick + base + ReLU + 1x1)")};
+  if (split_cuda_)
+    r.push_back("DSpG split: prior * P and prior * (1 - P) in one CUDA pass (engine/dspg_split.h)");
   if (side_streams_)
     r.push_back("DSpG side streams: the FSD base from the start, the dynamic body and h0 beside "
                 "the static body, the refined heads beside the rollout and the FSD decode");
