@@ -41,7 +41,10 @@
 // cudaGraphInstantiateFlagUseNodePriority (torch's instantiate() would run every node at the
 // launch stream's priority) and launches that executable itself. Scheduling only: the same
 // kernels on the same data, so the same bits. PriorMotion's replay on an H200 (session 32,
-// in-process A/B): 31.5 us faster (6 of 6 rounds); MotionNet unchanged (+0.1 us).
+// in-process A/B): 31.5 us faster (6 of 6 rounds); MotionNet unchanged (+0.1 us). A consequence
+// for hosts: such a graph's kernels run at their captured priorities whatever the priority of the
+// stream the caller replays it on, so a host that puts the engine on a low-priority stream to let
+// its own work go first should build the engine with $PRIORMOTION_GRAPH_PRIORITY=0.
 #pragma once
 
 #include <ATen/core/Tensor.h>
