@@ -13,6 +13,7 @@
 #include <cstdint>
 
 #include "common/check.h"
+#include "common/cuda_mma.cuh"
 #include "engine/dspg_split.h"
 
 namespace priormotion::engine {
@@ -20,23 +21,8 @@ namespace {
 
 constexpr int kVec = 8;  // channels a thread
 
-template <typename T>
-struct Cast;
-template <>
-struct Cast<float> {
-  static __device__ __forceinline__ float up(float v) { return v; }
-  static __device__ __forceinline__ float down(float v) { return v; }
-};
-template <>
-struct Cast<__half> {
-  static __device__ __forceinline__ float up(__half v) { return __half2float(v); }
-  static __device__ __forceinline__ __half down(float v) { return __float2half_rn(v); }
-};
-template <>
-struct Cast<__nv_bfloat16> {
-  static __device__ __forceinline__ float up(__nv_bfloat16 v) { return __bfloat162float(v); }
-  static __device__ __forceinline__ __nv_bfloat16 down(float v) { return __float2bfloat16_rn(v); }
-};
+using cuda_mma::from_float;
+using cuda_mma::to_float;
 
 // 8 elements of T as one aligned unit (16 bytes, 32 in float32).
 template <typename T>
@@ -48,21 +34,20 @@ template <typename T>
 __global__ void dspg_split_kernel(const T* __restrict__ prior, const T* __restrict__ p,
                                   T* __restrict__ dyn, T* __restrict__ sta, int64_t pixels,
                                   int64_t groups) {
-  using C = Cast<T>;
   const int64_t n = pixels * groups;
   for (int64_t i = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; i < n;
        i += static_cast<int64_t>(gridDim.x) * blockDim.x) {
     const int64_t pix = i / groups;
     const Pack<T> x = reinterpret_cast<const Pack<T>*>(prior)[i];
-    const float pm = C::up(p[pix]);
+    const float pm = to_float(p[pix]);
     // ATen's rsub(p, 1) = 1 + (-1) * p in float32, rounded to T; then the product is of T values.
-    const float ps = C::up(C::down(__fsub_rn(1.0f, pm)));
+    const float ps = to_float(from_float<T>(__fsub_rn(1.0f, pm)));
     Pack<T> d, s;
 #pragma unroll
     for (int k = 0; k < kVec; ++k) {
-      const float xv = C::up(x.v[k]);
-      d.v[k] = C::down(__fmul_rn(xv, pm));
-      s.v[k] = C::down(__fmul_rn(xv, ps));
+      const float xv = to_float(x.v[k]);
+      d.v[k] = from_float<T>(__fmul_rn(xv, pm));
+      s.v[k] = from_float<T>(__fmul_rn(xv, ps));
     }
     reinterpret_cast<Pack<T>*>(dyn)[i] = d;
     reinterpret_cast<Pack<T>*>(sta)[i] = s;
