@@ -724,3 +724,19 @@ def test_cuda_scheduling_switches_change_no_bit(path, precision, monkeypatch):
             assert_frames_repeat(eng, bev, want, "cuda", runs=2)
         assert gone not in "\n".join(eng.report()), (var, value)
         monkeypatch.delenv(var)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp32", "fp16", "bf16"])
+def test_cuda_pooled_token_pass_changes_no_bit(path, precision, monkeypatch):
+    """The global branch's token pass pooling M0's 4 x 4 windows itself (the default) against ATen's
+    avg_pool2d and the permuted copy before the same pass ($PRIORMOTION_TSA_POOL_ATEN=1): ATen's
+    pooled values, so the graph-captured batch-2 frames are the same bit for bit; the report
+    names the route."""
+    bev = _bev(2, seed=43)
+    (aten, rep_aten), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                        "PRIORMOTION_TSA_POOL_ATEN", v) for v in "10")
+    said = "M0's 4 x 4 pool in the same pass"
+    assert said in rep and said not in rep_aten
+    for a, b in zip(aten, ours):
+        assert torch.equal(a, b), (a.double() - b.double()).abs().max()

@@ -176,3 +176,55 @@ def test_cuda_pass_repeats_and_refuses_bad_inputs():
                 (torch.zeros(5, 5, 2, device="cuda", dtype=torch.float64), wt, bf, nw, nb)]:
         with pytest.raises(RuntimeError, match="motion_tokens_ln_cuda"):
             _C()._engine_motion_tokens_ln_cuda(*bad, 1e-5)
+
+
+def _m0(b, t, h, w, dtype, cells_last, seed):
+    """A motion map M0 (B, T, 2, H, W) in dtype with values spread over many binades (the pooled
+    sums then round differently in other orders); cells-last as the CUDA engine writes it."""
+    g = torch.Generator().manual_seed(seed)
+    m = torch.randn(b, t, 2, h, w, generator=g) * torch.exp2(torch.randint(-12, 6, (b, t, 2, h, w), generator=g))
+    m = m.to(dtype)
+    if cells_last:
+        m = m.permute(0, 3, 4, 1, 2).contiguous().permute(0, 3, 4, 1, 2)
+    return m.cuda()
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("b,t,h,w,down", [(1, 20, 64, 64, 4), (2, 5, 16, 48, 4), (1, 3, 8, 8, 2),
+                                          (3, 1, 4, 4, 4), (1, 4, 6, 9, 3), (0, 5, 8, 8, 4)])
+@pytest.mark.parametrize("cells_last", [True, False])
+def test_cuda_pooled_tokens_equal_the_pass_over_atens_pool(dtype, b, t, h, w, down, cells_last):
+    """motion_tokens_ln_pooled_cuda pools M0 itself: its outputs equal motion_tokens_ln_cuda's
+    over ATen's avg_pool2d of the same M0 (the engine's other route) bit for bit, for M0
+    cells-last (the CUDA engine's) and contiguous, odd windows and grids included."""
+    m0 = _m0(b, t, h, w, dtype, cells_last, seed=b + t + h + down)
+    _, weight, bias = _case(1, t, 64, seed=t)
+    g = torch.Generator().manual_seed(7)
+    nw, nb = (torch.rand(64, generator=g) + 0.5).cuda(), torch.randn(64, generator=g).cuda()
+    wt = weight.to(dtype).float().t().contiguous().cuda()
+    bf = bias.to(dtype).float().cuda()
+    x, ln = _C()._engine_motion_tokens_ln_pooled_cuda(m0, down, wt, bf, nw, nb, 1e-5)
+    n = b * (h // down) * (w // down)
+    assert x.shape == ln.shape == (n * t, 64) and x.dtype == ln.dtype == dtype
+    if n == 0:
+        return
+    pooled = F.avg_pool2d(m0.reshape(b, 2 * t, h, w), down)
+    seq = pooled.permute(0, 2, 3, 1).reshape(n, t, 2)
+    x_ref, ln_ref = _C()._engine_motion_tokens_ln_cuda(seq, wt, bf, nw, nb, 1e-5)
+    assert torch.equal(x, x_ref) and torch.equal(ln, ln_ref)
+
+
+@pytest.mark.cuda
+def test_cuda_pooled_pass_refuses_bad_inputs():
+    """Wrong ranks, a window that does not divide the grid, parameters of the wrong shape or
+    device raise naming motion_tokens_ln_pooled_cuda."""
+    m0 = _m0(1, 5, 8, 8, torch.float16, True, seed=1)
+    _, weight, bias = _case(1, 5, 64, seed=5)
+    wt, bf = weight.float().t().contiguous().cuda(), bias.float().cuda()
+    nw, nb = torch.ones(64, device="cuda"), torch.zeros(64, device="cuda")
+    for bad in [(m0[:, :, :1], 4, wt, bf, nw, nb), (m0, 3, wt, bf, nw, nb), (m0, 0, wt, bf, nw, nb),
+                (m0, 4, wt, bf[:2], nw, nb), (m0, 4, wt, bf, nw.cpu(), nb), (m0.cpu(), 4, wt, bf, nw, nb),
+                (m0.double(), 4, wt, bf, nw, nb), (m0[0], 4, wt, bf, nw, nb)]:
+        with pytest.raises(RuntimeError, match="motion_tokens_ln_pooled_cuda"):
+            _C()._engine_motion_tokens_ln_pooled_cuda(*bad, 1e-5)

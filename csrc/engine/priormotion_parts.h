@@ -114,6 +114,7 @@ class RVpE {
   // (engine/tsa_tokens.h: motion_tokens_ln_cuda) with these float32 copies of the parameters;
   // otherwise ATen's linear + add and layer_norm_rows.
   bool tsa_cuda_ = false;
+  bool tsa_pooled_ = false;  // ... pooling M0 itself (motion_tokens_ln_pooled_cuda), else ATen pools first
   at::Tensor tok_weight_t_f_, tok_bias_f_, tsa_ln1_w_f_, tsa_ln1_b_f_;
   // A low-precision CPU engine without the one-pass kernel: the tokens as float32 math (the
   // copies above) rounded once, as that pass does (ATen's CPU bf16 GEMM took a scalar path on

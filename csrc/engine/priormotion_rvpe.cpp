@@ -155,6 +155,7 @@ RVpE::RVpE(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
 #if PRIORMOTION_WITH_CUDA
   tsa_cuda_ = !env_is("PRIORMOTION_TSA_ATEN", "1") && cuda_built() &&
               tsa_tokens_cuda_supported(t.device, t.dtype, d);
+  tsa_pooled_ = tsa_cuda_ && !env_is("PRIORMOTION_TSA_POOL_ATEN", "1");
 #endif
   if (tsa_cuda_ || tokens_in_float32()) {  // the dtype-rounded parameters, as the CPU pass reads them
     tok_weight_t_f_ = tok_weight_.to(at::kFloat).t().contiguous();
@@ -361,16 +362,25 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   });
 
   // Global branch: TSA over each cell's Tf motion tokens, mean over time.
-  at::Tensor pooled = at::avg_pool2d(m0.reshape({b, tf * 2, hh, ww}), {kDown, kDown});
-  // (B, Tf * 2, h, w) -> (B*h*w, Tf, 2): a view where pooled is channels-last (CUDA M0 cells-last).
-  at::Tensor seq = pooled.permute({0, 2, 3, 1}).reshape({n, tf, 2});
-  // One 2-D product: at B = 1 `seq` is a permuted view, on which a 3-D at::linear runs one small
-  // bmm per cell (4096 of them).
-  // CPU: one pass (engine/tsa_tokens.h), float32 math rounded once.
-  // CUDA: the tokens and TSA's first LayerNorm in one pass (engine/tsa_tokens.h).
+  // CUDA: the tokens and TSA's first LayerNorm in one pass (engine/tsa_tokens.h), by default
+  // pooling M0's 4 x 4 windows itself (ATen's pool's bits; $PRIORMOTION_TSA_POOL_ATEN=1 pools
+  // with ATen first). CPU: one pass, float32 math rounded once.
   at::Tensor x2, x2_norm;
 #if PRIORMOTION_WITH_CUDA
-  if (tsa_cuda_)
+  if (tsa_cuda_ && tsa_pooled_)
+    std::tie(x2, x2_norm) = motion_tokens_ln_pooled_cuda(m0, kDown, tok_weight_t_f_, tok_bias_f_,
+                                                         tsa_ln1_w_f_, tsa_ln1_b_f_, 1e-5);
+#endif
+  // (B, Tf * 2, h, w) -> (B*h*w, Tf, 2): a view where pooled is channels-last (CUDA M0 cells-last).
+  // One 2-D product: at B = 1 `seq` is a permuted view, on which a 3-D at::linear runs one small
+  // bmm per cell (4096 of them).
+  at::Tensor seq;
+  if (!x2.defined())
+    seq = at::avg_pool2d(m0.reshape({b, tf * 2, hh, ww}), {kDown, kDown})
+              .permute({0, 2, 3, 1})
+              .reshape({n, tf, 2});
+#if PRIORMOTION_WITH_CUDA
+  if (tsa_cuda_ && !x2.defined())
     std::tie(x2, x2_norm) = motion_tokens_ln_cuda(seq, tok_weight_t_f_, tok_bias_f_, tsa_ln1_w_f_,
                                                   tsa_ln1_b_f_, 1e-5, dt);
 #endif
@@ -444,8 +454,9 @@ std::vector<std::string> RVpE::describe() const {
                          : "at::cumsum (float64 accumulation on the CPU) + cast") +
               "; motion tokens and TSA mean over time: " +
               (tsa_fused_ ? "one vector pass each (engine/tsa_tokens.h: AVX-512 or AVX2)"
-               : tsa_cuda_ ? "tokens + TSA's first LayerNorm in one CUDA pass "
-                             "(engine/tsa_tokens_cuda.cu), at::mean"
+               : tsa_cuda_ ? std::string("tokens + TSA's first LayerNorm in one CUDA pass "
+                                         "(engine/tsa_tokens_cuda.cu") +
+                                 (tsa_pooled_ ? ", M0's 4 x 4 pool in the same pass" : "") + "), at::mean"
                : tokens_in_float32() ? "at::linear + add in float32, rounded once, at::mean"
                    : "at::linear + add, at::mean"));
   r.push_back("RVpE attention cores: priormotion::window_attention_tsa / _ssa (shifted windows, "

@@ -37,4 +37,16 @@ std::pair<at::Tensor, at::Tensor> motion_tokens_ln_cuda(const at::Tensor& seq, c
                                                         const at::Tensor& norm_bias, double eps,
                                                         at::ScalarType dtype);
 
+// The same pass with its two inputs a row pooled from M0 on the fly, as the engine's global
+// branch feeds it: m0 (B, T, 2, H, W) any strides, in the engine dtype; the rows are
+// avg_pool2d(m0.reshape(B, 2T, H, W), down).permute(0, 2, 3, 1).reshape(B * H/down * W/down, T, 2)'s,
+// each pooled value ATen's (the float32 sum of the window in row-major order / down^2, rounded to
+// the dtype), so the outputs equal motion_tokens_ln_cuda's over ATen's pooled map bit for bit
+// without the map (on an H100, session 32: a copy of M0 18.7 us, the pool 6.5 and a copy of the
+// permuted map 8.2 on the global branch's chain). -> (x (N*T, D), LN(x) (N*T, D)) in m0's dtype.
+std::pair<at::Tensor, at::Tensor> motion_tokens_ln_pooled_cuda(const at::Tensor& m0, int64_t down,
+                                                               const at::Tensor& weight_t, const at::Tensor& bias,
+                                                               const at::Tensor& norm_weight,
+                                                               const at::Tensor& norm_bias, double eps);
+
 }  // namespace priormotion::engine

@@ -38,6 +38,10 @@ void bind_engine_passes(pybind11::module_& m) {
         pybind11::arg("seq"), pybind11::arg("weight_t"), pybind11::arg("bias"), pybind11::arg("norm_weight"),
         pybind11::arg("norm_bias"), pybind11::arg("eps"),
         "engine/tsa_tokens.h: motion_tokens_ln_cuda in seq's dtype (a test hook).");
+  m.def("_engine_motion_tokens_ln_pooled_cuda", &motion_tokens_ln_pooled_cuda, pybind11::arg("m0"),
+        pybind11::arg("down"), pybind11::arg("weight_t"), pybind11::arg("bias"),
+        pybind11::arg("norm_weight"), pybind11::arg("norm_bias"), pybind11::arg("eps"),
+        "engine/tsa_tokens.h: motion_tokens_ln_pooled_cuda in m0's dtype (a test hook).");
   m.def("_engine_cumulative_motion_cuda",
         [](const at::Tensor& inc, const at::Tensor& dtype_like, bool m0_cells_last) {
           return cumulative_motion_cuda(inc, dtype_like.scalar_type(), m0_cells_last);
