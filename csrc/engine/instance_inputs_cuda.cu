@@ -4,8 +4,8 @@
 // kernels on the vector branch's chain: the cells' rows and columns (floor_divide, remainder,
 // arange, adds), two gathers, two means, the centres (a cast, three scalar ops, a stack, a
 // division), the moved positions and a cat: ~45 us of launches and gaps on an H200 (session 29).
-// One thread per (sample, instance, step) writes its LSTM input row; the float32 operations are
-// ATen's, in its order: centre = (((float)row + 0.5f) - H / 2) * cell, positions and displacements
+// One warp per (sample, instance, step) writes its LSTM input row, a lane a column; the float32
+// operations are ATen's, in its order: centre = (((float)row + 0.5f) - H / 2) * cell, positions and displacements
 // divided by scale as ATen's CUDA division by a scalar does it (x * (1 / scale), the reciprocal in
 // float32); means as ATen's CUDA mean: the cells summed in its order (aten_sum), times 1 / nc.
 #include <ATen/ops/empty.h>
@@ -50,41 +50,53 @@ __device__ __forceinline__ float aten_sum(float (&v)[kMaxCells], int n) {
   return v[0];
 }
 
+// One warp a (sample, instance, step) row, a lane an output column (columns past 32 loop): each
+// lane reads only the cells its column needs (at most blk^2 loads), so the row's 28 dependent loads
+// and index divisions are not one thread's chain. (Session 29's kernel gave each row one thread:
+// 1,280 rows on 10 blocks, 21-35 us in the H100 and H200 frames of session 32.) The same float32
+// operations per output as before (and as ATen's route), so the same bits.
 __global__ void instance_inputs_kernel(const float* __restrict__ m0f, const float* __restrict__ probs,
                                        const int64_t* __restrict__ index, float* __restrict__ out,
                                        Params p) {
   const int64_t rows = p.B * p.N * p.T, nc = p.blk * p.blk, width = 2 * nc + p.ncls + 2;
-  for (int64_t r = blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x; r < rows;
-       r += static_cast<int64_t>(gridDim.x) * blockDim.x) {
+  const int lane = threadIdx.x & 31;
+  const int64_t warps = static_cast<int64_t>(gridDim.x) * (blockDim.x / 32);
+  for (int64_t r = (blockIdx.x * static_cast<int64_t>(blockDim.x) + threadIdx.x) / 32; r < rows; r += warps) {
     const int64_t t = r % p.T, bn = r / p.T, n = bn % p.N, b = bn / p.N;
     const int64_t idx = index[b * p.i_sb + n * p.i_sn];
     const int64_t r0 = idx / p.w_low * p.down + p.off, c0 = idx % p.w_low * p.down + p.off;
+    const float* mt = m0f + b * p.m_sb + t * p.m_st;
     float* o = out + r * width;
-    // __f*_rn: no FMA contraction; ATen rounds the two scaled terms before adding them.
-    float vx[kMaxCells], vy[kMaxCells];
-    for (int64_t k = 0; k < nc; ++k) {
-      const int64_t y = r0 + k / p.blk, x = c0 + k % p.blk;
-      const float* mp = m0f + b * p.m_sb + t * p.m_st + y * p.m_sy + x * p.m_sx;
-      const float dx = mp[0], dy = mp[p.m_sc];
-      // (ATen: centre = (rows.float() + 0.5 - H / 2) * cell / scale; moved = centre + disp / scale)
-      const float cx = __fmul_rn(__fsub_rn(__fadd_rn(static_cast<float>(y), 0.5f), p.half_h), p.cell);
-      const float cy = __fmul_rn(__fsub_rn(__fadd_rn(static_cast<float>(x), 0.5f), p.half_w), p.cell);
-      o[2 * k] = __fadd_rn(__fmul_rn(cx, p.inv_scale), __fmul_rn(dx, p.inv_scale));
-      o[2 * k + 1] = __fadd_rn(__fmul_rn(cy, p.inv_scale), __fmul_rn(dy, p.inv_scale));
-      vx[k] = dx;
-      vy[k] = dy;
-    }
     const int cells = static_cast<int>(nc);
-    for (int64_t c = 0; c < p.ncls; ++c) {
-      float v[kMaxCells];
-      for (int64_t k = 0; k < nc; ++k) {
+    for (int64_t col = lane; col < width; col += 32) {
+      if (col < 2 * nc) {  // cell k's position along x (col even: rows) or y (col odd: columns)
+        const int64_t k = col / 2, comp = col % 2;
         const int64_t y = r0 + k / p.blk, x = c0 + k % p.blk;
-        v[k] = probs[b * p.p_sb + c * p.p_sc + y * p.p_sy + x * p.p_sx];
+        const float d = mt[comp * p.m_sc + y * p.m_sy + x * p.m_sx];
+        // (ATen: centre = (rows.float() + 0.5 - H / 2) * cell / scale; moved = centre + disp / scale)
+        // __f*_rn: no FMA contraction; ATen rounds the two scaled terms before adding them.
+        const float centre = comp == 0
+            ? __fmul_rn(__fsub_rn(__fadd_rn(static_cast<float>(y), 0.5f), p.half_h), p.cell)
+            : __fmul_rn(__fsub_rn(__fadd_rn(static_cast<float>(x), 0.5f), p.half_w), p.cell);
+        o[col] = __fadd_rn(__fmul_rn(centre, p.inv_scale), __fmul_rn(d, p.inv_scale));
+        continue;
       }
-      o[2 * nc + c] = __fmul_rn(aten_sum(v, cells), p.inv_nc);
+      float v[kMaxCells];
+      if (col < 2 * nc + p.ncls) {  // the cells' mean probability of class c
+        const int64_t c = col - 2 * nc;
+        for (int64_t k = 0; k < nc; ++k) {
+          const int64_t y = r0 + k / p.blk, x = c0 + k % p.blk;
+          v[k] = probs[b * p.p_sb + c * p.p_sc + y * p.p_sy + x * p.p_sx];
+        }
+      } else {  // the cells' mean displacement along x, then y
+        const int64_t comp = col - 2 * nc - p.ncls;
+        for (int64_t k = 0; k < nc; ++k) {
+          const int64_t y = r0 + k / p.blk, x = c0 + k % p.blk;
+          v[k] = mt[comp * p.m_sc + y * p.m_sy + x * p.m_sx];
+        }
+      }
+      o[col] = __fmul_rn(aten_sum(v, cells), p.inv_nc);
     }
-    o[2 * nc + p.ncls] = __fmul_rn(aten_sum(vx, cells), p.inv_nc);
-    o[2 * nc + p.ncls + 1] = __fmul_rn(aten_sum(vy, cells), p.inv_nc);
   }
 }
 
@@ -122,8 +134,8 @@ at::Tensor instance_inputs_cuda(const at::Tensor& m0f, const at::Tensor& probs,
            static_cast<float>(H / 2.0), static_cast<float>(W / 2.0), static_cast<float>(cell),
            1.0f / static_cast<float>(scale), 1.0f / static_cast<float>(nc)};
   const int64_t rows = B * N * T;
-  constexpr int kThreads = 128;
-  const int blocks = static_cast<int>(std::min<int64_t>((rows + kThreads - 1) / kThreads, 4096));
+  constexpr int kThreads = 128, kRowsABlock = kThreads / 32;  // a warp a row
+  const int blocks = static_cast<int>(std::min<int64_t>((rows + kRowsABlock - 1) / kRowsABlock, 8192));
   instance_inputs_kernel<<<blocks, kThreads, 0, c10::cuda::getCurrentCUDAStream()>>>(
       m0f.const_data_ptr<float>(), probs.const_data_ptr<float>(), index.const_data_ptr<int64_t>(),
       out.mutable_data_ptr<float>(), p);
