@@ -53,20 +53,25 @@ def test_matches_float64(device, n, t, i, h):
 
 
 @pytest.mark.cuda
-@pytest.mark.parametrize("n", [64, 1024])
-def test_cuda_tuned_route_changes_no_bit(n, monkeypatch):
+@pytest.mark.parametrize("n, t", [(64, 20), (1024, 20), (64, 64)])
+def test_cuda_tuned_route_changes_no_bit(n, t, monkeypatch):
     """The tuned route (the default since session 32): x prefetched a step ahead, and one row a
     block for few rows (PriorMotion's 64 instances at batch 1: 64 blocks instead of 16; 1,024 rows
-    keep four a block on any GPU of <= 512 SMs). The same operations in the same order, so the
-    same bits as session 19's fixed four-row kernel (PRIORMOTION_LSTM_ROWS=4); and within the
-    float64 bound."""
-    args = _case(n, 20, 15, 64, seed=5)
+    keep four a block on any GPU of <= 512 SMs); with one row a block the input products of all
+    steps first, where they fit in 48 KB of shared memory (T = 20; T = 64 does not: the per-step
+    form), PRIORMOTION_LSTM_PRE=0 keeping the per-step form. The same operations in the same
+    order, so the same bits as session 19's fixed four-row kernel (PRIORMOTION_LSTM_ROWS=4); and
+    within the float64 bound."""
+    args = _case(n, t, 15, 64, seed=5)
     x, *w = (a.float().cuda() for a in args)
     monkeypatch.setenv("PRIORMOTION_LSTM_ROWS", "4")
     fixed = lstm_final_state(x, *w, backend="native")
     monkeypatch.delenv("PRIORMOTION_LSTM_ROWS")
     tuned = lstm_final_state(x, *w, backend="native")
+    monkeypatch.setenv("PRIORMOTION_LSTM_PRE", "0")
+    per_step = lstm_final_state(x, *w, backend="native")
     assert all(torch.equal(a, b) for a, b in zip(fixed, tuned))
+    assert all(torch.equal(a, b) for a, b in zip(fixed, per_step))
     _check("cuda", args)
 
 

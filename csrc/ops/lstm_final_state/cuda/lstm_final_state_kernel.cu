@@ -17,7 +17,10 @@
 // R = 1 (one block a row, a quarter of the instructions a step) where the rows fit 2 blocks an SM,
 // and x_{t+1} is loaded into registers during step t, so no step waits on global memory: 29
 // against 50 us in PriorMotion's H200 frame (session 29), and 16 us off its replay with the
-// graph's priorities (session 32). Neither changes an operation or its order: the same bits.
+// graph's priorities (session 32). With one row a block, the input products of all T steps are
+// computed first (lstm_final_state_row_kernel, where they fit in 48 KB of shared memory;
+// PRIORMOTION_LSTM_PRE=0 keeps them in each step), so a step's chain is the H-term product alone.
+// None of these changes an operation or its order: the same bits.
 //
 // Shapes outside the instantiations (H not in {16, 32, 64}, or W_ih^T over 48 KB of shared
 // memory) take the composite path: the input product of all steps as one GEMM, then per step the
@@ -48,6 +51,15 @@ constexpr int kXPerThread = 4;            // x_t elements a thread prefetches: R
 constexpr int kMaxSmemBytes = 48 * 1024;  // W_ih^T + the per-step staging, without the opt-in
 
 __device__ __forceinline__ float sigmoid_f(float v) { return 1.0f / (1.0f + expf(-v)); }
+
+// The gate math of one hidden unit from its four pre-activations (i, f, g, o): updates c, returns
+// h. Explicit roundings (no contraction left to the compiler), so that every kernel here computes
+// the same bits from the same gates.
+__device__ __forceinline__ float lstm_cell(float gi, float gf, float gg, float go, float& c) {
+  const float ig = sigmoid_f(gi), fg = sigmoid_f(gf), g = tanhf(gg), og = sigmoid_f(go);
+  c = __fmaf_rn(fg, c, __fmul_rn(ig, g));
+  return __fmul_rn(og, tanhf(c));
+}
 
 // Shared memory: wih_t [I][4H] (thread j reads column j: consecutive threads, consecutive words),
 // h [kRows][H], x [kRows][I], gates [kRows][4H].
@@ -131,10 +143,7 @@ __global__ void __launch_bounds__(4 * H)
     __syncthreads();  // every gate of the step written; h_{t-1} no longer read
     if (ur < kRows) {  // kRows * H <= G: threads past it idle here (none for kRows = 4)
       const float* g = gs + ur * G;
-      const float ig = sigmoid_f(g[uu]), fg = sigmoid_f(g[H + uu]);
-      const float gg = tanhf(g[2 * H + uu]), og = sigmoid_f(g[3 * H + uu]);
-      c = fg * c + ig * gg;
-      hs[ur * H + uu] = og * tanhf(c);
+      hs[ur * H + uu] = lstm_cell(g[uu], g[H + uu], g[2 * H + uu], g[3 * H + uu], c);
     }
   }
   if (ur < kRows && ur < rows) {
@@ -142,6 +151,71 @@ __global__ void __launch_bounds__(4 * H)
     h_out[o] = hs[ur * H + uu];  // this thread wrote it: no barrier needed
     c_out[o] = c;
   }
+}
+
+// One row a block with the input products of all T steps first: thread j computes
+// xg[t][j] = bias + x_t . W_ih[j] (the same fmaf chain, in k order, that the kernel above runs at
+// the start of each step) for every t in a prologue, where the T chains are independent, so each
+// step of the recurrence is only the H-term product with h_{t-1}, the gates and the cell update.
+// The same operations in the same order as lstm_final_state_kernel: the same bits. Shared memory:
+// wih_t [I][4H], the row's x [T][I], xg [T][4H], h [H], gates [4H].
+template <int H>
+__global__ void __launch_bounds__(4 * H)
+    lstm_final_state_row_kernel(const float* __restrict__ x, const float* __restrict__ w_ih,
+                                const float* __restrict__ w_hh, const float* __restrict__ b_ih,
+                                const float* __restrict__ b_hh, float* __restrict__ h_out,
+                                float* __restrict__ c_out, int t_steps, int in) {
+  constexpr int G = 4 * H;
+  extern __shared__ float smem[];
+  float* wih_t = smem;                  // in * G
+  float* xs = wih_t + in * G;           // t_steps * in
+  float* xg = xs + t_steps * in;        // t_steps * G
+  float* hs = xg + t_steps * G;         // H
+  float* gs = hs + H;                   // G
+  const int j = threadIdx.x;            // gate column
+  const int64_t row = blockIdx.x;
+  float w[H];
+#pragma unroll
+  for (int k = 0; k < H; ++k) w[k] = w_hh[static_cast<int64_t>(j) * H + k];
+  const float bias = static_cast<float>(static_cast<double>(b_ih[j]) + static_cast<double>(b_hh[j]));
+  for (int e = j; e < in * G; e += G) {  // transpose W_ih (G, in) into wih_t (in, G)
+    const int k = e / G, col = e % G;
+    wih_t[e] = w_ih[static_cast<int64_t>(col) * in + k];
+  }
+  const float* xr = x + row * t_steps * in;
+  for (int e = j; e < t_steps * in; e += G) xs[e] = xr[e];
+  if (j < H) hs[j] = 0.0f;
+  __syncthreads();
+  for (int s = 0; s < t_steps; ++s) {  // independent chains: no step waits on another here
+    float acc = bias;
+    for (int k = 0; k < in; ++k) acc = fmaf(xs[s * in + k], wih_t[k * G + j], acc);
+    xg[s * G + j] = acc;  // read back by thread j only
+  }
+  const int uu = j;  // threads j < H own c[j] and h[j]
+  float c = 0.0f;
+  for (int s = 0; s < t_steps; ++s) {
+    float acc = xg[s * G + j];
+#pragma unroll
+    for (int k = 0; k < H; k += 4) {
+      const float4 hv = *reinterpret_cast<const float4*>(hs + k);
+      acc = fmaf(hv.x, w[k], acc);
+      acc = fmaf(hv.y, w[k + 1], acc);
+      acc = fmaf(hv.z, w[k + 2], acc);
+      acc = fmaf(hv.w, w[k + 3], acc);
+    }
+    gs[j] = acc;
+    __syncthreads();  // every gate of the step written; h_{t-1} no longer read
+    if (uu < H) hs[uu] = lstm_cell(gs[uu], gs[H + uu], gs[2 * H + uu], gs[3 * H + uu], c);
+    __syncthreads();  // h_t visible; the gates consumed before the next step rewrites them
+  }
+  if (uu < H) {
+    h_out[row * H + uu] = hs[uu];
+    c_out[row * H + uu] = c;
+  }
+}
+
+size_t row_smem_bytes(int64_t H, int64_t in, int64_t t) {
+  return static_cast<size_t>(in * 4 * H + t * in + t * 4 * H + H + 4 * H) * sizeof(float);
 }
 
 size_t smem_bytes(int64_t H, int64_t in, int64_t rows) {
@@ -158,6 +232,10 @@ bool fused_supported(int64_t H, int64_t in) {
 bool tuned_route(int64_t H, int64_t in) {
   const char* v = std::getenv("PRIORMOTION_LSTM_ROWS");
   return !(v != nullptr && std::strcmp(v, "4") == 0) && kMaxRows * in <= kXPerThread * 4 * H;
+}
+bool pre_route_off() {
+  const char* v = std::getenv("PRIORMOTION_LSTM_PRE");
+  return v != nullptr && std::strcmp(v, "0") == 0;
 }
 int rows_per_block(int64_t n, bool tuned) {
   const int sms = at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
@@ -203,7 +281,10 @@ std::tuple<at::Tensor, at::Tensor> lstm_final_state_cuda(const at::Tensor& x_in,
   const bool tuned = tuned_route(H, in);
   const int rows = rows_per_block(n, tuned);
   const int blocks = static_cast<int>((n + rows - 1) / rows);
-  const size_t smem = smem_bytes(H, in, rows);
+  // One row a block: the input products first where they fit (PRIORMOTION_LSTM_PRE=0: the
+  // per-step form, for measurements).
+  const bool pre = rows == 1 && row_smem_bytes(H, in, t) <= kMaxSmemBytes && !pre_route_off();
+  const size_t smem = pre ? row_smem_bytes(H, in, t) : smem_bytes(H, in, rows);
   auto stream = c10::cuda::getCurrentCUDAStream();
   const auto launch = [&](auto h_tag) {
     constexpr int Hc = decltype(h_tag)::value;
@@ -215,7 +296,13 @@ std::tuple<at::Tensor, at::Tensor> lstm_final_state_cuda(const at::Tensor& x_in,
           static_cast<int>(in));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     };
-    if (!tuned)
+    if (pre) {
+      lstm_final_state_row_kernel<Hc><<<blocks, 4 * Hc, smem, stream>>>(
+          x.const_data_ptr<float>(), w_ih.const_data_ptr<float>(), w_hh.const_data_ptr<float>(),
+          b_ih.const_data_ptr<float>(), b_hh.const_data_ptr<float>(), h.mutable_data_ptr<float>(),
+          c.mutable_data_ptr<float>(), static_cast<int>(t), static_cast<int>(in));
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    } else if (!tuned)
       go(lstm_final_state_kernel<Hc, kMaxRows, false>);
     else if (rows == 1)
       go(lstm_final_state_kernel<Hc, 1, true>);
