@@ -740,3 +740,28 @@ def test_cuda_pooled_token_pass_changes_no_bit(path, precision, monkeypatch):
     assert said in rep and said not in rep_aten
     for a, b in zip(aten, ours):
         assert torch.equal(a, b), (a.double() - b.double()).abs().max()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_static_body_padding_is_the_same_function(model, path, device, monkeypatch):
+    """$PRIORMOTION_DSPG_STATIC_PAD=128: DSpG's 96-channel static body carried at 128 channels, the
+    extra ones zero (zero weights and biases, read by the projection with zero weights). The same
+    function: fp32 frames agree with the unpadded engine's to round-off (the libraries may sum in
+    another order) and with the float64 reference within the table; the report says so. A width
+    below the checkpoint's is ignored."""
+    bev = _bev(2, seed=45)
+    ref = _reference(model, bev)
+    monkeypatch.delenv("PRIORMOTION_DSPG_STATIC_PAD", raising=False)
+    plain = _engine(path, "fp32", device)
+    monkeypatch.setenv("PRIORMOTION_DSPG_STATIC_PAD", "128")
+    padded = _engine(path, "fp32", device)
+    monkeypatch.setenv("PRIORMOTION_DSPG_STATIC_PAD", "64")
+    narrow = _engine(path, "fp32", device)
+    said = "DSpG static body carried at 128 channels (96 of the checkpoint, the rest zero)"
+    assert said in "\n".join(padded.report())
+    assert "static body carried" not in "\n".join(plain.report()) + "\n".join(narrow.report())
+    with torch.inference_mode():
+        fp, fq = plain.run_frame(bev), padded.run_frame(bev)
+    for x, y in zip(fp[2:], fq[2:]):
+        assert (x.cpu() - y.cpu()).abs().max() <= 1e-5 * max(1.0, x.abs().max().item())
+    _check_frame([t.cpu() for t in fq], ref, (FP32_ATOL,) * 3, exact_mask=False)

@@ -40,18 +40,38 @@ int64_t corner_maps(bool cuda) {
 }
 }
 
+namespace {
+// (weight, bias) with zero output channels up to `outs` and zero input channels up to `ins`.
+std::pair<at::Tensor, at::Tensor> zero_padded(std::pair<at::Tensor, at::Tensor> wb, int64_t outs,
+                                              int64_t ins) {
+  const at::Tensor& w = wb.first;
+  if (w.size(0) == outs && w.size(1) == ins) return wb;
+  at::Tensor pw = at::zeros({outs, ins, w.size(2), w.size(3)}, w.options());
+  pw.slice(0, 0, w.size(0)).slice(1, 0, w.size(1)).copy_(w);
+  at::Tensor pb = at::zeros({outs}, wb.second.options());
+  pb.slice(0, 0, wb.second.size(0)).copy_(wb.second);
+  return {pw, pb};
+}
+}  // namespace
+
+// `padded` >= width: the body carried at that many channels, the extra ones zero (zero weights
+// and biases: ReLU(0) and the residual adds keep them exactly zero, and the projection reads them
+// with zero weights), for convolution libraries that run some widths much slower than others.
 DSpG::Branch DSpG::branch(Weights& w, const std::string& p, int64_t in, int64_t width,
-                          int64_t blocks, int64_t out) {
+                          int64_t blocks, int64_t out, int64_t padded) {
   auto conv = [this](std::pair<at::Tensor, at::Tensor> wb, int64_t pad) {
     return PackedConv(wb.first, wb.second, {1, 1}, {pad, pad}, t_.dtype, t_.device, t_.tf32);
   };
-  Branch b{conv(w.fold(p + ".stem.0", p + ".stem.1", {width, in, 3, 3}), 1), {}, std::nullopt};
+  Branch b{conv(zero_padded(w.fold(p + ".stem.0", p + ".stem.1", {width, in, 3, 3}), padded, in), 1),
+           {}, std::nullopt};
   for (int64_t i = 0; i < blocks; ++i) {
     const std::string q = p + ".blocks." + std::to_string(i);
-    b.blocks.emplace_back(conv(w.fold(q + ".conv1", q + ".bn1", {width, width, 3, 3}), 1),
-                          conv(w.fold(q + ".conv2", q + ".bn2", {width, width, 3, 3}), 1));
+    b.blocks.emplace_back(
+        conv(zero_padded(w.fold(q + ".conv1", q + ".bn1", {width, width, 3, 3}), padded, padded), 1),
+        conv(zero_padded(w.fold(q + ".conv2", q + ".bn2", {width, width, 3, 3}), padded, padded), 1));
   }
-  if (out != width) b.proj = conv(w.fold(p + ".proj", "", {out, width, 1, 1}), 0);
+  if (out != width)
+    b.proj = conv(zero_padded(w.fold(p + ".proj", "", {out, width, 1, 1}), out, padded), 0);
   return b;
 }
 
@@ -63,8 +83,18 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
     return PackedConv(wt, bias, {1, 1}, {pad, pad}, t.dtype, t.device, t.tf32);
   };
   const std::string p = "dspg.";
-  dynamic_ = branch(w, p + "dynamic_branch", pc, dyn, cfg.dynamic_blocks, dyn);
-  static_ = branch(w, p + "static_branch", pc, cfg.static_channels, cfg.static_blocks, dyn);
+  dynamic_ = branch(w, p + "dynamic_branch", pc, dyn, cfg.dynamic_blocks, dyn, dyn);
+  // $PRIORMOTION_DSPG_STATIC_PAD=N (read at construction, N >= the static width; a measurement
+  // switch): the static body carried at N channels, the extra ones zero. cuDNN runs the design's
+  // 96-channel 3x3 convs at 64 x 64 as sm80 kernels at 22-29 us each (H100, session 32), where the
+  // dynamic body's 192-channel ones take 14 us for twice the FLOPs.
+  // (Only where the static body has its projection: without one it is added to the dynamic
+  // output as it is, at the dynamic width.)
+  static_width_ = cfg.static_channels;
+  if (const char* v = std::getenv("PRIORMOTION_DSPG_STATIC_PAD"); v && cfg.static_channels != dyn)
+    static_width_ = std::max<int64_t>(static_width_, std::atoll(v));
+  static_ = branch(w, p + "static_branch", pc, cfg.static_channels, cfg.static_blocks, dyn,
+                   static_width_);
   // latent_head (no hidden layers): the 1x1 conv's first `latent` rows are mu; log_sigma is unused.
   auto [mw, mb] = w.fold(p + "latent_head.out", "", {2 * lat, dyn, 1, 1});
   mu_ = conv(mw.slice(0, 0, lat), mb.slice(0, 0, lat), 0);
@@ -264,6 +294,9 @@ std::vector<std::string> DSpG::describe() const {
                         "(phase pick + base + ReLU + 1x1)")};
   if (split_cuda_)
     r.push_back("DSpG split: prior * P and prior * (1 - P) in one CUDA pass (engine/dspg_split.h)");
+  if (static_width_ != cfg_.static_channels)
+    r.push_back("DSpG static body carried at " + std::to_string(static_width_) + " channels (" +
+                std::to_string(cfg_.static_channels) + " of the checkpoint, the rest zero)");
   if (side_streams_)
     r.push_back("DSpG side streams: the FSD base from the start, the dynamic body and h0 beside "
                 "the static body, the refined heads beside the rollout and the FSD decode");

@@ -158,7 +158,7 @@ class DSpG {
     std::optional<PackedConv> proj;
   };
   Branch branch(Weights& w, const std::string& p, int64_t in, int64_t width, int64_t blocks,
-                int64_t out);
+                int64_t out, int64_t padded);
   at::Tensor run_body(Branch& b, const at::Tensor& x);
   // The FSD's increments (B, n, 2, H, W) of the hidden maps hs (B, n, hid, h, w) and the base.
   at::Tensor fsd(const at::Tensor& hs, const at::Tensor& base);
@@ -189,6 +189,7 @@ class DSpG {
   bool fsd_tapsum_on_ = false;
   PackedConv fsd_tapsum_;
   bool split_cuda_ = false;  // the bodies' inputs by dspg_split_cuda
+  int64_t static_width_ = 0;  // the static body's channels as run ($PRIORMOTION_DSPG_STATIC_PAD)
 };
 
 // fsd_corner_weight (ops/fsd_decode.py) of a (C, Cin, 3, 3) float64 weight for nearest x scale.
