@@ -894,6 +894,32 @@ def test_cuda_fused_rollout_matches_float64_and_the_per_step_path(dtype, candida
 
 
 @cuda_only
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("candidate", ["tanh", "relu"])
+@pytest.mark.parametrize("shape", [(1, 64, 64, 20), (2, 13, 21, 6), (1, 256, 256, 2)],
+                         ids=["design", "partial-tiles", "more-tiles-than-clusters"])
+def test_cuda_one_barrier_rollout_equals_the_two_barrier_kernel(dtype, candidate, shape, monkeypatch):
+    """$PRIORMOTION_SGRU_PHASES=1: the rollout with one grid barrier a step (each tile's CTAs as a
+    2-CTA cluster computing r on the tile's halo themselves and trading r * h through distributed
+    shared memory; sgru_rollout_one_barrier.cu) computes every stored value as the default
+    two-barrier kernel does: the same bits, on the design shape, partial tiles at the edges and
+    more tiles than co-resident clusters. Where the device cannot launch it (before sm_90, or no
+    cooperative launch in clusters) the two-barrier kernel runs and the test says so."""
+    b, hh, ww, steps = shape
+    m, _, z, h0 = _fused_inputs(dtype, b, hh, ww, steps, candidate)
+    monkeypatch.delenv("PRIORMOTION_SGRU_PHASES", raising=False)
+    with torch.no_grad():
+        want = _rollout(m, z, h0, candidate)
+        monkeypatch.setenv("PRIORMOTION_SGRU_PHASES", "1")
+        names, got = _kernels_run(lambda: _rollout(m, z, h0, candidate))
+    if torch.cuda.get_device_capability()[0] < 9:
+        pytest.skip("thread-block clusters need sm_90")
+    if not _under_sanitizer():
+        assert any("one_barrier_rollout_kernel" in n for n in names), names
+    assert torch.equal(got, want), (got.float() - want.float()).abs().max()
+
+
+@cuda_only
 def test_cuda_fused_rollout_propagates_nan_like_the_reference():
     """A NaN in h0 spreads through both 3x3 convolutions of every step: the same cells are NaN as
     in the float64 reference (the NaN's growing neighbourhood, in every channel), the rest stays

@@ -60,4 +60,14 @@ int fused_rollout_grid(bool bf16, int device, int64_t batch, int64_t height, int
 void launch_fused_rollout(const FusedRolloutArgs& a, bool bf16, sgru_step_detail::Candidate act,
                           int grid, cudaStream_t stream);
 
+// $PRIORMOTION_SGRU_PHASES=1 (read at each launch; opt-in: written in session 32 without a GPU):
+// the rollout with one grid barrier a step (sgru_rollout_one_barrier.cu: each tile's CTAs as a
+// 2-CTA cluster trading r * h through distributed shared memory; a.rh, a.u and a.flags unused).
+// Its grid (2 x the co-resident clusters, at most 2 per tile), or 0 where it cannot run (before
+// sm_90, no cooperative launch, too little shared memory); then the two-barrier kernel runs.
+bool one_barrier_requested();
+int one_barrier_grid(bool bf16, int device, int64_t batch, int64_t height, int64_t width);
+void launch_one_barrier_rollout(const FusedRolloutArgs& a, bool bf16, sgru_step_detail::Candidate act,
+                                int grid, cudaStream_t stream);
+
 }  // namespace priormotion::sgru_cuda

@@ -193,13 +193,19 @@ bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& 
   for (const at::Tensor* t : {&hc, &wg, &wc, static_cast<const at::Tensor*>(&out5)})
     if (!aligned16(*t)) return false;
   const int64_t B = h0.size(0), H = h0.size(2), W = h0.size(3);
-  const int grid = sgru_cuda::fused_rollout_grid(dtype == at::kBFloat16, h0.get_device(), B, H, W);
+  const bool bf16 = dtype == at::kBFloat16;
+  const int grid = sgru_cuda::fused_rollout_grid(bf16, h0.get_device(), B, H, W);
   if (grid == 0) return false;
-  const auto opts = h0.options();
-  at::Tensor rh = at::empty({B, H, W, sgru_cuda::kFusedHid}, opts);
-  at::Tensor u = at::empty({B, H, W, sgru_cuda::kFusedHid}, opts.dtype(at::kFloat));
-  // The grid barrier's counter, then with neighbour sync 2 flags a tile (cleared by the launch).
   const bool neighbours = sgru_cuda::neighbour_sync_requested();
+  const int grid1 = !neighbours && sgru_cuda::one_barrier_requested()
+                        ? sgru_cuda::one_barrier_grid(bf16, h0.get_device(), B, H, W)
+                        : 0;
+  const auto opts = h0.options();
+  // The two-barrier kernel's scratch (r * h and u of a step); the one-barrier kernel keeps both
+  // in shared memory and registers.
+  at::Tensor rh = at::empty({grid1 ? 0 : B, H, W, sgru_cuda::kFusedHid}, opts);
+  at::Tensor u = at::empty({grid1 ? 0 : B, H, W, sgru_cuda::kFusedHid}, opts.dtype(at::kFloat));
+  // The grid barrier's counter, then with neighbour sync 2 flags a tile (cleared by the launch).
   const int64_t tiles = B * ((H + 7) / 8) * ((W + 7) / 8);
   at::Tensor barrier = at::empty({neighbours ? 1 + 2 * tiles : 1}, opts.dtype(at::kInt));
   auto* counter = reinterpret_cast<unsigned*>(barrier.mutable_data_ptr<int>());
@@ -210,7 +216,10 @@ bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& 
                                 static_cast<int>(B), static_cast<int>(H), static_cast<int>(W),
                                 static_cast<int>(steps), static_cast<int>(pixel_stride(gz)),
                                 static_cast<int>(pixel_stride(cz))};
-  sgru_cuda::launch_fused_rollout(a, dtype == at::kBFloat16, act, grid, stream);
+  if (grid1)
+    sgru_cuda::launch_one_barrier_rollout(a, bf16, act, grid1, stream);
+  else
+    sgru_cuda::launch_fused_rollout(a, bf16, act, grid, stream);
   return true;
 }
 
