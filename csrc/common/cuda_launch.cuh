@@ -24,6 +24,15 @@ inline void allow_dynamic_shared_memory(const void* kernel, int bytes, int devic
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
 }
 
+// The same opt-in where the caller has another route: false (the error cleared, so that it does
+// not surface at a later launch check) where the device cannot give `bytes`.
+inline bool try_allow_dynamic_shared_memory(const void* kernel, int bytes) {
+  if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes) == cudaSuccess)
+    return true;
+  (void)cudaGetLastError();
+  return false;
+}
+
 // A persistent grid: as many CTAs as fit on the device at once, at most one per work item.
 inline int persistent_blocks(const void* kernel, int threads, int smem_bytes, int device,
                              int64_t items) {

@@ -61,6 +61,23 @@ __device__ __forceinline__ float lstm_cell(float gi, float gf, float gg, float g
   return __fmul_rn(og, tanhf(c));
 }
 
+// Thread j's share of both kernels' weights: row j of W_hh into registers (w), W_ih (G, in)
+// transposed into shared wih_t (in, G) by the block, and the returned bias: both biases summed in
+// float64 and rounded once, as the CPU kernel does.
+template <int H>
+__device__ __forceinline__ float load_gate_weights(int j, int in, const float* __restrict__ w_ih,
+                                                   const float* __restrict__ w_hh, const float* __restrict__ b_ih,
+                                                   const float* __restrict__ b_hh, float* wih_t, float (&w)[H]) {
+  constexpr int G = 4 * H;
+#pragma unroll
+  for (int k = 0; k < H; ++k) w[k] = w_hh[static_cast<int64_t>(j) * H + k];
+  for (int e = j; e < in * G; e += G) {
+    const int k = e / G, col = e % G;
+    wih_t[e] = w_ih[static_cast<int64_t>(col) * in + k];
+  }
+  return static_cast<float>(static_cast<double>(b_ih[j]) + static_cast<double>(b_hh[j]));
+}
+
 // Shared memory: wih_t [I][4H] (thread j reads column j: consecutive threads, consecutive words),
 // h [kRows][H], x [kRows][I], gates [kRows][4H].
 template <int H, int kRows, bool kPrefetch>
@@ -80,14 +97,7 @@ __global__ void __launch_bounds__(4 * H)
   const int rows = min(kRows, n - row0);
 
   float w[H];
-#pragma unroll
-  for (int k = 0; k < H; ++k) w[k] = w_hh[static_cast<int64_t>(j) * H + k];
-  // Both biases summed in float64 and rounded once, as the CPU kernel does.
-  const float bias = static_cast<float>(static_cast<double>(b_ih[j]) + static_cast<double>(b_hh[j]));
-  for (int e = j; e < in * G; e += G) {  // transpose W_ih (G, in) into wih_t (in, G)
-    const int k = e / G, col = e % G;
-    wih_t[e] = w_ih[static_cast<int64_t>(col) * in + k];
-  }
+  const float bias = load_gate_weights<H>(j, in, w_ih, w_hh, b_ih, b_hh, wih_t, w);
   for (int e = j; e < kRows * H; e += G) hs[e] = 0.0f;
   // The cell update's thread mapping: thread (r, u) = (j / H, j % H) owns c[r][u].
   const int ur = j / H, uu = j % H;
@@ -175,13 +185,7 @@ __global__ void __launch_bounds__(4 * H)
   const int j = threadIdx.x;            // gate column
   const int64_t row = blockIdx.x;
   float w[H];
-#pragma unroll
-  for (int k = 0; k < H; ++k) w[k] = w_hh[static_cast<int64_t>(j) * H + k];
-  const float bias = static_cast<float>(static_cast<double>(b_ih[j]) + static_cast<double>(b_hh[j]));
-  for (int e = j; e < in * G; e += G) {  // transpose W_ih (G, in) into wih_t (in, G)
-    const int k = e / G, col = e % G;
-    wih_t[e] = w_ih[static_cast<int64_t>(col) * in + k];
-  }
+  const float bias = load_gate_weights<H>(j, in, w_ih, w_hh, b_ih, b_hh, wih_t, w);
   const float* xr = x + row * t_steps * in;
   for (int e = j; e < t_steps * in; e += G) xs[e] = xr[e];
   if (j < H) hs[j] = 0.0f;

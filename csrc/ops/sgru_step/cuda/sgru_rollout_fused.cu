@@ -25,15 +25,16 @@
 #include <cstdlib>
 #include <string>
 
+#include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
+#include "ops/sgru_step/cuda/sgru_conv_rows.cuh"
 #include "ops/sgru_step/cuda/sgru_gate_passes.cuh"
+#include "ops/sgru_step/cuda/sgru_rollout_common.cuh"
 #include "ops/sgru_step/cuda/sgru_rollout_fused.h"
 
 namespace priormotion::sgru_cuda {
 namespace {
 
-using cuda_mma::ldmatrix_x4;
-using cuda_mma::mma_16816;
 using cuda_mma::pack2;
 using cuda_mma::unpack2;
 
@@ -58,35 +59,6 @@ __device__ __forceinline__ Tile tile_at(int tile, int tiles_x, int tiles_per_ima
   const int b = tile / tiles_per_image, r = tile - b * tiles_per_image;
   const int ty = r / tiles_x;
   return {b, ty * kTile, (r - ty * tiles_x) * kTile};
-}
-
-__device__ __forceinline__ uint64_t global_ns() {
-  uint64_t t;
-  asm volatile("mov.u64 %0, %globaltimer;" : "=l"(t));
-  return t;
-}
-
-// Every thread waits until all CTAs have arrived `target / gridDim.x` times in all. Writes before
-// the barrier are visible to ld.cg reads after it (fence, add, acquire poll, fence). The
-// cooperative launch makes every CTA co-resident, so a wait is microseconds; one that lasts a
-// minute (a broken invariant, not slowness: compute-sanitizer stretches it to milliseconds)
-// traps, which fails the launch with an error instead of hanging the process.
-__device__ __forceinline__ void grid_barrier(unsigned* counter, unsigned target) {
-  __syncthreads();
-  if (threadIdx.x == 0) {
-    __threadfence();
-    atomicAdd(counter, 1u);
-    const uint64_t start = global_ns();
-    for (unsigned polls = 1;; ++polls) {
-      unsigned seen;
-      asm volatile("ld.acquire.gpu.global.u32 %0, [%1];" : "=r"(seen) : "l"(counter) : "memory");
-      if (seen >= target) break;
-      __nanosleep(32);
-      if (polls % 1024 == 0 && global_ns() - start > 60ull * 1000 * 1000 * 1000) __trap();
-    }
-    __threadfence();
-  }
-  __syncthreads();
 }
 
 // Waits (every thread of the CTA, like grid_barrier) until the flags this phase of tile `tile`
@@ -142,40 +114,14 @@ __device__ __forceinline__ void load_halo(uint16_t* halo, const T* src, Tile t, 
   }
 }
 
-// acc[n8] += the warp's 16 pixels x (NT * 8) channels of conv3x3(halo, w_s rows n0 ..).
-// A rows: pixel p of the warp (tile row wm * 2 + p / 8, column p % 8) at tap (dy, dx) reads halo
-// pixel (row + dy, column + dx); B: w_s[n][tap * 64 + c], loaded without transposition.
+// acc[n8] = the warp's 16 pixels x (NT * 8) channels of conv3x3(halo, w_s rows n0 ..): pixel p of
+// the warp is tile row wm * 2 + p / 8, column p % 8, whose taps read the halo from there.
 template <typename T, int NT>
 __device__ __forceinline__ void conv_tile(const uint16_t* halo, const uint16_t* w_s, int n0, int wm,
                                           int lane, float (&acc)[NT][4]) {
-  static_assert(NT % 2 == 0, "B fragments are loaded two n8 tiles at a time");
-  const int j = lane >> 3, r = lane & 7;
-  const int p = r + (j & 1) * 8;
-  const uint16_t* a_base =
-      halo + ((wm * 2 + (p >> 3)) * kHaloW + (p & 7)) * kPixStride + (j >> 1) * 8;
-  const uint16_t* b_base = w_s + (n0 + r + (j >> 1) * 8) * kWStride + (j & 1) * 8;
-#pragma unroll
-  for (int n = 0; n < NT; ++n)
-#pragma unroll
-    for (int i = 0; i < 4; ++i) acc[n][i] = 0.0f;
-#pragma unroll 1
-  for (int tap = 0; tap < 9; ++tap) {
-    const int dy = tap / 3, dx = tap - dy * 3;
-    const uint16_t* a_tap = a_base + (dy * kHaloW + dx) * kPixStride;
-    const uint16_t* b_tap = b_base + tap * kC;
-#pragma unroll
-    for (int c16 = 0; c16 < kC / 16; ++c16) {
-      uint32_t a[4];
-      ldmatrix_x4(a, a_tap + c16 * 16);
-#pragma unroll
-      for (int np = 0; np < NT / 2; ++np) {
-        uint32_t b[4];
-        ldmatrix_x4(b, b_tap + np * 16 * kWStride + c16 * 16);
-        mma_16816<T>(acc[2 * np], a, b[0], b[1]);
-        mma_16816<T>(acc[2 * np + 1], a, b[2], b[3]);
-      }
-    }
-  }
+  const int p = (lane & 7) + ((lane >> 3) & 1) * 8;
+  const uint16_t* a_row = halo + ((wm * 2 + (p >> 3)) * kHaloW + (p & 7)) * kPixStride + (lane >> 4) * 8;
+  conv3x3_rows<T, NT, kC, kPixStride, kWStride>(a_row, kHaloW, w_s, n0, lane, acc);
 }
 
 // This lane's accumulator pixel (hr = 0: row g, 1: row g + 8 of the warp's 16) in the image, or
@@ -341,15 +287,9 @@ auto kernel_of() {
 }
 
 // The kernel needs more than the default 48 KB of dynamic shared memory; false where the device
-// cannot give it (the error is cleared, so it does not surface at a later launch check).
-template <typename K>
-bool configure(K kernel) {
-  if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                           static_cast<int>(kSmemBytes)) != cudaSuccess) {
-    (void)cudaGetLastError();
-    return false;
-  }
-  return true;
+// cannot give it.
+bool configure(const void* kernel) {
+  return cuda_launch::try_allow_dynamic_shared_memory(kernel, static_cast<int>(kSmemBytes));
 }
 
 }  // namespace
@@ -373,7 +313,7 @@ int fused_rollout_grid(bool bf16, int device, int64_t batch, int64_t height, int
   // Both candidates share the kernel's resources; the tanh instantiation stands for both.
   const auto kernel = bf16 ? kernel_of<__nv_bfloat16, Candidate::kTanh>()
                            : kernel_of<__half, Candidate::kTanh>();
-  if (!configure(kernel)) return 0;
+  if (!configure(reinterpret_cast<const void*>(kernel))) return 0;
   int per_sm = 0;
   if (cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, kBlockThreads, kSmemBytes) !=
       cudaSuccess) {
@@ -405,17 +345,13 @@ void launch_fused_rollout(const FusedRolloutArgs& a, bool bf16, Candidate act, i
   cfg.attrs = attr;
   cfg.numAttrs = 1;
   const auto launch = [&](auto kernel) {
-    TORCH_CHECK(configure(kernel), "sgru_rollout: the fused kernel's shared memory (",
+    TORCH_CHECK(configure(reinterpret_cast<const void*>(kernel)), "sgru_rollout: the fused kernel's shared memory (",
                 kSmemBytes, " bytes) is not available on this device");
     C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, a));
   };
-  if (bf16) {
-    act == Candidate::kTanh ? launch(kernel_of<__nv_bfloat16, Candidate::kTanh>())
-                            : launch(kernel_of<__nv_bfloat16, Candidate::kRelu>());
-  } else {
-    act == Candidate::kTanh ? launch(kernel_of<__half, Candidate::kTanh>())
-                            : launch(kernel_of<__half, Candidate::kRelu>());
-  }
+  dispatch_rollout(bf16, act, [&](auto dtype, auto candidate) {
+    launch(kernel_of<typename decltype(dtype)::type, decltype(candidate)::value>());
+  });
 }
 
 }  // namespace priormotion::sgru_cuda

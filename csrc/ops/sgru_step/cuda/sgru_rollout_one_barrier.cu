@@ -27,16 +27,17 @@
 #include <cstdlib>
 #include <string>
 
+#include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
+#include "ops/sgru_step/cuda/sgru_conv_rows.cuh"
 #include "ops/sgru_step/cuda/sgru_gate_passes.cuh"
+#include "ops/sgru_step/cuda/sgru_rollout_common.cuh"
 #include "ops/sgru_step/cuda/sgru_rollout_fused.h"
 
 namespace priormotion::sgru_cuda {
 namespace {
 
 namespace cg = cooperative_groups;
-using cuda_mma::ldmatrix_x4;
-using cuda_mma::mma_16816;
 using cuda_mma::pack2;
 using cuda_mma::unpack2;
 
@@ -54,63 +55,12 @@ constexpr size_t kSmemBytes =
     sizeof(uint16_t) * (static_cast<size_t>(3 * kHalf) * kWStride +
                         static_cast<size_t>(kHalo * kHalo + kRegionPix) * kPixStride);
 
-__device__ __forceinline__ uint64_t global_ns() {
-  uint64_t t;
-  asm volatile("mov.u64 %0, %globaltimer;" : "=l"(t));
-  return t;
-}
-
-// As sgru_rollout_fused.cu's grid_barrier: all CTAs arrive `target / gridDim.x` times; writes
-// before it are visible to ld.cg reads after it; a wait of a minute traps.
-__device__ __forceinline__ void grid_barrier(unsigned* counter, unsigned target) {
-  __syncthreads();
-  if (threadIdx.x == 0) {
-    __threadfence();
-    atomicAdd(counter, 1u);
-    const uint64_t start = global_ns();
-    for (unsigned polls = 1;; ++polls) {
-      unsigned seen;
-      asm volatile("ld.acquire.gpu.global.u32 %0, [%1];" : "=r"(seen) : "l"(counter) : "memory");
-      if (seen >= target) break;
-      __nanosleep(32);
-      if (polls % 1024 == 0 && global_ns() - start > 60ull * 1000 * 1000 * 1000) __trap();
-    }
-    __threadfence();
-  }
-  __syncthreads();
-}
-
-// acc[n8] = the lane's 16 rows x (NT * 8) channels of a 3 x 3 convolution: `a_row` is this lane's
-// A row (its pixel's top-left tap in a source map `src_w` pixels wide, plus its k-half offset),
-// B the weight rows n0.. of w_s as [n][tap * 64 + c] (as sgru_rollout_fused.cu's conv_tile).
+// The lane's 16 rows x (NT * 8) channels of a 3 x 3 convolution from a map src_w pixels wide
+// (sgru_conv_rows.cuh: the two-barrier kernel's MMA order, so the same sums).
 template <typename T, int NT>
 __device__ __forceinline__ void conv3x3(const uint16_t* a_row, int src_w, const uint16_t* w_s, int n0,
                                         int lane, float (&acc)[NT][4]) {
-  static_assert(NT % 2 == 0, "B fragments are loaded two n8 tiles at a time");
-  const int j = lane >> 3, r = lane & 7;
-  const uint16_t* b_base = w_s + (n0 + r + (j >> 1) * 8) * kWStride + (j & 1) * 8;
-#pragma unroll
-  for (int n = 0; n < NT; ++n)
-#pragma unroll
-    for (int i = 0; i < 4; ++i) acc[n][i] = 0.0f;
-#pragma unroll 1
-  for (int tap = 0; tap < 9; ++tap) {
-    const int dy = tap / 3, dx = tap - dy * 3;
-    const uint16_t* a_tap = a_row + (dy * src_w + dx) * kPixStride;
-    const uint16_t* b_tap = b_base + tap * kC;
-#pragma unroll
-    for (int c16 = 0; c16 < kC / 16; ++c16) {
-      uint32_t a[4];
-      ldmatrix_x4(a, a_tap + c16 * 16);
-#pragma unroll
-      for (int np = 0; np < NT / 2; ++np) {
-        uint32_t b[4];
-        ldmatrix_x4(b, b_tap + np * 16 * kWStride + c16 * 16);
-        mma_16816<T>(acc[2 * np], a, b[0], b[1]);
-        mma_16816<T>(acc[2 * np + 1], a, b[2], b[3]);
-      }
-    }
-  }
+  conv3x3_rows<T, NT, kC, kPixStride, kWStride>(a_row, src_w, w_s, n0, lane, acc);
 }
 
 template <typename T, Candidate kAct>
@@ -241,14 +191,10 @@ auto kernel_of() {
   return &one_barrier_rollout_kernel<T, kAct>;
 }
 
-template <typename K>
-bool configure(K kernel) {
-  if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                           static_cast<int>(kSmemBytes)) != cudaSuccess) {
-    (void)cudaGetLastError();
-    return false;
-  }
-  return true;
+// The kernel needs more than the default 48 KB of dynamic shared memory; false where the device
+// cannot give it.
+bool configure(const void* kernel) {
+  return cuda_launch::try_allow_dynamic_shared_memory(kernel, static_cast<int>(kSmemBytes));
 }
 
 cudaLaunchConfig_t launch_config(int grid, cudaStream_t stream, cudaLaunchAttribute (&attr)[2]) {
@@ -282,7 +228,7 @@ int one_barrier_grid(bool bf16, int device, int64_t batch, int64_t height, int64
   if (major < 9 || !coop) return 0;  // thread-block clusters: sm_90+
   const auto kernel = bf16 ? kernel_of<__nv_bfloat16, Candidate::kTanh>()
                            : kernel_of<__half, Candidate::kTanh>();
-  if (!configure(kernel)) return 0;
+  if (!configure(reinterpret_cast<const void*>(kernel))) return 0;
   const int64_t tiles = batch * ((height + kTile - 1) / kTile) * ((width + kTile - 1) / kTile);
   if (tiles > (int64_t{1} << 24)) return 0;
   cudaLaunchAttribute attr[2];
@@ -305,17 +251,13 @@ void launch_one_barrier_rollout(const FusedRolloutArgs& a, bool bf16, Candidate 
   cudaLaunchAttribute attr[2];
   const cudaLaunchConfig_t cfg = launch_config(grid, stream, attr);
   const auto launch = [&](auto kernel) {
-    TORCH_CHECK(configure(kernel), "sgru_rollout: the one-barrier kernel's shared memory (", kSmemBytes,
-                " bytes) is not available on this device");
+    TORCH_CHECK(configure(reinterpret_cast<const void*>(kernel)), "sgru_rollout: the one-barrier kernel's shared memory (",
+                kSmemBytes, " bytes) is not available on this device");
     C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, a));
   };
-  if (bf16) {
-    act == Candidate::kTanh ? launch(kernel_of<__nv_bfloat16, Candidate::kTanh>())
-                            : launch(kernel_of<__nv_bfloat16, Candidate::kRelu>());
-  } else {
-    act == Candidate::kTanh ? launch(kernel_of<__half, Candidate::kTanh>())
-                            : launch(kernel_of<__half, Candidate::kRelu>());
-  }
+  dispatch_rollout(bf16, act, [&](auto dtype, auto candidate) {
+    launch(kernel_of<typename decltype(dtype)::type, decltype(candidate)::value>());
+  });
 }
 
 }  // namespace priormotion::sgru_cuda
