@@ -78,21 +78,27 @@ int main() {
   int* errors;
   cudaMalloc(&barrier, sizeof(unsigned));
   cudaMalloc(&errors, sizeof(int));
-  for (int grid : {128, 2 * (clusters > 0 ? clusters : 64)}) {
+  // Cooperative at 128 CTAs and at the occupancy query's grid, then (the fallback if the driver
+  // refuses a cooperative cluster launch) clusters alone at 128, whose grid barrier relies on the
+  // grid fitting the device at once.
+  const int grids[3] = {128, 2 * (clusters > 0 ? clusters : 64), 128};
+  for (int run = 0; run < 3; ++run) {
+    const bool cooperative = run < 2;
     cudaMemset(barrier, 0, sizeof(unsigned));
     cudaMemset(errors, 0, sizeof(int));
     cudaLaunchAttribute attr[1];
     attr[0].id = cudaLaunchAttributeCooperative;  // the cluster shape comes from __cluster_dims__
     attr[0].val.cooperative = 1;
-    cfg.gridDim = dim3(grid);
+    cfg.gridDim = dim3(grids[run]);
     cfg.attrs = attr;
-    cfg.numAttrs = 1;
+    cfg.numAttrs = cooperative ? 1 : 0;
     e = cudaLaunchKernelEx(&cfg, probe_kernel, barrier, errors);
     const cudaError_t sync = cudaDeviceSynchronize();
     int host_errors = -1;
     cudaMemcpy(&host_errors, errors, sizeof(int), cudaMemcpyDeviceToHost);
-    std::printf("cooperative + 2-CTA clusters, grid %d: launch %s, run %s, %d wrong words\n", grid,
-                cudaGetErrorString(e), cudaGetErrorString(sync), host_errors);
+    std::printf("%s2-CTA clusters, grid %d: launch %s, run %s, %d wrong words\n",
+                cooperative ? "cooperative + " : "", grids[run], cudaGetErrorString(e),
+                cudaGetErrorString(sync), host_errors);
     (void)cudaGetLastError();
   }
   return 0;

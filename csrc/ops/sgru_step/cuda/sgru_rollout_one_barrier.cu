@@ -211,6 +211,14 @@ cudaLaunchConfig_t launch_config(int grid, cudaStream_t stream, cudaLaunchAttrib
   attr[1].val.clusterDim.z = 1;
   cfg.attrs = attr;
   cfg.numAttrs = 2;
+  // $PRIORMOTION_SGRU_COOP_CLUSTER=0 (a measurement switch, for a driver that refuses cooperative
+  // cluster launches): clusters alone. The grid is at most the co-resident clusters, so its CTAs
+  // still all become resident once the kernels beside it finish, which the grid barrier needs.
+  const char* coop = std::getenv("PRIORMOTION_SGRU_COOP_CLUSTER");
+  if (coop != nullptr && std::string(coop) == "0") {
+    cfg.attrs = attr + 1;
+    cfg.numAttrs = 1;
+  }
   return cfg;
 }
 
