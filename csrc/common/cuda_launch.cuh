@@ -51,9 +51,14 @@ inline std::optional<at::Tensor> contiguous_or_none(const std::optional<at::Tens
   return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
 }
 
+// Whether the data starts on a 16-byte boundary, which the kernels' 128-bit vector loads need (a
+// view at an odd offset does not).
+inline bool is_aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
+inline bool is_aligned16(const at::Tensor& t) { return is_aligned16(t.const_data_ptr()); }
+
 // For kernels that read t with 16-byte loads: a view at an odd offset is copied first.
 inline at::Tensor aligned16(const at::Tensor& t) {
-  return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0 ? t : t.clone();
+  return is_aligned16(t) ? t : t.clone();
 }
 
 }  // namespace priormotion::cuda_launch

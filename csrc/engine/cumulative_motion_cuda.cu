@@ -16,6 +16,7 @@
 #include <cfloat>
 #include <tuple>
 
+#include "common/cuda_launch.cuh"
 #include "common/check.h"
 #include "engine/cumulative_motion.h"
 
@@ -181,8 +182,7 @@ std::pair<at::Tensor, at::Tensor> m0_pass(const at::Tensor& inc, at::ScalarType 
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, inc.device().index()));
   const int blocks = static_cast<int>(std::min<int64_t>((n + kThreads - 1) / kThreads, sms * 8));
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  const int cells =
-      reinterpret_cast<uintptr_t>(m0.const_data_ptr()) % 16 == 0 ? run_layout(inc) : 0;
+  const int cells = cuda_launch::is_aligned16(m0) ? run_layout(inc) : 0;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, inc.scalar_type(), "cumulative_motion", [&] {
     using TI = scalar_t;
     const auto go = [&](auto out_tag) {

@@ -13,6 +13,7 @@
 #include <cstdlib>
 #include <type_traits>
 
+#include "common/cuda_launch.cuh"
 #include "ops/fsd_decode/fsd_decode.h"
 
 namespace priormotion::fsd_cuda {
@@ -50,14 +51,11 @@ inline LaunchPlan plan_launch(const char* op, const fsd_decode_detail::CornerMap
   lp.threads_total = pixels * ((T + lp.per - 1) / lp.per);
   lp.threads = 256;
   lp.blocks = static_cast<int>(std::min<int64_t>((lp.threads_total + lp.threads - 1) / lp.threads, 4096));
-  const auto aligned = [](const at::Tensor& t) {
-    return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
-  };
   const int64_t map = maps.size(2) * maps.size(3) * maps.size(4);
   const int64_t big = std::max({map, base.numel(), out.numel(), lp.threads_total});
   const auto elem = static_cast<int64_t>(maps.element_size());
   const bool strides_aligned = (cm.stride_b * elem) % 16 == 0 && (cm.stride_t * elem) % 16 == 0;
-  lp.vec_ok = maps.scalar_type() == base.scalar_type() && aligned(maps) && aligned(base) &&
+  lp.vec_ok = maps.scalar_type() == base.scalar_type() && cuda_launch::is_aligned16(maps) && cuda_launch::is_aligned16(base) &&
               strides_aligned && K >= 1 && K <= 4 && big < (int64_t{1} << 31) - (int64_t{1} << 21) &&
               std::getenv("PRIORMOTION_FSD_DECODE_SCALAR") == nullptr;
   return lp;

@@ -18,6 +18,7 @@
 #include <cstdint>
 #include <type_traits>
 
+#include "common/cuda_launch.cuh"
 #include "ops/layer_norm_rows/layer_norm_rows.h"
 
 namespace priormotion {
@@ -136,8 +137,7 @@ at::Tensor layer_norm_rows_cuda(const at::Tensor& x_in, const at::Tensor& weight
   const int blocks = static_cast<int>(std::min<int64_t>((rows + kWarpsPerBlock - 1) / kWarpsPerBlock, 65536));
   auto stream = c10::cuda::getCurrentCUDAStream();
   const bool vec = (C == 32 || C == 64 || C == 128) &&
-                   reinterpret_cast<uintptr_t>(x.const_data_ptr()) % 16 == 0 &&
-                   reinterpret_cast<uintptr_t>(y.const_data_ptr()) % 16 == 0;
+                   cuda_launch::is_aligned16(x) && cuda_launch::is_aligned16(y);
   int sms = 0;
   if (vec)
     C10_CUDA_CHECK(cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, x.device().index()));

@@ -361,8 +361,7 @@ bool listed_x1() {
 // (a view at an odd offset) always takes the direct loads: cp.async reads aligned chunks.
 bool prefetch_rows(const at::Tensor& bev) {
   const char* v = std::getenv("PRIORMOTION_STEM_PREFETCH");
-  return v != nullptr && std::strcmp(v, "1") == 0 &&
-         reinterpret_cast<uintptr_t>(bev.const_data_ptr()) % 16 == 0;
+  return v != nullptr && std::strcmp(v, "1") == 0 && cuda_launch::is_aligned16(bev);
 }
 
 template <typename T, bool kListed, bool kPrefetch, typename Out>

@@ -23,6 +23,7 @@
 #include <algorithm>
 #include <cstdint>
 
+#include "common/cuda_launch.cuh"
 #include "ops/sgru_step/sgru_step.h"
 
 namespace priormotion::sgru_cuda {
@@ -148,7 +149,7 @@ bool can_vectorize(const PassArgs<T>& a) {
   for (const void* p : {static_cast<const void*>(a.g_conv), static_cast<const void*>(a.g_z),
                         static_cast<const void*>(a.h), static_cast<const void*>(a.c_conv),
                         static_cast<const void*>(a.c_z), static_cast<const void*>(a.out)})
-    if (reinterpret_cast<uintptr_t>(p) % 16 != 0) return false;  // nullptr passes
+    if (!cuda_launch::is_aligned16(p)) return false;  // nullptr passes
   return true;
 }
 

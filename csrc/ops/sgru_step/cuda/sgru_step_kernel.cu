@@ -26,6 +26,7 @@
 #include <optional>
 #include <utility>
 
+#include "common/cuda_launch.cuh"
 #include "ops/sgru_step/cuda/sgru_gate_passes.cuh"
 #include "ops/sgru_step/cuda/sgru_rollout_fused.h"
 #include "ops/sgru_step/cuda/sgru_rollout_terms.h"
@@ -155,10 +156,6 @@ at::Tensor z_term(const at::Tensor& zc, const at::Tensor& w,
   return y;
 }
 
-bool aligned16(const at::Tensor& t) {
-  return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
-}
-
 // The pixel stride (elements) of a (B, C, H, W) activation whose pixels are evenly spaced runs of
 // C channels in row-major pixel order: C where it is channels-last dense, more for a channel slice
 // of a wider channels-last map (the engine's one conv for both z terms); 0 for any other layout.
@@ -175,7 +172,7 @@ int64_t pixel_stride(const at::Tensor& t) {
 // that is a multiple of 8 elements), else a channels-last dense copy.
 at::Tensor fused_readable(const at::Tensor& t) {
   const int64_t p = pixel_stride(t);
-  return p > 0 && p % 8 == 0 && p <= (int64_t{1} << 20) && aligned16(t) ? t : t.contiguous(kCL);
+  return p > 0 && p % 8 == 0 && p <= (int64_t{1} << 20) && cuda_launch::is_aligned16(t) ? t : t.contiguous(kCL);
 }
 
 // The whole rollout as one fused kernel (sgru_rollout_fused.h) where it applies: fp16/bf16,
@@ -191,7 +188,7 @@ bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& 
   const at::Tensor hc = h0.contiguous(kCL);
   const at::Tensor gz = fused_readable(gz_in), cz = fused_readable(cz_in);
   for (const at::Tensor* t : {&hc, &wg, &wc, static_cast<const at::Tensor*>(&out5)})
-    if (!aligned16(*t)) return false;
+    if (!cuda_launch::is_aligned16(*t)) return false;
   const int64_t B = h0.size(0), H = h0.size(2), W = h0.size(3);
   const bool bf16 = dtype == at::kBFloat16;
   const int grid = sgru_cuda::fused_rollout_grid(bf16, h0.get_device(), B, H, W);

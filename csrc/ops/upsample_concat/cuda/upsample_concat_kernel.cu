@@ -17,6 +17,7 @@
 #include <cstdint>
 #include <cstdlib>
 
+#include "common/cuda_launch.cuh"
 #include "ops/upsample_concat/upsample_concat.h"
 
 namespace priormotion {
@@ -110,10 +111,8 @@ at::Tensor upsample_concat_cuda(const at::Tensor& low_in, const at::Tensor& skip
   // Grid-stride loop: enough blocks to fill any current GPU, no device-property query needed.
   const int blocks = static_cast<int>(std::min<int64_t>((total + threads - 1) / threads, 8192));
   auto stream = c10::cuda::getCurrentCUDAStream();
-  const auto aligned = [](const at::Tensor& t) {
-    return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
-  };
-  const bool vec_ok = aligned(low) && aligned(skip) && aligned(out) &&
+  using cuda_launch::is_aligned16;
+  const bool vec_ok = is_aligned16(low) && is_aligned16(skip) && is_aligned16(out) &&
                       std::max({low.numel(), skip.numel(), total}) < (int64_t{1} << 31) &&
                       std::getenv("PRIORMOTION_UPSAMPLE_CONCAT_SCALAR") == nullptr;
   const auto launch = [&](auto tag) {

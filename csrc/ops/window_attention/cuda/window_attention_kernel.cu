@@ -25,6 +25,7 @@
 #include <initializer_list>
 #include <limits>
 
+#include "common/cuda_launch.cuh"
 #include "ops/window_attention/cuda/window_attention_mma.cuh"
 #include "ops/window_attention/cuda/window_attention_simt.cuh"
 #include "ops/window_attention/window_attention.h"
@@ -149,7 +150,7 @@ bool vectorizable(std::initializer_list<const void*> ptrs, std::initializer_list
                   int64_t esize) {
   const int64_t vec = 16 / esize;
   for (const void* ptr : ptrs)
-    if (reinterpret_cast<uintptr_t>(ptr) % 16 != 0) return false;
+    if (!cuda_launch::is_aligned16(ptr)) return false;
   for (int64_t e : elems)
     if (e % vec != 0) return false;
   return true;
