@@ -168,7 +168,7 @@ __global__ void __launch_bounds__(4 * H)
 // the start of each step) for every t in a prologue, where the T chains are independent, so each
 // step of the recurrence is only the H-term product with h_{t-1}, the gates and the cell update.
 // The same operations in the same order as lstm_final_state_kernel: the same bits. Shared memory:
-// wih_t [I][4H], the row's x [T][I], xg [T][4H], h [H], gates [4H].
+// wih_t [I][4H], h [H], gates [4H], the row's x [T][I], xg [T][4H].
 template <int H>
 __global__ void __launch_bounds__(4 * H)
     lstm_final_state_row_kernel(const float* __restrict__ x, const float* __restrict__ w_ih,
@@ -177,11 +177,12 @@ __global__ void __launch_bounds__(4 * H)
                                 float* __restrict__ c_out, int t_steps, int in) {
   constexpr int G = 4 * H;
   extern __shared__ float smem[];
+  // h first after W_ih^T: its float4 reads need a 16-byte offset, which t_steps * in need not be.
   float* wih_t = smem;                  // in * G
-  float* xs = wih_t + in * G;           // t_steps * in
-  float* xg = xs + t_steps * in;        // t_steps * G
-  float* hs = xg + t_steps * G;         // H
+  float* hs = wih_t + in * G;           // H
   float* gs = hs + H;                   // G
+  float* xs = gs + G;                   // t_steps * in
+  float* xg = xs + t_steps * in;        // t_steps * G
   const int j = threadIdx.x;            // gate column
   const int64_t row = blockIdx.x;
   float w[H];
