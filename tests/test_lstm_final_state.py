@@ -48,8 +48,11 @@ def _check(device, args):
     (6, 4, 3, 8),       # H outside the instantiations: the composite path
     (4, 2, 100, 64),    # W_ih^T over 48 KB of shared memory: the composite path
 ])
-def test_matches_float64(device, n, t, i, h):
+def test_matches_float64(device, n, t, i, h, monkeypatch):
     _check(device, _case(n, t, i, h))
+    if device == "cuda":  # the opt-in one-row form (input products first) on the same shapes
+        monkeypatch.setenv("PRIORMOTION_LSTM_PRE", "1")
+        _check(device, _case(n, t, i, h))
 
 
 @pytest.mark.cuda
@@ -58,20 +61,20 @@ def test_cuda_tuned_route_changes_no_bit(n, t, monkeypatch):
     """The tuned route (the default since session 32): x prefetched a step ahead, and one row a
     block for few rows (PriorMotion's 64 instances at batch 1: 64 blocks instead of 16; 1,024 rows
     keep four a block on any GPU of <= 512 SMs); with one row a block the input products of all
-    steps first, where they fit in 48 KB of shared memory (T = 20; T = 64 does not: the per-step
-    form), PRIORMOTION_LSTM_PRE=0 keeping the per-step form. The same operations in the same
-    order, so the same bits as session 19's fixed four-row kernel (PRIORMOTION_LSTM_ROWS=4); and
-    within the float64 bound."""
+    steps first with PRIORMOTION_LSTM_PRE=1, where they fit in 48 KB of shared memory (T = 20;
+    T = 64 does not: the per-step form). The same operations in the same order, so the same bits
+    as session 19's fixed four-row kernel (PRIORMOTION_LSTM_ROWS=4); and within the float64
+    bound."""
     args = _case(n, t, 15, 64, seed=5)
     x, *w = (a.float().cuda() for a in args)
     monkeypatch.setenv("PRIORMOTION_LSTM_ROWS", "4")
     fixed = lstm_final_state(x, *w, backend="native")
     monkeypatch.delenv("PRIORMOTION_LSTM_ROWS")
     tuned = lstm_final_state(x, *w, backend="native")
-    monkeypatch.setenv("PRIORMOTION_LSTM_PRE", "0")
-    per_step = lstm_final_state(x, *w, backend="native")
+    monkeypatch.setenv("PRIORMOTION_LSTM_PRE", "1")
+    pre = lstm_final_state(x, *w, backend="native")
     assert all(torch.equal(a, b) for a, b in zip(fixed, tuned))
-    assert all(torch.equal(a, b) for a, b in zip(fixed, per_step))
+    assert all(torch.equal(a, b) for a, b in zip(fixed, pre))
     _check("cuda", args)
 
 

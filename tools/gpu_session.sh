@@ -173,7 +173,7 @@ if [[ " $MODE " == *" santests "* ]]; then
   for tool in ${SAN_TOOLS:-memcheck racecheck}; do
     timeout ${SAN_TIMEOUT:-150} compute-sanitizer --tool $tool --error-exitcode 3 ${SAN_ARGS:-} python -m pytest -q -m cuda \
       -p no:cacheprovider ${SAN_TESTS:-${TESTS:-tests}} -k "${SAN_K:-not bad_inputs and not opcheck}" > /tmp/san.log 2>&1
-    echo "compute-sanitizer $tool over ${SAN_TESTS:-${TESTS:-tests}}: exit $? ($(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' /tmp/san.log | tail -1); $(tail -1 /tmp/san.log))"
+    echo "compute-sanitizer $tool over ${SAN_TESTS:-${TESTS:-tests}}: exit $? ($(grep -E 'ERROR SUMMARY|RACECHECK SUMMARY' /tmp/san.log | tail -1); $(grep -E '[0-9]+ (passed|failed|errors?)' /tmp/san.log | tail -1))"
     grep -E "Invalid|Race|hazard" /tmp/san.log | head -20
   done 2>&1 | tee "$OUT/sanitizer_tests.log"
 fi

@@ -16,12 +16,11 @@ definition.)
 PriorMotion's instance selection takes the 64 best peak scores of the 4,096 pattern cells (64 x 64)
 per sample (non-peak cells keyed -1, models/rvpe.py select_instances). ATen's stable CUDA sort of
 all 4,096 keys (a radix sort) took 41.7 us on the critical path of an H100 frame, for 64 of them.
-The CUDA kernel gives each row one block of 1024 threads: a radix select of the k-th largest
-order-preserving value code (four 8-bit histogram passes), every key above it and the lowest-index
-keys equal to it (a block scan ranks those ties), then a bitonic sort of just the k taken keys as
-64-bit composites (the code, then the inverted index: distinct, so no stability needed), the first
-k written. Rows longer than 16,384 take the composite (ATen's sort, after canonicalising zeros).
-The CPU runs ATen's stable sort (the reference's bits).
+The CUDA kernel gives each row one block of 1024 threads: the row as 64-bit composite keys (the
+value's order-preserving key bits, then the inverted index) in shared memory, a bitonic sort (which
+needs no stability: the composite keys are distinct), the first k written. Rows longer than 16,384
+take the composite (ATen's sort, after canonicalising zeros). The CPU runs ATen's stable sort (the
+reference's bits).
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 // SPDX-License-Identifier: Apache-2.0
-// stable_topk: schema, C++ entry and the composite. Kernels: cpu/ (the composite), cuda/ (a radix
-// select of each row's k largest, then a bitonic sort of those k in shared memory).
+// stable_topk: schema, C++ entry and the composite. Kernels: cpu/ (the composite), cuda/ (a
+// bitonic sort of each row in shared memory).
 // The k largest values of each row in descending order, ties by the lower index first: what
 // PriorMotion's instance selection takes (the 64 best peak scores of 4,096 cells a sample). ATen's
 // stable sort of the whole row (a radix sort on CUDA) took 41.7 us on the critical path of an

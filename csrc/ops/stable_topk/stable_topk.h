@@ -11,9 +11,8 @@
 
 namespace priormotion::stable_topk_detail {
 
-// The CUDA kernel keeps a row in its block's registers (16 values a thread) and the k taken in
-// shared memory: rows of up to this many values (PriorMotion's 4,096 pattern cells at 256 x 256,
-// 16,384 at 512 x 512). Longer rows take the composite.
+// The CUDA kernel sorts a row in shared memory: rows of up to this many values (PriorMotion's
+// 4,096 pattern cells at 256 x 256, 16,384 at 512 x 512). Longer rows take the composite.
 constexpr int64_t kMaxKernelColumns = 16384;
 
 // x (B, N) float32 with N >= 1, 0 <= k <= N.

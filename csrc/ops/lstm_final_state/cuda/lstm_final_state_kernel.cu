@@ -17,9 +17,10 @@
 // R = 1 (one block a row, a quarter of the instructions a step) where the rows fit 2 blocks an SM,
 // and x_{t+1} is loaded into registers during step t, so no step waits on global memory: 29
 // against 50 us in PriorMotion's H200 frame (session 29), and 16 us off its replay with the
-// graph's priorities (session 32). With one row a block, the input products of all T steps are
-// computed first (lstm_final_state_row_kernel, where they fit in 48 KB of shared memory;
-// PRIORMOTION_LSTM_PRE=0 keeps them in each step), so a step's chain is the H-term product alone.
+// graph's priorities (session 32). With PRIORMOTION_LSTM_PRE=1 (opt-in: not faster in the frame,
+// session 33), one-row blocks compute the input products of all T steps first
+// (lstm_final_state_row_kernel, where they fit in 48 KB of shared memory), so a step's chain is
+// the H-term product alone.
 // None of these changes an operation or its order: the same bits.
 //
 // Shapes outside the instantiations (H not in {16, 32, 64}, or W_ih^T over 48 KB of shared
@@ -238,9 +239,12 @@ bool tuned_route(int64_t H, int64_t in) {
   const char* v = std::getenv("PRIORMOTION_LSTM_ROWS");
   return !(v != nullptr && std::strcmp(v, "4") == 0) && kMaxRows * in <= kXPerThread * 4 * H;
 }
-bool pre_route_off() {
+// $PRIORMOTION_LSTM_PRE=1 (opt-in): one-row blocks compute all steps' input products first. The
+// same bits; not faster in PriorMotion's frame (session 33: within +-7 us of the per-step form on
+// an H200, 2 of 4 rounds), so the per-step form stays the default.
+bool pre_route_on() {
   const char* v = std::getenv("PRIORMOTION_LSTM_PRE");
-  return v != nullptr && std::strcmp(v, "0") == 0;
+  return v != nullptr && std::strcmp(v, "1") == 0;
 }
 int rows_per_block(int64_t n, bool tuned) {
   const int sms = at::cuda::getCurrentDeviceProperties()->multiProcessorCount;
@@ -286,9 +290,8 @@ std::tuple<at::Tensor, at::Tensor> lstm_final_state_cuda(const at::Tensor& x_in,
   const bool tuned = tuned_route(H, in);
   const int rows = rows_per_block(n, tuned);
   const int blocks = static_cast<int>((n + rows - 1) / rows);
-  // One row a block: the input products first where they fit (PRIORMOTION_LSTM_PRE=0: the
-  // per-step form, for measurements).
-  const bool pre = rows == 1 && row_smem_bytes(H, in, t) <= kMaxSmemBytes && !pre_route_off();
+  // One row a block: with PRIORMOTION_LSTM_PRE=1 the input products first, where they fit.
+  const bool pre = rows == 1 && row_smem_bytes(H, in, t) <= kMaxSmemBytes && pre_route_on();
   const size_t smem = pre ? row_smem_bytes(H, in, t) : smem_bytes(H, in, rows);
   auto stream = c10::cuda::getCurrentCUDAStream();
   const auto launch = [&](auto h_tag) {
