@@ -24,6 +24,15 @@ inline void allow_dynamic_shared_memory(const void* kernel, int bytes, int devic
   C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes));
 }
 
+// The same opt-in where the caller has another route: false (the error cleared, so that it does
+// not surface at a later launch check) where the device cannot give `bytes`.
+inline bool try_allow_dynamic_shared_memory(const void* kernel, int bytes) {
+  if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, bytes) == cudaSuccess)
+    return true;
+  (void)cudaGetLastError();
+  return false;
+}
+
 // A persistent grid: as many CTAs as fit on the device at once, at most one per work item.
 inline int persistent_blocks(const void* kernel, int threads, int smem_bytes, int device,
                              int64_t items) {
@@ -42,9 +51,14 @@ inline std::optional<at::Tensor> contiguous_or_none(const std::optional<at::Tens
   return t.has_value() ? std::optional<at::Tensor>(t->contiguous()) : std::nullopt;
 }
 
+// Whether the data starts on a 16-byte boundary, which the kernels' 128-bit vector loads need (a
+// view at an odd offset does not).
+inline bool is_aligned16(const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; }
+inline bool is_aligned16(const at::Tensor& t) { return is_aligned16(t.const_data_ptr()); }
+
 // For kernels that read t with 16-byte loads: a view at an odd offset is copied first.
 inline at::Tensor aligned16(const at::Tensor& t) {
-  return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0 ? t : t.clone();
+  return is_aligned16(t) ? t : t.clone();
 }
 
 }  // namespace priormotion::cuda_launch

@@ -114,6 +114,7 @@ class RVpE {
   // (engine/tsa_tokens.h: motion_tokens_ln_cuda) with these float32 copies of the parameters;
   // otherwise ATen's linear + add and layer_norm_rows.
   bool tsa_cuda_ = false;
+  bool tsa_pooled_ = false;  // ... pooling M0 itself (motion_tokens_ln_pooled_cuda), else ATen pools first
   at::Tensor tok_weight_t_f_, tok_bias_f_, tsa_ln1_w_f_, tsa_ln1_b_f_;
   // A low-precision CPU engine without the one-pass kernel: the tokens as float32 math (the
   // copies above) rounded once, as that pass does (ATen's CPU bf16 GEMM took a scalar path on
@@ -157,7 +158,7 @@ class DSpG {
     std::optional<PackedConv> proj;
   };
   Branch branch(Weights& w, const std::string& p, int64_t in, int64_t width, int64_t blocks,
-                int64_t out);
+                int64_t out, int64_t padded);
   at::Tensor run_body(Branch& b, const at::Tensor& x);
   // The FSD's increments (B, n, 2, H, W) of the hidden maps hs (B, n, hid, h, w) and the base.
   at::Tensor fsd(const at::Tensor& hs, const at::Tensor& base);
@@ -188,6 +189,7 @@ class DSpG {
   bool fsd_tapsum_on_ = false;
   PackedConv fsd_tapsum_;
   bool split_cuda_ = false;  // the bodies' inputs by dspg_split_cuda
+  int64_t static_width_ = 0;  // the static body's channels as run ($PRIORMOTION_DSPG_STATIC_PAD)
 };
 
 // fsd_corner_weight (ops/fsd_decode.py) of a (C, Cin, 3, 3) float64 weight for nearest x scale.
