@@ -367,7 +367,7 @@ RVpEOutput RVpE::operator()(const at::Tensor& features, const at::Tensor& inc,
   // with ATen first). CPU: one pass, float32 math rounded once.
   at::Tensor x2, x2_norm;
 #if PRIORMOTION_WITH_CUDA
-  if (tsa_cuda_ && tsa_pooled_)
+  if (tsa_pooled_)
     std::tie(x2, x2_norm) = motion_tokens_ln_pooled_cuda(m0, kDown, tok_weight_t_f_, tok_bias_f_,
                                                          tsa_ln1_w_f_, tsa_ln1_b_f_, 1e-5);
 #endif

@@ -75,14 +75,7 @@ __device__ __forceinline__ void wait_tiles(const unsigned* flags, int tile, int 
     const int y = ty + dy, x = tx + dx;
     if (y >= 0 && y < tiles_y && x >= 0 && x < tiles_x && (!phase_b || h == 1 || n == 4)) {
       const unsigned* f = flags + 2 * (tile + dy * tiles_x + dx) + h;
-      const uint64_t start = global_ns();
-      for (unsigned polls = 1;; ++polls) {
-        unsigned seen;
-        asm volatile("ld.acquire.gpu.global.u32 %0, [%1];" : "=r"(seen) : "l"(f) : "memory");
-        if (seen >= target) break;
-        __nanosleep(20);
-        if (polls % 1024 == 0 && global_ns() - start > 60ull * 1000 * 1000 * 1000) __trap();
-      }
+      wait_at_least(f, target, 20);
       __threadfence();
     }
   }
@@ -286,11 +279,6 @@ auto kernel_of() {
   return &fused_rollout_kernel<T, kAct>;
 }
 
-// The kernel needs more than the default 48 KB of dynamic shared memory; false where the device
-// cannot give it.
-bool configure(const void* kernel) {
-  return cuda_launch::try_allow_dynamic_shared_memory(kernel, static_cast<int>(kSmemBytes));
-}
 
 }  // namespace
 
@@ -313,7 +301,10 @@ int fused_rollout_grid(bool bf16, int device, int64_t batch, int64_t height, int
   // Both candidates share the kernel's resources; the tanh instantiation stands for both.
   const auto kernel = bf16 ? kernel_of<__nv_bfloat16, Candidate::kTanh>()
                            : kernel_of<__half, Candidate::kTanh>();
-  if (!configure(reinterpret_cast<const void*>(kernel))) return 0;
+  // More than the default 48 KB of dynamic shared memory: 0 where the device cannot give it.
+  if (!cuda_launch::try_allow_dynamic_shared_memory(reinterpret_cast<const void*>(kernel),
+                                                    static_cast<int>(kSmemBytes)))
+    return 0;
   int per_sm = 0;
   if (cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, kBlockThreads, kSmemBytes) !=
       cudaSuccess) {
@@ -344,13 +335,8 @@ void launch_fused_rollout(const FusedRolloutArgs& a, bool bf16, Candidate act, i
   attr[0].val.cooperative = 1;
   cfg.attrs = attr;
   cfg.numAttrs = 1;
-  const auto launch = [&](auto kernel) {
-    TORCH_CHECK(configure(reinterpret_cast<const void*>(kernel)), "sgru_rollout: the fused kernel's shared memory (",
-                kSmemBytes, " bytes) is not available on this device");
-    C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, a));
-  };
-  dispatch_rollout(bf16, act, [&](auto dtype, auto candidate) {
-    launch(kernel_of<typename decltype(dtype)::type, decltype(candidate)::value>());
+  launch_rollout(cfg, bf16, act, a, "fused", [](auto dtype, auto candidate) {
+    return kernel_of<typename decltype(dtype)::type, decltype(candidate)::value>();
   });
 }
 

@@ -191,11 +191,6 @@ auto kernel_of() {
   return &one_barrier_rollout_kernel<T, kAct>;
 }
 
-// The kernel needs more than the default 48 KB of dynamic shared memory; false where the device
-// cannot give it.
-bool configure(const void* kernel) {
-  return cuda_launch::try_allow_dynamic_shared_memory(kernel, static_cast<int>(kSmemBytes));
-}
 
 cudaLaunchConfig_t launch_config(int grid, cudaStream_t stream, cudaLaunchAttribute (&attr)[2]) {
   cudaLaunchConfig_t cfg = {};
@@ -236,7 +231,10 @@ int one_barrier_grid(bool bf16, int device, int64_t batch, int64_t height, int64
   if (major < 9 || !coop) return 0;  // thread-block clusters: sm_90+
   const auto kernel = bf16 ? kernel_of<__nv_bfloat16, Candidate::kTanh>()
                            : kernel_of<__half, Candidate::kTanh>();
-  if (!configure(reinterpret_cast<const void*>(kernel))) return 0;
+  // More than the default 48 KB of dynamic shared memory: 0 where the device cannot give it.
+  if (!cuda_launch::try_allow_dynamic_shared_memory(reinterpret_cast<const void*>(kernel),
+                                                    static_cast<int>(kSmemBytes)))
+    return 0;
   const int64_t tiles = batch * ((height + kTile - 1) / kTile) * ((width + kTile - 1) / kTile);
   if (tiles > (int64_t{1} << 24)) return 0;
   cudaLaunchAttribute attr[2];
@@ -258,13 +256,8 @@ void launch_one_barrier_rollout(const FusedRolloutArgs& a, bool bf16, Candidate 
   C10_CUDA_CHECK(cudaMemsetAsync(a.barrier, 0, sizeof(unsigned), stream));
   cudaLaunchAttribute attr[2];
   const cudaLaunchConfig_t cfg = launch_config(grid, stream, attr);
-  const auto launch = [&](auto kernel) {
-    TORCH_CHECK(configure(reinterpret_cast<const void*>(kernel)), "sgru_rollout: the one-barrier kernel's shared memory (",
-                kSmemBytes, " bytes) is not available on this device");
-    C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, a));
-  };
-  dispatch_rollout(bf16, act, [&](auto dtype, auto candidate) {
-    launch(kernel_of<typename decltype(dtype)::type, decltype(candidate)::value>());
+  launch_rollout(cfg, bf16, act, a, "one-barrier", [](auto dtype, auto candidate) {
+    return kernel_of<typename decltype(dtype)::type, decltype(candidate)::value>();
   });
 }
 
