@@ -504,6 +504,28 @@ def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, mon
     assert err <= 2 * err_split + 1e-6, (err, err_split)
 
 
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "bf16"])
+@pytest.mark.parametrize("batch", [1, 2])
+def test_cuda_pipelined_fsd_equals_the_fused_one(path, precision, batch, monkeypatch):
+    """The fused FSD launched beside the rollout ($PRIORMOTION_FSD_PIPELINED=1: each step's blocks
+    wait on the rollout's step counter) gives the fused FSD's frames after the rollout
+    ($PRIORMOTION_FSD_FUSED=1) bit for bit, graph-captured and eager; the report names the
+    route. (Unset, the first variable changes nothing: checked by the other FSD tests.)"""
+    bev = _bev(batch, seed=41)
+    monkeypatch.setenv("PRIORMOTION_FSD_FUSED", "1")
+    after, rep_after = _cuda_frame_under(monkeypatch, path, precision, bev, "PRIORMOTION_FSD_PIPELINED", "0")
+    beside, rep = _cuda_frame_under(monkeypatch, path, precision, bev, "PRIORMOTION_FSD_PIPELINED", "1")
+    assert "pipelined beside the rollout" in rep and "pipelined beside the rollout" not in rep_after
+    for a, b in zip(after, beside):
+        assert torch.equal(a, b)
+    eng = _engine(path, precision, "cuda", cuda_graph=False)  # $PRIORMOTION_FSD_PIPELINED=1 still set
+    with torch.inference_mode():
+        for _ in range(2):
+            for a, b in zip(after, eng.run_frame(bev)):
+                assert torch.equal(a, b.cpu())
+
+
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
 def test_fsd_tap_sums_are_as_exact_as_the_corners(model, path, device, precision, monkeypatch):

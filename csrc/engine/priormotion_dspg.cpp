@@ -18,6 +18,7 @@
 #include "engine/cuda_graph.h"
 #include "engine/dspg_split.h"
 #include "engine/priormotion_parts.h"
+#include "ops/fsd_corner_decode/cuda/fsd_corner_decode_pipelined.h"
 #include "ops/ops.h"
 #include "ops/sgru_step/cuda/sgru_rollout_terms.h"
 
@@ -137,9 +138,11 @@ DSpG::DSpG(const PriorMotionConfig& cfg, Weights& w, const Target& t) : cfg_(cfg
   // tiles only; a wgmma version would be the next step). Its corners are float32 sums, never
   // rounded to the engine dtype as the conv's output is, so its frames differ in the last bits.
   const bool half = t.dtype == at::kHalf || t.dtype == at::kBFloat16;
+  const bool pipelined = env_is("PRIORMOTION_FSD_PIPELINED", "1");
   if (!fsd_tapsum_on_ && t.device.is_cuda() && half && hid == 64 && fsd == 32 && kUp == 4 &&
-      env_is("PRIORMOTION_FSD_FUSED", "1"))
+      (env_is("PRIORMOTION_FSD_FUSED", "1") || pipelined))
     fsd_corner_w_ = corner_w.to(t.device, t.dtype).contiguous(at::MemoryFormat::ChannelsLast);
+  fsd_pipelined_ = pipelined && fsd_corner_w_.defined() && sgru_terms_;
   fsd_base_ = conv(f1w.slice(1, hid), f1b, 1);
   // The bodies' inputs in one CUDA pass (engine/dspg_split.h), 6 us faster a replay than ATen's
   // three launches (H200, session 32: 6 of 6 in-process rounds); $PRIORMOTION_DSPG_SPLIT_ATEN=1
@@ -230,10 +233,17 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> DSpG::operator()(const at::Tensor
     const int64_t gates = gate_wh_.size(0);
     // (The rollout as k launches with each chunk's FSD on a side stream beside the next chunk's
     // rollout, PRIORMOTION_FSD_OVERLAP=k on session 29's branch, was 41-83 us slower a frame for
-    // k = 2 and 4: H100, session 30, 6/6 in-process rounds. The FSD tail runs after the rollout.)
+    // k = 2 and 4: H100, session 30, 6/6 in-process rounds. The pipelined FSD below runs beside
+    // one rollout launch instead, taking only what its resident CTAs leave of the SMs.)
+    // The FSD base joins first there: nothing may come between the rollout and its consumer.
+    if (fsd_pipelined_) base_side.join();
+    StepProgress progress;
     hs = sgru_cuda::sgru_rollout_from_terms_cuda(dyn_h0[1], zt.slice(1, 0, gates), zt.slice(1, gates),
                                                  gate_wh_, cand_wh_, cfg_.out_seq_len,
-                                                 cfg_.sgru_candidate);
+                                                 cfg_.sgru_candidate, fsd_pipelined_ ? &progress : nullptr);
+    if (fsd_pipelined_)
+      return slices(fsd_cuda::fsd_corner_decode_pipelined(hs, fsd_corner_w_, base, fsd_w2_, fsd_b2_, kUp,
+                                                          progress));
   }
 #endif
   if (!hs.defined())
@@ -285,6 +295,10 @@ std::vector<std::string> DSpG::describe() const {
                         "maps per call; CPU: per step) + priormotion::fsd_tapsum_decode over those "
                         "steps in one pass (the phase's signed sum of 1-9 values + base + ReLU + "
                         "1x1)"
+                  : fsd_pipelined_
+                      ? "fsd_corner_decode's kernel pipelined beside the rollout (each step's "
+                        "blocks start once the rollout has finished it; programmatic dependent "
+                        "launch; $PRIORMOTION_FSD_PIPELINED=1)"
                   : fsd_corner_w_.defined()
                       ? "priormotion::fsd_corner_decode over all steps (the 2x2 corner conv of h_t "
                         "as one tensor-core GEMM with fsd_decode as its epilogue; no corners in "

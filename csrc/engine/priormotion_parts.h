@@ -182,6 +182,10 @@ class DSpG {
   // + fsd_decode run (the default: without $PRIORMOTION_FSD_FUSED=1; the CPU, fp32/tf32, other
   // widths).
   at::Tensor fsd_corner_w_;
+  // With fsd_corner_w_ and the engine's rollout terms ($PRIORMOTION_FSD_PIPELINED=1, which implies
+  // the fused FSD): the FSD kernel launched beside the rollout, consuming its steps as they finish
+  // (ops/fsd_corner_decode/cuda/fsd_corner_decode_pipelined.h); the same bits as after it.
+  bool fsd_pipelined_ = false;
   // The FSD's route: the tap-sum maps (a 1x1 conv of h_t, 9 * fsd channels) + fsd_tapsum_decode
   // (7.1x fewer MACs than the corner conv), or the corner conv + fsd_decode. Tap sums on the CPU
   // by default, corners on CUDA until measured there; $PRIORMOTION_FSD_TAPSUM=1 / =0 at

@@ -11,6 +11,7 @@
 #include "engine/cumulative_motion.h"
 #include "engine/instance_inputs.h"
 #include "engine/tsa_tokens.h"
+#include "ops/fsd_corner_decode/cuda/fsd_corner_decode_pipelined.h"
 #include "ops/sgru_step/cuda/sgru_rollout_terms.h"
 #include "ops/voxel_cells/voxel_cells.h"
 
@@ -61,12 +62,36 @@ void bind_engine_passes(pybind11::module_& m) {
         pybind11::arg("probs"), pybind11::arg("index"), pybind11::arg("down"), pybind11::arg("blk"),
         pybind11::arg("cell"), pybind11::arg("scale"),
         "engine/instance_inputs.h: instance_inputs_cuda (a test hook).");
-  m.def("_sgru_rollout_from_terms_cuda", &priormotion::sgru_cuda::sgru_rollout_from_terms_cuda,
+  m.def("_sgru_rollout_from_terms_cuda",
+        [](const at::Tensor& h0, const at::Tensor& gz, const at::Tensor& cz, const at::Tensor& wg,
+           const at::Tensor& wc, int64_t steps, c10::string_view candidate) {
+          return priormotion::sgru_cuda::sgru_rollout_from_terms_cuda(h0, gz, cz, wg, wc, steps, candidate);
+        },
         pybind11::arg("h0"), pybind11::arg("gate_z"), pybind11::arg("cand_z"),
         pybind11::arg("gate_weight_h"), pybind11::arg("cand_weight_h"), pybind11::arg("steps"),
         pybind11::arg("candidate"),
         "ops/sgru_step/cuda/sgru_rollout_terms.h: the CUDA rollout from its step-invariant terms, "
         "as the PriorMotion engine runs it (a test hook).");
+  // The engine's $PRIORMOTION_FSD_PIPELINED=1 tail on its own: the rollout, then the FSD kernel
+  // launched beside it, consuming its steps as they finish.
+  m.def("_sgru_rollout_then_fsd_pipelined_cuda",
+        [](const at::Tensor& h0, const at::Tensor& gz, const at::Tensor& cz, const at::Tensor& wg,
+           const at::Tensor& wc, int64_t steps, c10::string_view candidate, const at::Tensor& corner_weight,
+           const at::Tensor& base, const at::Tensor& weight, const at::Tensor& bias, int64_t scale) {
+          priormotion::StepProgress progress;
+          at::Tensor hs = priormotion::sgru_cuda::sgru_rollout_from_terms_cuda(h0, gz, cz, wg, wc, steps,
+                                                                                candidate, &progress);
+          at::Tensor delta = priormotion::fsd_cuda::fsd_corner_decode_pipelined(
+              hs, corner_weight, base, weight, bias, scale, progress);
+          return std::make_tuple(hs, delta, static_cast<bool>(progress));
+        },
+        pybind11::arg("h0"), pybind11::arg("gate_z"), pybind11::arg("cand_z"),
+        pybind11::arg("gate_weight_h"), pybind11::arg("cand_weight_h"), pybind11::arg("steps"),
+        pybind11::arg("candidate"), pybind11::arg("corner_weight"), pybind11::arg("base"),
+        pybind11::arg("weight"), pybind11::arg("bias"), pybind11::arg("scale"),
+        "The rollout from its terms, then fsd_cuda::fsd_corner_decode_pipelined beside it "
+        "(ops/fsd_corner_decode/cuda/fsd_corner_decode_pipelined.h) -> (hs, delta, whether the "
+        "FSD waited on the rollout's step counter) (a test hook).");
   // The raw-points graph's prologue kernel over device memory: the engine hands it mapped
   // page-locked host memory, which compute-sanitizer's racecheck cannot follow (session 28: the
   // tool faults, "1 hazard" that is its own failure), so this checks the same kernel code.

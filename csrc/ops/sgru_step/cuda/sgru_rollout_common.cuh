@@ -1,9 +1,9 @@
 // SPDX-License-Identifier: Apache-2.0
 // What the two fused SGRU rollout kernels share (sgru_rollout_fused.cu: two grid barriers a step;
 // sgru_rollout_one_barrier.cu: one): the grid-wide barrier (both are launched cooperatively, so
-// every CTA is co-resident and a wait is microseconds) with its acquire poll, which the per-tile
-// flags of PRIORMOTION_SGRU_SYNC=neighbors use too, and the launch over the storage dtype and the
-// candidate activation.
+// every CTA is co-resident and a wait is microseconds) on common/cuda_poll.cuh's acquire poll,
+// which the per-tile flags of PRIORMOTION_SGRU_SYNC=neighbors use too, and the launch over the
+// storage dtype and the candidate activation.
 #pragma once
 
 #include <c10/cuda/CUDAException.h>
@@ -16,31 +16,13 @@
 #include <type_traits>
 
 #include "common/cuda_launch.cuh"
+#include "common/cuda_poll.cuh"
 #include "ops/sgru_step/cuda/sgru_rollout_fused.h"
 #include "ops/sgru_step/sgru_step.h"
 
 namespace priormotion::sgru_cuda {
 
-__device__ __forceinline__ uint64_t global_ns() {
-  uint64_t t;
-  asm volatile("mov.u64 %0, %globaltimer;" : "=l"(t));
-  return t;
-}
-
-// The calling thread polls *flag (acquire, GPU scope), sleeping sleep_ns between polls, until it
-// reaches target. A wait that lasts a minute (a broken invariant, not slowness: compute-sanitizer
-// stretches it to milliseconds) traps, which fails the launch with an error instead of hanging
-// the process.
-__device__ __forceinline__ void wait_at_least(const unsigned* flag, unsigned target, unsigned sleep_ns) {
-  const uint64_t start = global_ns();
-  for (unsigned polls = 1;; ++polls) {
-    unsigned seen;
-    asm volatile("ld.acquire.gpu.global.u32 %0, [%1];" : "=r"(seen) : "l"(flag) : "memory");
-    if (seen >= target) return;
-    __nanosleep(sleep_ns);
-    if (polls % 1024 == 0 && global_ns() - start > 60ull * 1000 * 1000 * 1000) __trap();
-  }
-}
+using cuda_poll::wait_at_least;
 
 // Every thread waits until all CTAs have arrived `target / gridDim.x` times in all. Writes before
 // the barrier are visible to ld.cg reads after it (fence, add, acquire poll, fence).
@@ -53,6 +35,27 @@ __device__ __forceinline__ void grid_barrier(unsigned* counter, unsigned target)
     __threadfence();
   }
   __syncthreads();
+}
+
+// The arrival half of grid_barrier, without the wait: the two-barrier kernel's last arrival after
+// its last step, so that the counter reaches 2 * steps * gridDim.x and a kernel consuming the steps
+// as they finish (fsd_corner_decode_pipelined.h) sees the last one too.
+__device__ __forceinline__ void grid_arrive(unsigned* counter) {
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    __threadfence();
+    atomicAdd(counter, 1u);
+  }
+}
+
+// Lets a kernel launched after this one with programmatic stream serialization (cudaLaunchAttribute
+// ProgrammaticStreamSerialization) start once every CTA of this grid has run this: with all of the
+// cooperative grid resident, the dependent's CTAs can only take what is left of the SMs, and never
+// keep a rollout CTA from starting. A no-op without such a dependent, and before sm_90.
+__device__ __forceinline__ void allow_dependent_launch() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("griddepcontrol.launch_dependents;" ::: "memory");
+#endif
 }
 
 template <typename T>

@@ -139,6 +139,7 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
   const int wm = warp & 3, wn = warp >> 2, g = lane >> 2, q = lane & 3;
   const int H = a.height, W = a.width;
+  allow_dependent_launch();  // every CTA is resident: a step consumer may take the SMs' remainder
 
   {  // This half's weight rows, read once for the whole rollout.
     constexpr int kChunks = kK / 8;  // 16-byte chunks a row
@@ -272,6 +273,9 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
     }
     if (!a.flags && step + 1 < a.steps) grid_barrier(a.barrier, ++arrivals * gridDim.x);
   }
+  // The counter now reads 2 * steps * gridDim.x once every CTA is through: step t is complete when
+  // it reaches 2 * (t + 1) * gridDim.x (RolloutProgress, sgru_rollout_terms.h).
+  if (!a.flags && a.steps > 0) grid_arrive(a.barrier);
 }
 
 template <typename T, Candidate kAct>

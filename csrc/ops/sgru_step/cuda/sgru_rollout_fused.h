@@ -33,7 +33,11 @@ struct FusedRolloutArgs {
   void* out;           // (steps, B, H, W, 64): step t's state, which step t + 1 reads as h
   void* rh;            // scratch (B, H, W, 64): reset * h of the current step
   float* u;            // scratch (B, H, W, 64): the update gate of the current step
-  unsigned* barrier;   // one counter, zero at launch (the launcher clears it on the stream)
+  // One counter, zero at launch (the launcher clears it on the stream). With grid barriers each
+  // CTA adds 1 after every phase (the last phase too), so step t is complete once it reads
+  // 2 * (t + 1) * gridDim.x: a kernel started beside the rollout (it allows programmatic
+  // dependent launch once all its CTAs run) can consume the steps as they finish.
+  unsigned* barrier;
   // nullptr: grid barriers between the phases; else barrier + 1, 2 per 8 x 8 tile ([tile][half],
   // cleared with the counter): phases wait only for the neighbour tiles they depend on.
   unsigned* flags;

@@ -12,6 +12,8 @@
 
 #include <cstdint>
 
+#include "common/step_progress.h"
+
 namespace priormotion::sgru_cuda {
 
 // h0 (B, hid, H, W); gate_z (B, 2*hid, H, W) = conv3x3(Z0, gate_weight[:, :latent]) + gate_bias;
@@ -20,9 +22,13 @@ namespace priormotion::sgru_cuda {
 // All CUDA tensors of h0's dtype on its device. Returns sgru_rollout's (B, steps, hid, H, W), a
 // permuted (steps, B, H, W, hid) buffer. The z terms may be channel slices of one channels-last
 // map (read in place by the fused kernel); anything else is made channels-last dense first.
+// With `progress`: where the two-barrier fused kernel ran (the default on sm_80+ at hid 64,
+// fp16/bf16), its step counter, for a kernel launched next on the stream to consume the steps
+// while the rollout runs (fsd_corner_decode_pipelined.h); left empty elsewhere (the steps are
+// complete when the next kernel on the stream starts).
 at::Tensor sgru_rollout_from_terms_cuda(const at::Tensor& h0, const at::Tensor& gate_z,
                                         const at::Tensor& cand_z, const at::Tensor& gate_weight_h,
                                         const at::Tensor& cand_weight_h, int64_t steps,
-                                        c10::string_view candidate);
+                                        c10::string_view candidate, StepProgress* progress = nullptr);
 
 }  // namespace priormotion::sgru_cuda

@@ -180,7 +180,7 @@ at::Tensor fused_readable(const at::Tensor& t) {
 // $PRIORMOTION_SGRU_FUSED=0. Returns false (nothing launched) elsewhere.
 bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& cz_in,
                const at::Tensor& wg, const at::Tensor& wc, at::Tensor& out5, int64_t steps,
-               Candidate act, cudaStream_t stream) {
+               Candidate act, cudaStream_t stream, StepProgress* progress) {
   const auto dtype = h0.scalar_type();
   if ((dtype != at::kHalf && dtype != at::kBFloat16) || h0.size(1) != sgru_cuda::kFusedHid ||
       steps > 65536 || !sgru_cuda::fused_rollout_requested())  // 32-bit barrier counts
@@ -213,10 +213,13 @@ bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& 
                                 static_cast<int>(B), static_cast<int>(H), static_cast<int>(W),
                                 static_cast<int>(steps), static_cast<int>(pixel_stride(gz)),
                                 static_cast<int>(pixel_stride(cz))};
-  if (grid1)
+  if (grid1) {
     sgru_cuda::launch_one_barrier_rollout(a, bf16, act, grid1, stream);
-  else
+  } else {
     sgru_cuda::launch_fused_rollout(a, bf16, act, grid, stream);
+    if (progress != nullptr && !neighbours)  // 2 arrivals a CTA and step (sgru_rollout_fused.h)
+      *progress = StepProgress{{barrier, rh, u, hc, gz, cz, wg, wc}, counter, 2u * static_cast<unsigned>(grid)};
+  }
   return true;
 }
 
@@ -233,14 +236,14 @@ std::pair<at::Tensor, at::Tensor> rollout_buffer(const at::Tensor& h0, int64_t s
 // buffer that the steps write in place (as on CPU).
 at::Tensor rollout_from_terms(const at::Tensor& h0, const at::Tensor& gz, const at::Tensor& cz,
                               const at::Tensor& wg_in, const at::Tensor& wc_in, int64_t steps,
-                              Candidate act) {
+                              Candidate act, StepProgress* progress = nullptr) {
   const int64_t hid = h0.size(1);
   auto [out5, out] = rollout_buffer(h0, steps);
   if (out.numel() == 0) return out;
   check_cudnn();
   const at::Tensor wg = wg_in.contiguous(kCL), wc = wc_in.contiguous(kCL);  // no copy if prepared
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
-  if (run_fused(h0, gz, cz, wg, wc, out5, steps, act, stream)) return out;
+  if (run_fused(h0, gz, cz, wg, wc, out5, steps, act, stream, progress)) return out;
   const at::Tensor gzd = gz.contiguous(kCL), czd = cz.contiguous(kCL);  // the gate passes' layout
   const int sms = sm_count(h0);
   StepBuffers buf = StepBuffers::make(out5.select(0, 0).permute({0, 3, 1, 2}), hid);
@@ -288,7 +291,7 @@ at::Tensor sgru_cuda::sgru_rollout_from_terms_cuda(const at::Tensor& h0, const a
                                                    const at::Tensor& cand_z,
                                                    const at::Tensor& gate_weight_h,
                                                    const at::Tensor& cand_weight_h, int64_t steps,
-                                                   c10::string_view candidate) {
+                                                   c10::string_view candidate, StepProgress* progress) {
   // sgru_step's checks: the terms and the h halves are exactly a step's arguments.
   const Candidate act = sgru_step_detail::check_step_inputs(h0, gate_z, cand_z, gate_weight_h,
                                                             cand_weight_h, candidate);
@@ -296,7 +299,8 @@ at::Tensor sgru_cuda::sgru_rollout_from_terms_cuda(const at::Tensor& h0, const a
   check_cuda({{"h", &h0}, {"gate_z", &gate_z}, {"cand_z", &cand_z},
               {"gate_weight", &gate_weight_h}, {"cand_weight", &cand_weight_h}});
   const c10::cuda::CUDAGuard guard(h0.device());
-  return rollout_from_terms(h0, gate_z, cand_z, gate_weight_h, cand_weight_h, steps, act);
+  if (progress != nullptr) *progress = StepProgress{};
+  return rollout_from_terms(h0, gate_z, cand_z, gate_weight_h, cand_weight_h, steps, act, progress);
 }
 
 TORCH_LIBRARY_IMPL(priormotion, CUDA, m) {
