@@ -25,14 +25,22 @@ namespace priormotion::sgru_cuda {
 using cuda_poll::wait_at_least;
 
 // Every thread waits until all CTAs have arrived `target / gridDim.x` times in all. Writes before
-// the barrier are visible to ld.cg reads after it (fence, add, acquire poll, fence).
-__device__ __forceinline__ void grid_barrier(unsigned* counter, unsigned target) {
+// the barrier are visible to ld.cg reads after it (fence, add, acquire poll, fence). `lean`
+// ($PRIORMOTION_SGRU_BARRIER=lean, opt-in until timed): the arrival as one release reduction and
+// no fence after the poll, whose acquire already orders the reads after it (the CTA's other
+// threads through the bar.sync that follows, as the fence's would).
+__device__ __forceinline__ void grid_barrier(unsigned* counter, unsigned target, bool lean = false) {
   __syncthreads();
   if (threadIdx.x == 0) {
-    __threadfence();
-    atomicAdd(counter, 1u);
-    wait_at_least(counter, target, 32);
-    __threadfence();
+    if (lean) {
+      asm volatile("red.release.gpu.global.add.u32 [%0], 1;" : : "l"(counter) : "memory");
+      wait_at_least(counter, target, 32);
+    } else {
+      __threadfence();
+      atomicAdd(counter, 1u);
+      wait_at_least(counter, target, 32);
+      __threadfence();
+    }
   }
   __syncthreads();
 }

@@ -213,7 +213,7 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
       __syncthreads();  // the halo is reloaded by the next tile
       if (a.flags) publish_tile(a.flags + 2 * tile + half, 2u * step + 1);
     }
-    if (!a.flags) grid_barrier(a.barrier, ++arrivals * gridDim.x);
+    if (!a.flags) grid_barrier(a.barrier, ++arrivals * gridDim.x, a.lean_barrier != 0);
 
     // Phase B: this half's candidate channels and the state update.
     for (int tile = slot; tile < tiles; tile += slots) {
@@ -271,7 +271,7 @@ __global__ void __launch_bounds__(kBlockThreads, 1) fused_rollout_kernel(const F
       __syncthreads();
       if (a.flags) publish_tile(a.flags + 2 * tile + half, 2u * step + 2);
     }
-    if (!a.flags && step + 1 < a.steps) grid_barrier(a.barrier, ++arrivals * gridDim.x);
+    if (!a.flags && step + 1 < a.steps) grid_barrier(a.barrier, ++arrivals * gridDim.x, a.lean_barrier != 0);
   }
   // The counter now reads 2 * steps * gridDim.x once every CTA is through: step t is complete when
   // it reaches 2 * (t + 1) * gridDim.x (RolloutProgress, sgru_rollout_terms.h).
@@ -289,6 +289,11 @@ auto kernel_of() {
 bool neighbour_sync_requested() {
   const char* v = std::getenv("PRIORMOTION_SGRU_SYNC");
   return v != nullptr && std::string(v) == "neighbors";
+}
+
+bool lean_barrier_requested() {
+  const char* v = std::getenv("PRIORMOTION_SGRU_BARRIER");
+  return v != nullptr && std::string(v) == "lean";
 }
 
 bool fused_rollout_requested() {

@@ -43,7 +43,13 @@ struct FusedRolloutArgs {
   unsigned* flags;
   int batch, height, width, steps;
   int gz_stride, cz_stride;  // elements from one pixel of gz / cz to the next (128 / 64 if dense)
+  int lean_barrier = 0;      // the two-barrier kernel's grid barriers in their lean form (below)
 };
+
+// $PRIORMOTION_SGRU_BARRIER=lean (read at each launch; opt-in until timed on a GPU): the
+// two-barrier kernel arrives with one red.release and drops the fence after its acquire poll
+// (grid_barrier, sgru_rollout_common.cuh). The same bits.
+bool lean_barrier_requested();
 
 // $PRIORMOTION_SGRU_SYNC=neighbors (read at each launch): per-tile flags instead of grid barriers
 // (FusedRolloutArgs::flags). Unset or anything else: grid barriers. The same bits, tests pass and

@@ -212,7 +212,8 @@ bool run_fused(const at::Tensor& h0, const at::Tensor& gz_in, const at::Tensor& 
                                 neighbours ? counter + 1 : nullptr,
                                 static_cast<int>(B), static_cast<int>(H), static_cast<int>(W),
                                 static_cast<int>(steps), static_cast<int>(pixel_stride(gz)),
-                                static_cast<int>(pixel_stride(cz))};
+                                static_cast<int>(pixel_stride(cz)),
+                                sgru_cuda::lean_barrier_requested() ? 1 : 0};
   if (grid1) {
     sgru_cuda::launch_one_barrier_rollout(a, bf16, act, grid1, stream);
   } else {
