@@ -12,6 +12,7 @@
 #include <cstdint>
 #include <type_traits>
 
+#include "common/cuda_launch.cuh"
 #include "engine/conv_epilogue.h"
 
 namespace priormotion::engine {
@@ -77,7 +78,6 @@ bool conv_epilogue_cuda(at::Tensor& y, const std::optional<at::Tensor>& bias,
   constexpr int kThreads = 256;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, dt, "conv_epilogue", [&] {
     constexpr int kWide = 16 / sizeof(scalar_t);
-    const auto aligned = [](const void* p) { return reinterpret_cast<uintptr_t>(p) % 16 == 0; };
     const auto launch = [&](auto vec) {
       constexpr int kVec = decltype(vec)::value;
       const int64_t groups = n / kVec;
@@ -87,7 +87,7 @@ bool conv_epilogue_cuda(at::Tensor& y, const std::optional<at::Tensor>& bias,
           y.mutable_data_ptr<scalar_t>(), bias ? bias->const_data_ptr<scalar_t>() : nullptr,
           add ? add->const_data_ptr<scalar_t>() : nullptr, n, channels, relu);
     };
-    if (channels % kWide == 0 && aligned(y.const_data_ptr()) && (!add || aligned(add->const_data_ptr())))
+    if (channels % kWide == 0 && cuda_launch::is_aligned16(y) && (!add || cuda_launch::is_aligned16(*add)))
       launch(std::integral_constant<int, kWide>{});
     else
       launch(std::integral_constant<int, 1>{});

@@ -13,6 +13,7 @@
 #include <cstdint>
 
 #include "common/check.h"
+#include "common/cuda_launch.cuh"
 #include "common/cuda_mma.cuh"
 #include "engine/dspg_split.h"
 
@@ -54,10 +55,6 @@ __global__ void dspg_split_kernel(const T* __restrict__ prior, const T* __restri
   }
 }
 
-bool aligned16(const at::Tensor& t) {
-  return reinterpret_cast<uintptr_t>(t.const_data_ptr()) % 16 == 0;
-}
-
 }  // namespace
 
 bool dspg_split_cuda_applies(const at::Tensor& prior, const at::Tensor& p) {
@@ -67,7 +64,7 @@ bool dspg_split_cuda_applies(const at::Tensor& prior, const at::Tensor& p) {
          p.dim() == 4 && p.size(0) == prior.size(0) && p.size(1) == 1 &&
          p.size(2) == prior.size(2) && p.size(3) == prior.size(3) && prior.size(1) % kVec == 0 &&
          prior.is_contiguous(at::MemoryFormat::ChannelsLast) && p.is_contiguous() &&
-         aligned16(prior);
+         cuda_launch::is_aligned16(prior);
 }
 
 std::pair<at::Tensor, at::Tensor> dspg_split_cuda(const at::Tensor& prior, const at::Tensor& p) {
