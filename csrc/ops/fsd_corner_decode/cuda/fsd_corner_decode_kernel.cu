@@ -390,11 +390,23 @@ at::Tensor fsd_cuda::fsd_corner_decode_pipelined(const at::Tensor& hidden, const
   for_dtype(r, [&](auto tag) {
     using A = decltype(tag);
     using T = typename CudaType<A>::type;
-    C10_CUDA_CHECK(cudaLaunchKernelEx(
-        &cfg, fsd_corner_decode_pipelined_kernel<T>, reinterpret_cast<const T*>(r.hidden.const_data_ptr<A>()),
-        reinterpret_cast<const T*>(r.wc.const_data_ptr<A>()), reinterpret_cast<const T*>(r.base.const_data_ptr<A>()),
-        r.w2.const_data_ptr<float>(), r.b2.const_data_ptr<float>(),
-        reinterpret_cast<T*>(r.out.mutable_data_ptr<A>()), r.g, wait));
+    const auto launch = [&] {
+      return cudaLaunchKernelEx(&cfg, fsd_corner_decode_pipelined_kernel<T>,
+                                reinterpret_cast<const T*>(r.hidden.const_data_ptr<A>()),
+                                reinterpret_cast<const T*>(r.wc.const_data_ptr<A>()),
+                                reinterpret_cast<const T*>(r.base.const_data_ptr<A>()), r.w2.const_data_ptr<float>(),
+                                r.b2.const_data_ptr<float>(), reinterpret_cast<T*>(r.out.mutable_data_ptr<A>()),
+                                r.g, wait);
+    };
+    cudaError_t e = launch();
+    if (e != cudaSuccess && cfg.numAttrs > 0) {  // a driver that refuses the attribute here: after
+      (void)cudaGetLastError();                  // the rollout, where every wait passes at once
+      TORCH_WARN_ONCE("fsd_corner_decode_pipelined: programmatic dependent launch refused (",
+                      cudaGetErrorString(e), "); the FSD runs after the rollout");
+      cfg.numAttrs = 0;
+      e = launch();
+    }
+    C10_CUDA_CHECK(e);
   });
   return r.out;
 }
