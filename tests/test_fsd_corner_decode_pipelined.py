@@ -53,6 +53,19 @@ def test_cuda_pipelined_equals_the_op_after_the_rollout(dtype, candidate, shape)
 
 
 @cuda_only
+@pytest.mark.parametrize("phases", ["4", "8", "16"])
+@pytest.mark.parametrize("shape", SHAPES[:3], ids=SHAPE_IDS[:3])
+def test_cuda_pipelined_phases_a_block(phases, shape, monkeypatch):
+    """$PRIORMOTION_FSD_PIPELINED_PHASES (4, 8 or 16 of the 16 phases a block, read at each
+    launch) changes only how the work is cut into blocks: the op's bits after the rollout."""
+    monkeypatch.setenv("PRIORMOTION_FSD_PIPELINED_PHASES", phases)
+    h0, terms, steps, fsd = _inputs(torch.float16, shape)
+    hs, delta, waited = _pipelined(h0, terms, steps, "tanh", fsd)
+    assert waited
+    assert torch.equal(delta, fsd_corner_decode(hs, *fsd, 4, backend="native"))
+
+
+@cuda_only
 @pytest.mark.parametrize("dtype", [torch.float16])
 def test_cuda_pipelined_in_a_graph(dtype):
     """Captured in a CUDA graph (where the programmatic edge becomes a graph edge), replays with

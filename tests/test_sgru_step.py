@@ -1145,15 +1145,17 @@ def test_cuda_fused_rollout_neighbour_sync_equals_grid_barriers(dtype, shape, mo
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("shape", [(1, 64, 64, 20), (2, 13, 21, 6), (3, 40, 72, 3)],
                          ids=["design", "partial-tiles", "more-tiles-than-ctas"])
-def test_cuda_fused_rollout_lean_barrier_equals_the_default(dtype, shape, monkeypatch):
-    """PRIORMOTION_SGRU_BARRIER=lean (the grid barrier's arrival as one red.release, no fence after
-    the acquire poll) changes only how CTAs wait: the same bits as the default barrier, repeated,
-    and in a graph. A missing ordering would let a phase read a neighbour's stale h or rh."""
+def test_cuda_fused_rollout_lean_barrier_equals_the_fenced_one(dtype, shape, monkeypatch):
+    """The default grid barrier (its arrival as one red.release, no fence after the acquire poll)
+    changes only how CTAs wait: the same bits as PRIORMOTION_SGRU_BARRIER=fenced (fence, add,
+    poll, fence), repeated, and in a graph. A missing ordering would let a phase read a
+    neighbour's stale h or rh."""
     b, hh, ww, steps = shape
     m, _, z, h0 = _fused_inputs(dtype, b, hh, ww, steps, "tanh", seed=4)
     with torch.no_grad():
+        monkeypatch.setenv("PRIORMOTION_SGRU_BARRIER", "fenced")
         want = _rollout(m, z, h0, "tanh")
-        monkeypatch.setenv("PRIORMOTION_SGRU_BARRIER", "lean")
+        monkeypatch.delenv("PRIORMOTION_SGRU_BARRIER")
         for _ in range(3):
             assert torch.equal(_rollout(m, z, h0, "tanh"), want)
     if shape[0] == 1:

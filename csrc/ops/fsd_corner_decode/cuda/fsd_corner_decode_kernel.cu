@@ -22,9 +22,8 @@
 // Rows are ordered step-major (anchor, then sample, then step), so the blocks of step t come
 // before those of step t + 1. That is what the pipelined launch (fsd_corner_decode_pipelined.h)
 // needs: it starts beside the SGRU rollout that writes the hidden maps, each block waits until
-// the rollout's counter says its last step is complete, and takes 4 of the 16 phases (a step is
-// then 4 x as many blocks, about one an SM, so that every SM of the barrier-synchronised rollout
-// carries the same share). Every output is the same sum in either launch, so the same bits.
+// the rollout's counter says its last step is complete, and takes 16, 8 or 4 of the 16 phases.
+// Every output is the same sum in either launch, so the same bits.
 #include <ATen/core/Tensor.h>
 #include <ATen/cuda/CUDAContext.h>
 #include <ATen/ops/empty.h>
@@ -59,9 +58,8 @@ constexpr int kRowPad = kKdim + 8;       // a weight row in shared memory, +16 b
 constexpr int kStageElems = kC * kRowPad;
 constexpr int kWarps = 8;
 constexpr int kOut = 2;                  // FSD's 1x1 output channels (the motion's x, y)
-// The pipelined launch: phases a block, and the register cap that lets one of its blocks share an
-// SM with a rollout CTA (256 threads at <= 88 registers: 22,528 of the 65,536).
-constexpr int kPipelinedPhases = 4;
+// The pipelined launch's register cap, which lets one of its blocks share an SM with a rollout CTA
+// (256 threads at <= 88 registers: 22,528 of the 65,536).
 constexpr int kPipelinedRegs = 160;
 
 struct Geometry {
@@ -171,6 +169,22 @@ __device__ __forceinline__ void corner_decode_block(const T* __restrict__ hidden
     __syncthreads();  // phase p's weights are in; every warp is done with phase p - 1's buffer
     if (i + 1 < PH) issue(p + 1, (i + 1) & 1);
     const T* ws = sw + (i & 1) * kStageElems;
+    // The phase's base pixels first: their L2 round trip then hides behind the MMAs instead of
+    // standing between them and the next phase (0 where the pixel is outside the map: +0.0).
+    const int qy = p / kScale, qx = p - qy * kScale;
+    uint32_t based[MT][2][4];
+#pragma unroll
+    for (int mt = 0; mt < MT; ++mt) {
+#pragma unroll
+      for (int half = 0; half < 2; ++half) {
+        const int Y = kScale * ay[mt][half] + qy - 1, X = kScale * ax[mt][half] + qx - 1;
+        const bool valid = Y >= 0 && Y < g.H && X >= 0 && X < g.W;
+        const int b = map[mt][half] / g.T;
+        const T* bp = base + ((static_cast<int64_t>(b) * g.H + (valid ? Y : 0)) * g.W + (valid ? X : 0)) * kC + 2 * q;
+#pragma unroll
+        for (int nt = 0; nt < 4; ++nt) based[mt][half][nt] = valid ? load_pair(bp + nt * 8) : 0u;
+      }
+    }
     float acc[MT][4][4];
 #pragma unroll
     for (int mt = 0; mt < MT; ++mt)
@@ -193,21 +207,18 @@ __device__ __forceinline__ void corner_decode_block(const T* __restrict__ hidden
           mma_16816<T>(acc[mt][nt], a[mt][kk], bf[nt >> 1][(nt & 1) * 2], bf[nt >> 1][(nt & 1) * 2 + 1]);
     }
     // Epilogue: phase (qy, qx) of each anchor.
-    const int qy = p / kScale, qx = p - qy * kScale;
 #pragma unroll
     for (int mt = 0; mt < MT; ++mt) {
 #pragma unroll
       for (int half = 0; half < 2; ++half) {
         const int Y = kScale * ay[mt][half] + qy - 1, X = kScale * ax[mt][half] + qx - 1;
         const bool valid = Y >= 0 && Y < g.H && X >= 0 && X < g.W;
-        const int b = map[mt][half] / g.T;
-        const T* bp = base + ((static_cast<int64_t>(b) * g.H + (valid ? Y : 0)) * g.W + (valid ? X : 0)) * kC + 2 * q;
         float s[kOut];
 #pragma unroll
         for (int k = 0; k < kOut; ++k) s[k] = 0.0f;
 #pragma unroll
         for (int nt = 0; nt < 4; ++nt) {
-          const float2 bv = valid ? unpack2<T>(load_pair(bp + nt * 8)) : make_float2(0.0f, 0.0f);
+          const float2 bv = unpack2<T>(based[mt][half][nt]);
           const float v0 = relu_keep_nan(acc[mt][nt][half * 2] + bv.x);
           const float v1 = relu_keep_nan(acc[mt][nt][half * 2 + 1] + bv.y);
 #pragma unroll
@@ -239,14 +250,24 @@ __global__ void __launch_bounds__(kWarps * 32, 1)
 }
 
 // The pipelined launch beside the rollout (one anchor tile a warp: MT = 1 keeps the A fragments in
-// 64 registers, and the cap lets a block share an SM with a rollout CTA).
-template <typename T>
+// 64 registers, and the cap lets a block share an SM with a rollout CTA), PH of the 16 phases a block.
+template <typename T, int PH>
 __global__ void __maxnreg__(kPipelinedRegs)
     fsd_corner_decode_pipelined_kernel(const T* __restrict__ hidden, const T* __restrict__ wcorner,
                                        const T* __restrict__ base, const float* __restrict__ w2,
                                        const float* __restrict__ b2, T* __restrict__ out, Geometry g,
                                        StepWait wait) {
-  corner_decode_block<T, 1, kPipelinedPhases, true>(hidden, wcorner, base, w2, b2, out, g, wait);
+  corner_decode_block<T, 1, PH, true>(hidden, wcorner, base, w2, b2, out, g, wait);
+}
+
+// Phases a pipelined block ($PRIORMOTION_FSD_PIPELINED_PHASES = 4, 8 or 16, read at each launch;
+// default 16). Fewer phases a block load each block's A fragments more often but cut the work left
+// after the rollout's last step. (Session 34, H100: at 4 the kernel took 424 us beside a 223 us
+// rollout, one block of 21 us an SM at a time: it fell behind the steps.)
+int pipelined_phases() {
+  const char* v = std::getenv("PRIORMOTION_FSD_PIPELINED_PHASES");
+  const int n = v == nullptr ? 16 : std::atoi(v);
+  return n == 4 || n == 8 ? n : 16;
 }
 
 // The kernel's CUDA element type of an ATen dtype.
@@ -370,8 +391,8 @@ at::Tensor fsd_cuda::fsd_corner_decode_pipelined(const at::Tensor& hidden, const
               "fsd_corner_decode_pipelined: ", r.g.T, " steps of ", progress.per_step,
               " counts overflow the 32-bit step counter");
   constexpr int64_t kPerBlock = int64_t{kWarps} * 16;
-  const auto blocks =
-      static_cast<unsigned>((r.g.rows + kPerBlock - 1) / kPerBlock * (kPhases / kPipelinedPhases));
+  const int ph = pipelined_phases();
+  const auto blocks = static_cast<unsigned>((r.g.rows + kPerBlock - 1) / kPerBlock * (kPhases / ph));
   int major = 0;
   C10_CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, base.get_device()));
   cudaLaunchConfig_t cfg = {};
@@ -390,8 +411,11 @@ at::Tensor fsd_cuda::fsd_corner_decode_pipelined(const at::Tensor& hidden, const
   for_dtype(r, [&](auto tag) {
     using A = decltype(tag);
     using T = typename CudaType<A>::type;
+    const auto kernel = ph == 4   ? fsd_corner_decode_pipelined_kernel<T, 4>
+                        : ph == 8 ? fsd_corner_decode_pipelined_kernel<T, 8>
+                                  : fsd_corner_decode_pipelined_kernel<T, 16>;
     const auto launch = [&] {
-      return cudaLaunchKernelEx(&cfg, fsd_corner_decode_pipelined_kernel<T>,
+      return cudaLaunchKernelEx(&cfg, kernel,
                                 reinterpret_cast<const T*>(r.hidden.const_data_ptr<A>()),
                                 reinterpret_cast<const T*>(r.wc.const_data_ptr<A>()),
                                 reinterpret_cast<const T*>(r.base.const_data_ptr<A>()), r.w2.const_data_ptr<float>(),

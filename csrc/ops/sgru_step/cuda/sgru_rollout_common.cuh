@@ -25,10 +25,10 @@ namespace priormotion::sgru_cuda {
 using cuda_poll::wait_at_least;
 
 // Every thread waits until all CTAs have arrived `target / gridDim.x` times in all. Writes before
-// the barrier are visible to ld.cg reads after it (fence, add, acquire poll, fence). `lean`
-// ($PRIORMOTION_SGRU_BARRIER=lean, opt-in until timed): the arrival as one release reduction and
-// no fence after the poll, whose acquire already orders the reads after it (the CTA's other
-// threads through the bar.sync that follows, as the fence's would).
+// the barrier are visible to ld.cg reads after it (fence, add, acquire poll, fence). `lean` (the
+// two-barrier kernel's default; $PRIORMOTION_SGRU_BARRIER=fenced turns it off): the arrival as one
+// release reduction and no fence after the poll, whose acquire already orders the reads after it
+// (the CTA's other threads through the bar.sync that follows, as the fence's would).
 __device__ __forceinline__ void grid_barrier(unsigned* counter, unsigned target, bool lean = false) {
   __syncthreads();
   if (threadIdx.x == 0) {

@@ -293,7 +293,7 @@ bool neighbour_sync_requested() {
 
 bool lean_barrier_requested() {
   const char* v = std::getenv("PRIORMOTION_SGRU_BARRIER");
-  return v != nullptr && std::string(v) == "lean";
+  return v == nullptr || std::string(v) != "fenced";
 }
 
 bool fused_rollout_requested() {

@@ -43,12 +43,13 @@ struct FusedRolloutArgs {
   unsigned* flags;
   int batch, height, width, steps;
   int gz_stride, cz_stride;  // elements from one pixel of gz / cz to the next (128 / 64 if dense)
-  int lean_barrier = 0;      // the two-barrier kernel's grid barriers in their lean form (below)
+  int lean_barrier = 1;      // the two-barrier kernel's grid barriers in their lean form (below)
 };
 
-// $PRIORMOTION_SGRU_BARRIER=lean (read at each launch; opt-in until timed on a GPU): the
-// two-barrier kernel arrives with one red.release and drops the fence after its acquire poll
-// (grid_barrier, sgru_rollout_common.cuh). The same bits.
+// The two-barrier kernel's grid barriers arrive with one red.release and drop the fence after
+// their acquire poll (grid_barrier, sgru_rollout_common.cuh): the same bits, and PriorMotion's
+// replay ~16 us faster (H100, session 34: 9 of 12 in-process rounds). $PRIORMOTION_SGRU_BARRIER=
+// fenced (read at each launch) keeps the fence, add, poll, fence form.
 bool lean_barrier_requested();
 
 // $PRIORMOTION_SGRU_SYNC=neighbors (read at each launch): per-tile flags instead of grid barriers
