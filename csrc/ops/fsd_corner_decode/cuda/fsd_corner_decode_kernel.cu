@@ -172,13 +172,19 @@ __device__ __forceinline__ void corner_decode_block(const T* __restrict__ hidden
     // The phase's base pixels first: their L2 round trip then hides behind the MMAs instead of
     // standing between them and the next phase (0 where the pixel is outside the map: +0.0).
     const int qy = p / kScale, qx = p - qy * kScale;
+    // Anchor (mt, half)'s output pixel (Y, X) of this phase, and whether it is inside the map.
+    const auto out_pixel = [&](int mt, int half, int& Y, int& X) {
+      Y = kScale * ay[mt][half] + qy - 1;
+      X = kScale * ax[mt][half] + qx - 1;
+      return Y >= 0 && Y < g.H && X >= 0 && X < g.W;
+    };
     uint32_t based[MT][2][4];
 #pragma unroll
     for (int mt = 0; mt < MT; ++mt) {
 #pragma unroll
       for (int half = 0; half < 2; ++half) {
-        const int Y = kScale * ay[mt][half] + qy - 1, X = kScale * ax[mt][half] + qx - 1;
-        const bool valid = Y >= 0 && Y < g.H && X >= 0 && X < g.W;
+        int Y, X;
+        const bool valid = out_pixel(mt, half, Y, X);
         const int b = map[mt][half] / g.T;
         const T* bp = base + ((static_cast<int64_t>(b) * g.H + (valid ? Y : 0)) * g.W + (valid ? X : 0)) * kC + 2 * q;
 #pragma unroll
@@ -211,8 +217,8 @@ __device__ __forceinline__ void corner_decode_block(const T* __restrict__ hidden
     for (int mt = 0; mt < MT; ++mt) {
 #pragma unroll
       for (int half = 0; half < 2; ++half) {
-        const int Y = kScale * ay[mt][half] + qy - 1, X = kScale * ax[mt][half] + qx - 1;
-        const bool valid = Y >= 0 && Y < g.H && X >= 0 && X < g.W;
+        int Y, X;
+        const bool valid = out_pixel(mt, half, Y, X);
         float s[kOut];
 #pragma unroll
         for (int k = 0; k < kOut; ++k) s[k] = 0.0f;
