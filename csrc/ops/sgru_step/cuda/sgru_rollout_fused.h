@@ -33,13 +33,24 @@ struct FusedRolloutArgs {
   void* out;           // (steps, B, H, W, 64): step t's state, which step t + 1 reads as h
   void* rh;            // scratch (B, H, W, 64): reset * h of the current step
   float* u;            // scratch (B, H, W, 64): the update gate of the current step
-  unsigned* barrier;   // one counter, zero at launch (the launcher clears it on the stream)
+  // One counter, zero at launch (the launcher clears it on the stream). With grid barriers each
+  // CTA adds 1 after every phase (the last phase too), so step t is complete once it reads
+  // 2 * (t + 1) * gridDim.x: a kernel started beside the rollout (it allows programmatic
+  // dependent launch once all its CTAs run) can consume the steps as they finish.
+  unsigned* barrier;
   // nullptr: grid barriers between the phases; else barrier + 1, 2 per 8 x 8 tile ([tile][half],
   // cleared with the counter): phases wait only for the neighbour tiles they depend on.
   unsigned* flags;
   int batch, height, width, steps;
   int gz_stride, cz_stride;  // elements from one pixel of gz / cz to the next (128 / 64 if dense)
+  int lean_barrier = 1;      // the two-barrier kernel's grid barriers in their lean form (below)
 };
+
+// The two-barrier kernel's grid barriers arrive with one red.release and drop the fence after
+// their acquire poll (grid_barrier, sgru_rollout_common.cuh): the same bits, and PriorMotion's
+// replay ~16 us faster (H100, session 34: 9 of 12 in-process rounds). $PRIORMOTION_SGRU_BARRIER=
+// fenced (read at each launch) keeps the fence, add, poll, fence form.
+bool lean_barrier_requested();
 
 // $PRIORMOTION_SGRU_SYNC=neighbors (read at each launch): per-tile flags instead of grid barriers
 // (FusedRolloutArgs::flags). Unset or anything else: grid barriers. The same bits, tests pass and
