@@ -53,11 +53,12 @@ def test_cuda_pipelined_equals_the_op_after_the_rollout(dtype, candidate, shape)
 
 
 @cuda_only
-@pytest.mark.parametrize("phases", ["4", "8", "16"])
+@pytest.mark.parametrize("phases", ["4", "8", "16", "5"])
 @pytest.mark.parametrize("shape", SHAPES[:3], ids=SHAPE_IDS[:3])
 def test_cuda_pipelined_phases_a_block(phases, shape, monkeypatch):
     """$PRIORMOTION_FSD_PIPELINED_PHASES (4, 8 or 16 of the 16 phases a block, read at each
-    launch) changes only how the work is cut into blocks: the op's bits after the rollout."""
+    launch; any other value, "5" here, means 16) changes only how the work is cut into blocks:
+    the op's bits after the rollout."""
     monkeypatch.setenv("PRIORMOTION_FSD_PIPELINED_PHASES", phases)
     h0, terms, steps, fsd = _inputs(torch.float16, shape)
     hs, delta, waited = _pipelined(h0, terms, steps, "tanh", fsd)
