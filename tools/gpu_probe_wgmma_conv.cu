@@ -1,0 +1,162 @@
+// SPDX-License-Identifier: Apache-2.0
+// Probe of the wgmma 3x3 convolution (csrc/engine/conv3x3_wgmma_kernel.cuh) on its own, before it
+// is wired into the engine: against a float32 reference kernel on random data, then timed in a
+// CUDA graph (20 launches a replay). No torch needed:
+//   nvcc -std=c++17 -O3 -gencode=arch=compute_90a,code=sm_90a -I csrc -o /tmp/wconv \
+//        tools/gpu_probe_wgmma_conv.cu && /tmp/wconv
+// Prints, per shape: max |out - ref|, max |ref|, the mean time a launch and TFLOP/s.
+#include <cuda_fp16.h>
+#include <cuda_runtime.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <random>
+#include <vector>
+
+#include "engine/conv3x3_wgmma_kernel.cuh"
+
+using namespace priormotion;
+
+#define CK(x)                                                                            \
+  do {                                                                                   \
+    cudaError_t e_ = (x);                                                                \
+    if (e_ != cudaSuccess) {                                                             \
+      std::printf("CUDA error %s at %s:%d\n", cudaGetErrorString(e_), __FILE__, __LINE__); \
+      std::exit(1);                                                                      \
+    }                                                                                    \
+  } while (0)
+
+// out[p][o] = act(sum_{tap, c} x[p + tap][c] * w[o][tap][c] + bias[o] + add[p][o]), float32.
+__global__ void reference_conv(const __half* x, const __half* w, const float* bias, const __half* add,
+                               float* out, int B, int H, int W, int cin, int cout, int relu) {
+  const int64_t i = blockIdx.x * int64_t(blockDim.x) + threadIdx.x;
+  if (i >= int64_t(B) * H * W * cout) return;
+  const int o = i % cout;
+  const int64_t p = i / cout;
+  const int xx = p % W, yy = (p / W) % H, b = p / (int64_t(W) * H);
+  float s = 0.0f;
+  for (int t = 0; t < 9; ++t) {
+    const int sy = yy + t / 3 - 1, sx = xx + t % 3 - 1;
+    if (sy < 0 || sy >= H || sx < 0 || sx >= W) continue;
+    const __half* xp = x + ((int64_t(b) * H + sy) * W + sx) * cin;
+    const __half* wp = w + (int64_t(o) * 9 + t) * cin;
+    for (int c = 0; c < cin; ++c) s += __half2float(xp[c]) * __half2float(wp[c]);
+  }
+  s += bias[o];
+  if (add) s += __half2float(add[p * cout + o]);
+  if (relu && s < 0.0f) s = 0.0f;
+  out[i] = s;
+}
+
+template <int CIN, int NT, int STAGES>
+void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
+  using namespace conv3x3_wgmma;
+  std::mt19937 rng(1234 + CIN + NT);
+  std::uniform_real_distribution<float> U(-1.0f, 1.0f);
+  const int64_t nx = int64_t(B) * H * W * CIN, nw = int64_t(cout) * 9 * CIN, no = int64_t(B) * H * W * cout;
+  std::vector<__half> hx(nx), hw(nw), hadd(no), hwp(nw);
+  std::vector<float> hb(cout);
+  const float ws = 1.0f / std::sqrt(9.0f * CIN);
+  for (auto& v : hx) v = __float2half(U(rng));
+  for (auto& v : hw) v = __float2half(U(rng) * ws);
+  for (auto& v : hadd) v = __float2half(U(rng));
+  for (auto& v : hb) v = U(rng) * 0.1f;
+  // Pack: (cout / NT, 9, CIN / 8, NT, 8) from (cout, 9, CIN).
+  for (int s = 0; s < cout / NT; ++s)
+    for (int t = 0; t < 9; ++t)
+      for (int c8 = 0; c8 < CIN / 8; ++c8)
+        for (int n = 0; n < NT; ++n)
+          for (int e = 0; e < 8; ++e)
+            hwp[((((int64_t(s) * 9 + t) * (CIN / 8) + c8) * NT + n) * 8) + e] =
+                hw[(int64_t(s * NT + n) * 9 + t) * CIN + c8 * 8 + e];
+  __half *dx, *dw, *dwp, *dadd, *dout;
+  float *db, *dref;
+  CK(cudaMalloc(&dx, nx * 2));
+  CK(cudaMalloc(&dw, nw * 2));
+  CK(cudaMalloc(&dwp, nw * 2));
+  CK(cudaMalloc(&dadd, no * 2));
+  CK(cudaMalloc(&dout, no * 2));
+  CK(cudaMalloc(&db, cout * 4));
+  CK(cudaMalloc(&dref, no * 4));
+  CK(cudaMemcpy(dx, hx.data(), nx * 2, cudaMemcpyHostToDevice));
+  CK(cudaMemcpy(dw, hw.data(), nw * 2, cudaMemcpyHostToDevice));
+  CK(cudaMemcpy(dwp, hwp.data(), nw * 2, cudaMemcpyHostToDevice));
+  CK(cudaMemcpy(dadd, hadd.data(), no * 2, cudaMemcpyHostToDevice));
+  CK(cudaMemcpy(db, hb.data(), cout * 4, cudaMemcpyHostToDevice));
+  CK(cudaMemset(dout, 0xff, no * 2));  // NaN pattern: unwritten outputs show
+  reference_conv<<<(no + 255) / 256, 256>>>(dx, dw, db, with_add ? dadd : nullptr, dref, B, H, W, CIN, cout, 1);
+  CK(cudaGetLastError());
+  Args a{dx, dwp, db, with_add ? dadd : nullptr, dout, B, H, W, cout, 1};
+  const auto kernel = conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
+  constexpr int smem = smem_bytes<CIN, NT, STAGES>();
+  CK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
+  const dim3 grid(B * (H / 8) * (W / 8), cout / NT);
+  kernel<<<grid, kThreads, smem>>>(a);
+  CK(cudaGetLastError());
+  CK(cudaDeviceSynchronize());
+  std::vector<__half> ho(no);
+  std::vector<float> hr(no);
+  CK(cudaMemcpy(ho.data(), dout, no * 2, cudaMemcpyDeviceToHost));
+  CK(cudaMemcpy(hr.data(), dref, no * 4, cudaMemcpyDeviceToHost));
+  double err = 0, mref = 0;
+  int64_t bad = 0, first_bad = -1;
+  for (int64_t i = 0; i < no; ++i) {
+    const double o = __half2float(ho[i]), r = hr[i];
+    const double e = std::fabs(o - r);
+    if (!(e <= 0.02 + 0.01 * std::fabs(r))) {
+      if (first_bad < 0) first_bad = i;
+      ++bad;
+    }
+    if (e > err || std::isnan(e)) err = std::isnan(e) ? INFINITY : e;
+    mref = std::fmax(mref, std::fabs(r));
+  }
+  // Timing: 20 launches a graph, 50 replays after 5.
+  cudaStream_t st;
+  CK(cudaStreamCreate(&st));
+  cudaGraph_t graph;
+  cudaGraphExec_t exec;
+  CK(cudaStreamBeginCapture(st, cudaStreamCaptureModeGlobal));
+  for (int i = 0; i < 20; ++i) kernel<<<grid, kThreads, smem, st>>>(a);
+  CK(cudaStreamEndCapture(st, &graph));
+  CK(cudaGraphInstantiate(&exec, graph, 0));
+  for (int i = 0; i < 5; ++i) CK(cudaGraphLaunch(exec, st));
+  cudaEvent_t e0, e1;
+  CK(cudaEventCreate(&e0));
+  CK(cudaEventCreate(&e1));
+  CK(cudaEventRecord(e0, st));
+  for (int i = 0; i < 50; ++i) CK(cudaGraphLaunch(exec, st));
+  CK(cudaEventRecord(e1, st));
+  CK(cudaEventSynchronize(e1));
+  float ms = 0;
+  CK(cudaEventElapsedTime(&ms, e0, e1));
+  const double us = ms * 1e3 / (50 * 20), flop = 2.0 * B * H * W * cout * 9.0 * CIN;
+  std::printf("cin %3d cout %3d NT %3d st %d add %d  grid %4d x %d  smem %6d  max|err| %.3e (max|ref| %.2f, %lld bad%s%lld)  "
+              "%7.2f us  %6.1f TFLOP/s\n",
+              CIN, cout, NT, STAGES, int(with_add), grid.x, grid.y, smem, err, mref, static_cast<long long>(bad),
+              bad ? ", first at " : "", static_cast<long long>(bad ? first_bad : 0), us, flop / us * 1e-6);
+  if (bad) {
+    const int64_t i = first_bad;
+    std::printf("  first bad: out %.4f ref %.4f (pixel %lld, channel %lld)\n", __half2float(ho[i]), hr[i],
+                static_cast<long long>(i / cout), static_cast<long long>(i % cout));
+  }
+  cudaFree(dx); cudaFree(dw); cudaFree(dwp); cudaFree(dadd); cudaFree(dout); cudaFree(db); cudaFree(dref);
+  cudaGraphExecDestroy(exec); cudaGraphDestroy(graph); cudaStreamDestroy(st);
+}
+
+int main() {
+  cudaDeviceProp p;
+  CK(cudaGetDeviceProperties(&p, 0));
+  std::printf("%s, %d SMs, %zu KB shared memory a block (opt-in)\n", p.name, p.multiProcessorCount,
+              p.sharedMemPerBlockOptin / 1024);
+  run<192, 96, 3>(192, true);   // DSpG dynamic body, residual conv (conv2 + x, ReLU)
+  run<192, 96, 4>(192, true);
+  run<192, 96, 3>(192, false);  // DSpG dynamic body, conv1
+  run<192, 96, 4>(192, false);
+  run<128, 96, 4>(192, false);  // the dynamic stem 128 -> 192
+  run<96, 48, 4>(96, false);    // the static body 96 -> 96
+  run<192, 64, 4>(192, false);  // another slicing of the 192 body
+  run<128, 64, 4>(128, false);  // MotionNet conv6_2 128 -> 128 at 64 x 64
+  run<192, 96, 4>(192, false, 2, 32, 48);  // two images, a non-square grid
+  return 0;
+}
