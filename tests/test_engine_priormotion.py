@@ -486,6 +486,27 @@ def _assert_as_exact_as(ours, theirs, ref, tols):
 
 @pytest.mark.cuda
 @pytest.mark.parametrize("precision", ["fp16", "bf16"])
+def test_cuda_conv_wgmma_route_is_as_exact_as_cudnn(model, path, precision, monkeypatch):
+    """DSpG's 3x3 convs on the Hopper route ($PRIORMOTION_CONV_WGMMA=1, engine/conv3x3_wgmma.h:
+    float32 sums rounded once) in a graph-captured batch-2 frame: within the tolerance table and
+    within twice the cuDNN frame's error of the float64 reference; the report names the route.
+    Skips where the route does not run (no sm_90 GPU, or a build without an sm_90a target)."""
+    hook = getattr(_native._C, "_conv3x3_wgmma_cuda", None)
+    probe = torch.zeros(1, 96, 8, 8, device="cuda", dtype=torch.half).contiguous(memory_format=torch.channels_last)
+    if hook is None or hook(probe, torch.zeros(96, 96, 3, 3, device="cuda", dtype=torch.half), None, None,
+                            False) is None:
+        pytest.skip("the wgmma route does not run here (needs sm_90 and a build with an sm_90a target)")
+    bev = _bev(2, seed=35)
+    ref = _reference(model, bev)
+    tols = _tolerances(model, bev, ref, precision, "cuda")
+    (cudnn, rep_cudnn), (ours, rep) = (_cuda_frame_under(monkeypatch, path, precision, bev,
+                                                         "PRIORMOTION_CONV_WGMMA", v) for v in "01")
+    assert "conv3x3_wgmma" in rep and "conv3x3_wgmma" not in rep_cudnn
+    _assert_as_exact_as(ours, cudnn, ref, tols)
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("precision", ["fp16", "bf16"])
 def test_cuda_fused_fsd_is_as_exact_as_the_split_one(model, path, precision, monkeypatch):
     """The FSD as one op (fsd_corner_decode's tensor-core kernel: no corners in memory; opt-in,
     $PRIORMOTION_FSD_FUSED=1) against the default corner conv + fsd_decode, in a graph-captured batch-2 frame: the

@@ -33,7 +33,7 @@ for f in "${files[@]}"; do
       | grep -E "error|warning" || true
     continue
   fi
-  nvcc -c -std=c++17 -O3 -gencode=arch=compute_90,code=sm_90 "${TORCH_NVCC[@]}" --resource-usage -Icsrc -I"$shim" \
+  nvcc -c -std=c++17 -O3 -gencode=arch=compute_${CHECK_ARCH:-90},code=sm_${CHECK_ARCH:-90} "${TORCH_NVCC[@]}" --resource-usage -Icsrc -I"$shim" \
     -I"$T/include" -I"$T/include/torch/csrc/api/include" -I"$PY" -o /dev/null "$f" 2>&1 \
     | grep -v "^$" | grep -E "error|ptxas info|Used|spill|warning" || true
 done

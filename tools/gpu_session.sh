@@ -48,7 +48,7 @@ stamp=$(cat setup.py $(find csrc -type f | sort) | sha1sum | cut -c1-16)
 if [ "$(cat build/.cuda_stamp 2>/dev/null)" = "$stamp" ] && python -c "import priormotion_rt._C as c; assert c.build_info()['with_cuda']" 2>/dev/null; then
   echo "build: sources unchanged since the last CUDA build on this machine ($stamp), not rebuilt"
 else
-  TORCH_CUDA_ARCH_LIST=9.0 PRIORMOTION_CUDA_ARCHS=90 PRIORMOTION_CUDA=1 python -m pip install --no-build-isolation --no-deps -e . > "$OUT/build.log" 2>&1 || { tail -60 "$OUT/build.log"; exit 1; }
+  TORCH_CUDA_ARCH_LIST=9.0 PRIORMOTION_CUDA_ARCHS=90a PRIORMOTION_CUDA=1 python -m pip install --no-build-isolation --no-deps -e . > "$OUT/build.log" 2>&1 || { tail -60 "$OUT/build.log"; exit 1; }
   mkdir -p build && echo "$stamp" > build/.cuda_stamp
   echo "build: $(( $(date +%s) - t0 )) s"; grep "priormotion-rt build" "$OUT/build.log"
 fi

@@ -20,6 +20,7 @@
 #include <string>
 
 #include "common/onednn.h"
+#include "engine/conv3x3_wgmma.h"
 #include "engine/conv_epilogue.h"
 #include "engine/cuda_graph.h"
 #include "ops/conv3x3_fused/conv3x3_fused.h"
@@ -84,6 +85,12 @@ PackedConv::PackedConv(const at::Tensor& weight, const std::optional<at::Tensor>
     if (v && std::strcmp(v, "1") == 0) fused3x3_ = Fused3x3::kOn;
     if (v && std::strcmp(v, "auto") == 0) fused3x3_ = Fused3x3::kTimed;
     if (bias_) bias_f32_ = bias_->to(at::kFloat);
+#if PRIORMOTION_WITH_CUDA
+    const char* w = std::getenv("PRIORMOTION_CONV_WGMMA");
+    if (w && std::strcmp(w, "1") == 0 &&
+        conv3x3_wgmma_route::applies(weight_.size(1), weight_.size(0), dtype))
+      wgmma_weight_ = conv3x3_wgmma_route::pack_weight(weight_);
+#endif
   }
 }
 
@@ -99,6 +106,10 @@ std::string PackedConv::describe() const {
   if (onednn_) return "oneDNN prepacked (mkldnn::_convolution_pointwise, ReLU/add post-ops)";
   if (!cuda_) return "at::conv2d/conv3d (no oneDNN for this dtype)";
   const std::string prec = tf32_ ? "TF32" : c10::toString(weight_.scalar_type());
+  if (wgmma_weight_.defined())
+    return "conv3x3_wgmma (Hopper wgmma implicit GEMM, bias/add/ReLU fused, float32 sums rounded once; "
+           "PRIORMOTION_CONV_WGMMA=1) on sm_90 where the input fits (H, W multiples of 8), else cuDNN, " +
+           prec + ", channels-last";
   int fused = 0;
   for (const auto& [shape, pick] : fused3x3_pick_) fused += pick;
   if (fused3x3_ == Fused3x3::kOn)
@@ -122,6 +133,14 @@ at::Tensor PackedConv::run_cuda(const at::Tensor& x_in, bool relu,
   TORCH_CHECK(x_in.device() == weight_.device(), "PackedConv: input on ", x_in.device(),
               ", weights on ", weight_.device());
   const at::Tensor x = x_in.contiguous(format_);
+#if PRIORMOTION_WITH_CUDA
+  if (wgmma_weight_.defined()) {
+    const std::optional<at::Tensor> a = add ? std::optional<at::Tensor>(add->contiguous(format_)) : std::nullopt;
+    if (std::optional<at::Tensor> y =
+            conv3x3_wgmma_route::run(x, wgmma_weight_, weight_.size(0), bias_f32_, a, relu))
+      return *y;
+  }
+#endif
   if (fused3x3_ != Fused3x3::kOff && takes_fused3x3(x, relu, add)) return run_fused3x3(x, relu, add);
   return run_cudnn(x, relu, add);
 }

@@ -17,6 +17,8 @@
 // instead of cuDNN; "auto" times both on each new input shape (outside graph capture: CUDA events,
 // after a warm-up call of each) and keeps the faster; unset or anything else: cuDNN only (the
 // default until the kernel has run on a GPU). describe() says which ran.
+// $PRIORMOTION_CONV_WGMMA=1 (read when built): fp16/bf16 3x3 convolutions of the shapes
+// engine/conv3x3_wgmma.h lists run its Hopper kernel on sm_90 devices (cuDNN elsewhere).
 // Not thread-safe by itself: the pack cache fills on first use of a shape (the engine serialises).
 #pragma once
 
@@ -70,6 +72,7 @@ class PackedConv {
   std::optional<at::Tensor> bias_f32_;                 // bias_ widened, for conv3x3_fused
   std::map<std::vector<int64_t>, bool> fused3x3_pick_;  // kTimed: the faster, per input shape
   std::string fused3x3_times_;                          // kTimed: every shape's timing, for describe()
+  at::Tensor wgmma_weight_;  // PRIORMOTION_CONV_WGMMA=1: the wgmma route's packed weight (conv3x3_wgmma.h)
   bool timed_in_graphs_ = true;                         // kTimed: the last timing ran in a CUDA graph
 };
 

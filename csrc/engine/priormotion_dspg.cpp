@@ -306,6 +306,9 @@ std::vector<std::string> DSpG::describe() const {
                       : "2x2 corner conv of h_t at 1/4 resolution (CUDA: up to 20 maps per call; "
                         "CPU: per step) + priormotion::fsd_decode over those steps in one pass "
                         "(phase pick + base + ReLU + 1x1)")};
+  if (!dynamic_.blocks.empty())
+    r.push_back("DSpG bodies' 3x3 convs (the dynamic body's, as the static body, h0 and the SGRU z "
+                "terms): " + dynamic_.blocks[0].first.describe());
   if (split_cuda_)
     r.push_back("DSpG split: prior * P and prior * (1 - P) in one CUDA pass (engine/dspg_split.h)");
   if (static_width_ != cfg_.static_channels)

@@ -8,6 +8,7 @@
 #include <torch/extension.h>
 
 #include "common/check.h"
+#include "engine/conv3x3_wgmma.h"
 #include "engine/cumulative_motion.h"
 #include "engine/instance_inputs.h"
 #include "engine/tsa_tokens.h"
@@ -92,6 +93,26 @@ void bind_engine_passes(pybind11::module_& m) {
         "The rollout from its terms, then fsd_cuda::fsd_corner_decode_pipelined beside it "
         "(ops/fsd_corner_decode/cuda/fsd_corner_decode_pipelined.h) -> (hs, delta, whether the "
         "FSD waited on the rollout's step counter) (a test hook).");
+  // PackedConv's wgmma route on its own (engine/conv3x3_wgmma.h): weight (C_out, C_in, 3, 3) in
+  // x's dtype, packed here; None where the route does not take the call (PackedConv then runs cuDNN).
+  m.def("_conv3x3_wgmma_cuda",
+        [](const at::Tensor& x, const at::Tensor& weight, const std::optional<at::Tensor>& bias,
+           const std::optional<at::Tensor>& add, bool relu) -> std::optional<at::Tensor> {
+          TORCH_CHECK(weight.dim() == 4 && weight.size(2) == 3 && weight.size(3) == 3,
+                      "weight must be (C_out, C_in, 3, 3), got ", priormotion::describe(weight));
+          TORCH_CHECK(weight.device() == x.device() && weight.scalar_type() == x.scalar_type(),
+                      "weight must match x's device and dtype, got ", priormotion::describe(weight));
+          if (!conv3x3_wgmma_route::applies(weight.size(1), weight.size(0), weight.scalar_type()))
+            return std::nullopt;
+          std::optional<at::Tensor> b;
+          if (bias) b = bias->to(at::kFloat).contiguous();
+          return conv3x3_wgmma_route::run(x, conv3x3_wgmma_route::pack_weight(weight), weight.size(0), b,
+                                          add, relu);
+        },
+        pybind11::arg("x"), pybind11::arg("weight"), pybind11::arg("bias"), pybind11::arg("add"),
+        pybind11::arg("relu"),
+        "engine/conv3x3_wgmma.h: act(conv3x3(x) + bias (+ add)) by the wgmma kernel, or None where "
+        "the route does not apply (a test hook).");
   // The raw-points graph's prologue kernel over device memory: the engine hands it mapped
   // page-locked host memory, which compute-sanitizer's racecheck cannot follow (session 28: the
   // tool faults, "1 hazard" that is its own failure), so this checks the same kernel code.

@@ -1,0 +1,113 @@
+// SPDX-License-Identifier: Apache-2.0
+// Host side of the wgmma 3x3 convolution route (engine/conv3x3_wgmma.h): the instantiation table,
+// the weight packing and the launch.
+#include "engine/conv3x3_wgmma.h"
+
+#include <ATen/ops/empty.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+#include <cuda_runtime_api.h>
+
+#include "common/cuda_launch.cuh"
+#include "engine/conv3x3_wgmma_kernel.cuh"
+
+namespace priormotion::engine::conv3x3_wgmma_route {
+namespace {
+
+using conv3x3_wgmma::Args;
+constexpr int kStages = 4;
+
+// Output channels a CTA: 128 CTAs over a 64 x 64 map's 64 tiles where C_out allows.
+int slice_of(int64_t cout) { return cout == 192 ? 96 : cout == 96 ? 48 : cout == 64 ? 32 : 0; }
+
+template <typename T, int CIN, int NT>
+void launch(const Args& a, int dev, cudaStream_t stream) {
+  const auto kernel = conv3x3_wgmma::conv3x3_wgmma_kernel<T, CIN, NT, kStages>;
+  constexpr int smem = conv3x3_wgmma::smem_bytes<CIN, NT, kStages>();
+  cuda_launch::allow_dynamic_shared_memory(reinterpret_cast<const void*>(kernel), smem, dev);
+  const dim3 grid(a.B * (a.H / 8) * (a.W / 8), a.cout / NT);
+  kernel<<<grid, conv3x3_wgmma::kThreads, smem, stream>>>(a);
+  C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// The table: false where (cin, NT) has no kernel.
+template <typename T>
+bool dispatch(int64_t cin, int nt, const Args& a, int dev, cudaStream_t s) {
+  if (cin == 192 && nt == 96) return launch<T, 192, 96>(a, dev, s), true;
+  if (cin == 128 && nt == 96) return launch<T, 128, 96>(a, dev, s), true;
+  if (cin == 32 && nt == 96) return launch<T, 32, 96>(a, dev, s), true;
+  if (cin == 96 && nt == 48) return launch<T, 96, 48>(a, dev, s), true;
+  if (cin == 128 && nt == 48) return launch<T, 128, 48>(a, dev, s), true;
+  if (cin == 128 && nt == 32) return launch<T, 128, 32>(a, dev, s), true;
+  return false;
+}
+
+// (Built only with an sm_90a target, setup.py's PRIORMOTION_SM90A: elsewhere the kernels trap.)
+bool instantiated(int64_t cin, int nt) {
+#ifndef PRIORMOTION_SM90A
+  if (cin >= 0) return false;
+#endif
+  return (nt == 96 && (cin == 192 || cin == 128 || cin == 32)) || (nt == 48 && (cin == 96 || cin == 128)) ||
+         (nt == 32 && cin == 128);
+}
+
+bool sm90(int dev) {
+  static int major[64] = {};
+  if (dev < 0 || dev >= 64) return false;
+  if (major[dev] == 0) {
+    int m = 0;
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&m, cudaDevAttrComputeCapabilityMajor, dev));
+    major[dev] = m;
+  }
+  return major[dev] == 9;
+}
+
+}  // namespace
+
+bool applies(int64_t cin, int64_t cout, at::ScalarType dtype) {
+  return (dtype == at::kHalf || dtype == at::kBFloat16) && instantiated(cin, slice_of(cout));
+}
+
+at::Tensor pack_weight(const at::Tensor& weight) {
+  const int64_t cout = weight.size(0), cin = weight.size(1), nt = slice_of(cout);
+  TORCH_CHECK(nt > 0 && weight.dim() == 4 && weight.size(2) == 3 && weight.size(3) == 3 && cin % 8 == 0,
+              "conv3x3_wgmma: no kernel for weight ", weight.sizes());
+  // (cout, cin, 3, 3) -> (cout/nt, nt, 9, cin/8, 8) -> (cout/nt, 9, cin/8, nt, 8)
+  return weight.permute({0, 2, 3, 1})
+      .reshape({cout / nt, nt, 9, cin / 8, 8})
+      .permute({0, 2, 3, 1, 4})
+      .contiguous();
+}
+
+std::optional<at::Tensor> run(const at::Tensor& x, const at::Tensor& packed, int64_t cout,
+                              const std::optional<at::Tensor>& bias_f32,
+                              const std::optional<at::Tensor>& add, bool relu) {
+  if (!x.is_cuda() || x.dim() != 4 || !packed.defined()) return std::nullopt;
+  const int64_t B = x.size(0), cin = x.size(1), H = x.size(2), W = x.size(3);
+  const int nt = slice_of(cout);
+  if (!instantiated(cin, nt) || H % 8 || W % 8 || B * (H / 8) * (W / 8) > INT32_MAX || B == 0 ||
+      !x.is_contiguous(at::MemoryFormat::ChannelsLast) || x.scalar_type() != packed.scalar_type() ||
+      packed.numel() != cout * cin * 9 || !cuda_launch::is_aligned16(x) || !cuda_launch::is_aligned16(packed))
+    return std::nullopt;
+  if (add && (add->sizes() != at::IntArrayRef({B, cout, H, W}) || add->scalar_type() != x.scalar_type() ||
+              add->device() != x.device() || !add->is_contiguous(at::MemoryFormat::ChannelsLast)))
+    return std::nullopt;
+  if (bias_f32 && (bias_f32->scalar_type() != at::kFloat || bias_f32->numel() != cout || !bias_f32->is_contiguous()))
+    return std::nullopt;
+  const int dev = x.device().index();
+  if (!sm90(dev)) return std::nullopt;
+  c10::cuda::CUDAGuard guard(x.device());
+  at::Tensor out = at::empty({B, cout, H, W}, x.options().memory_format(at::MemoryFormat::ChannelsLast));
+  Args a{x.const_data_ptr(), packed.const_data_ptr(),
+         bias_f32 ? bias_f32->const_data_ptr<float>() : nullptr, add ? add->const_data_ptr() : nullptr,
+         out.mutable_data_ptr(), static_cast<int>(B), static_cast<int>(H), static_cast<int>(W),
+         static_cast<int>(cout), relu ? 1 : 0};
+  const cudaStream_t s = c10::cuda::getCurrentCUDAStream();
+  const bool ran = x.scalar_type() == at::kHalf ? dispatch<__half>(cin, nt, a, dev, s)
+                                                : dispatch<__nv_bfloat16>(cin, nt, a, dev, s);
+  if (!ran) return std::nullopt;
+  return out;
+}
+
+}  // namespace priormotion::engine::conv3x3_wgmma_route
