@@ -62,9 +62,16 @@ def _check(out, x, wt, bias, add, relu):
     assert err <= max(TOL[x.dtype], 2 * ref_err), (err, ref_err)
 
 
+@pytest.fixture(params=["1", "2", "4"], ids=lambda v: f"cluster{v}")
+def cluster(request, monkeypatch):
+    """The weight taps shared by 1 (the single-CTA kernel), 2 or 4 CTAs (multicast)."""
+    monkeypatch.setenv("PRIORMOTION_CONV_WGMMA_CLUSTER", request.param)
+    return int(request.param)
+
+
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("cin,cout", SHAPES)
-def test_matches_float64(cin, cout, dtype):
+def test_matches_float64(cin, cout, dtype, cluster):
     x, wt, bias, add = _case(1, cin, cout, 64, 64, dtype, seed=cin + cout, add=cin == cout)
     out = _hook()(x, wt, bias, add, True)
     _check(out, x, wt, bias, add, True)
@@ -73,17 +80,18 @@ def test_matches_float64(cin, cout, dtype):
 @pytest.mark.parametrize("relu", [False, True])
 @pytest.mark.parametrize("bias,add", [(False, False), (True, False), (True, True), (False, True)])
 def test_epilogue_variants(relu, bias, add):
-    x, wt, b, a = _case(1, 192, 192, 16, 24, torch.float16, seed=7, bias=bias, add=add)
+    x, wt, b, a = _case(1, 192, 192, 16, 32, torch.float16, seed=7, bias=bias, add=add)
     _check(_hook()(x, wt, b, a, relu), x, wt, b, a, relu)
 
 
-@pytest.mark.parametrize("b,h,w", [(2, 64, 64), (3, 8, 8), (1, 32, 48), (2, 8, 72)])
-def test_batches_and_grids(b, h, w):
+@pytest.mark.parametrize("b,h,w", [(2, 64, 64), (3, 8, 8), (1, 32, 48), (2, 8, 72), (1, 8, 24)])
+def test_batches_and_grids(b, h, w, cluster):
+    """Tile counts 3 and 6 are not multiples of 4 (nor 3 of 2): those take the single-CTA kernel."""
     x, wt, bias, add = _case(b, 96, 96, h, w, torch.float16, seed=b * h + w, add=True)
     _check(_hook()(x, wt, bias, add, True), x, wt, bias, add, True)
 
 
-def test_nan_stays_local():
+def test_nan_stays_local(cluster):
     """A NaN input pixel reaches exactly its 3x3 neighbourhood's outputs (ReLU keeps NaN, as
     torch.relu); every other output is finite."""
     x, wt, bias, _ = _case(1, 96, 96, 16, 16, torch.float16, seed=3)
@@ -111,7 +119,7 @@ def test_declined_calls_return_none():
         hook(x, wt[:, :, :2], bias, None, True)
 
 
-def test_cuda_graph_replays_equal_eager():
+def test_cuda_graph_replays_equal_eager(cluster):
     x, wt, bias, add = _case(1, 192, 192, 64, 64, torch.float16, seed=11, add=True)
     hook = _hook()
     eager = hook(x, wt, bias, add, True)
@@ -120,3 +128,14 @@ def test_cuda_graph_replays_equal_eager():
         graph.replay()
         torch.cuda.synchronize()
         assert torch.equal(out, eager)
+
+
+def test_cluster_sizes_give_the_same_bits(monkeypatch):
+    """Multicast changes where the weight taps come from, not the order of the MMAs: the single-CTA
+    kernel and the 2- and 4-CTA clusters write the same bits."""
+    x, wt, bias, add = _case(2, 192, 192, 32, 32, torch.float16, seed=21, add=True)
+    outs = []
+    for cs in "124":
+        monkeypatch.setenv("PRIORMOTION_CONV_WGMMA_CLUSTER", cs)
+        outs.append(_hook()(x, wt, bias, add, True))
+    assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])

@@ -49,7 +49,8 @@ __global__ void reference_conv(const __half* x, const __half* w, const float* bi
   out[i] = s;
 }
 
-template <int CIN, int NT, int STAGES>
+// STAGES 3 or 4: the single-CTA kernel; CS (2 or 4, STAGES ignored): the cluster-multicast one.
+template <int CIN, int NT, int STAGES, int CS = 0>
 void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   using namespace conv3x3_wgmma;
   std::mt19937 rng(1234 + CIN + NT);
@@ -88,8 +89,9 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   reference_conv<<<(no + 255) / 256, 256>>>(dx, dw, db, with_add ? dadd : nullptr, dref, B, H, W, CIN, cout, 1);
   CK(cudaGetLastError());
   Args a{dx, dwp, db, with_add ? dadd : nullptr, dout, B, H, W, cout, 1};
-  const auto kernel = conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
-  constexpr int smem = smem_bytes<CIN, NT, STAGES>();
+  const auto kernel = CS ? conv3x3_wgmma_mc_kernel<__half, CIN, NT, (CS ? CS : 2)>
+                         : conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
+  constexpr int smem = CS ? mc_smem_bytes<CIN, NT>() : smem_bytes<CIN, NT, STAGES>();
   CK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
   const dim3 grid(B * (H / 8) * (W / 8), cout / NT);
   kernel<<<grid, kThreads, smem>>>(a);
@@ -131,9 +133,9 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   float ms = 0;
   CK(cudaEventElapsedTime(&ms, e0, e1));
   const double us = ms * 1e3 / (50 * 20), flop = 2.0 * B * H * W * cout * 9.0 * CIN;
-  std::printf("cin %3d cout %3d NT %3d st %d add %d  grid %4d x %d  smem %6d  max|err| %.3e (max|ref| %.2f, %lld bad%s%lld)  "
+  std::printf("cin %3d cout %3d NT %3d st %d cs %d add %d  grid %4d x %d  smem %6d  max|err| %.3e (max|ref| %.2f, %lld bad%s%lld)  "
               "%7.2f us  %6.1f TFLOP/s\n",
-              CIN, cout, NT, STAGES, int(with_add), grid.x, grid.y, smem, err, mref, static_cast<long long>(bad),
+              CIN, cout, NT, STAGES, CS, int(with_add), grid.x, grid.y, smem, err, mref, static_cast<long long>(bad),
               bad ? ", first at " : "", static_cast<long long>(bad ? first_bad : 0), us, flop / us * 1e-6);
   if (bad) {
     const int64_t i = first_bad;
@@ -149,14 +151,19 @@ int main() {
   CK(cudaGetDeviceProperties(&p, 0));
   std::printf("%s, %d SMs, %zu KB shared memory a block (opt-in)\n", p.name, p.multiProcessorCount,
               p.sharedMemPerBlockOptin / 1024);
-  run<192, 96, 3>(192, true);   // DSpG dynamic body, residual conv (conv2 + x, ReLU)
-  run<192, 96, 4>(192, true);
-  run<192, 96, 3>(192, false);  // DSpG dynamic body, conv1
-  run<192, 96, 4>(192, false);
-  run<128, 96, 4>(192, false);  // the dynamic stem 128 -> 192
-  run<96, 48, 4>(96, false);    // the static body 96 -> 96
-  run<192, 64, 4>(192, false);  // another slicing of the 192 body
-  run<128, 64, 4>(128, false);  // MotionNet conv6_2 128 -> 128 at 64 x 64
-  run<192, 96, 4>(192, false, 2, 32, 48);  // two images, a non-square grid
+  run<192, 96, 4>(192, true);          // DSpG dynamic body, residual conv (conv2 + x, ReLU)
+  run<192, 96, 4, 2>(192, true);
+  run<192, 96, 4, 4>(192, true);
+  run<192, 96, 4>(192, false);         // DSpG dynamic body, conv1
+  run<192, 96, 4, 2>(192, false);
+  run<192, 96, 4, 4>(192, false);
+  run<128, 96, 4, 2>(192, false);      // the dynamic stem 128 -> 192
+  run<128, 96, 4, 4>(192, false);
+  run<96, 48, 4, 2>(96, false);        // the static body 96 -> 96
+  run<96, 48, 4, 4>(96, false);
+  run<32, 96, 4, 2>(192, false);       // the SGRU z terms 32 -> 192
+  run<128, 32, 4, 2>(64, false);       // h0 128 -> 64
+  run<192, 96, 4, 2>(192, false, 2, 32, 48);  // two images, a non-square grid
+  run<192, 96, 4, 4>(192, false, 2, 32, 64);
   return 0;
 }

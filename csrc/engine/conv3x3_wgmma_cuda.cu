@@ -9,6 +9,8 @@
 #include <c10/cuda/CUDAStream.h>
 #include <cuda_runtime_api.h>
 
+#include <cstdlib>
+
 #include "common/cuda_launch.cuh"
 #include "engine/conv3x3_wgmma_kernel.cuh"
 
@@ -21,14 +23,32 @@ constexpr int kStages = 4;
 // Output channels a CTA: 128 CTAs over a 64 x 64 map's 64 tiles where C_out allows.
 int slice_of(int64_t cout) { return cout == 192 ? 96 : cout == 96 ? 48 : cout == 64 ? 32 : 0; }
 
-template <typename T, int CIN, int NT>
-void launch(const Args& a, int dev, cudaStream_t stream) {
-  const auto kernel = conv3x3_wgmma::conv3x3_wgmma_kernel<T, CIN, NT, kStages>;
-  constexpr int smem = conv3x3_wgmma::smem_bytes<CIN, NT, kStages>();
+// $PRIORMOTION_CONV_WGMMA_CLUSTER (read at each call; graphs keep what their capture read): the CTAs that share each weight tap by multicast,
+// 1 (none: the single-CTA kernel), 2 or 4; default 2. Grids whose pixel tiles are not a multiple
+// of it take the single-CTA kernel.
+int cluster_size() {
+  const char* v = std::getenv("PRIORMOTION_CONV_WGMMA_CLUSTER");
+  const int n = v ? std::atoi(v) : 2;
+  return n == 1 || n == 4 ? n : 2;
+}
+
+template <typename Kernel>
+void launch_kernel(Kernel kernel, int smem, const dim3& grid, const Args& a, int dev, cudaStream_t stream) {
   cuda_launch::allow_dynamic_shared_memory(reinterpret_cast<const void*>(kernel), smem, dev);
-  const dim3 grid(a.B * (a.H / 8) * (a.W / 8), a.cout / NT);
   kernel<<<grid, conv3x3_wgmma::kThreads, smem, stream>>>(a);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+template <typename T, int CIN, int NT>
+void launch(const Args& a, int dev, cudaStream_t stream) {
+  using namespace conv3x3_wgmma;
+  const int tiles = a.B * (a.H / 8) * (a.W / 8), cs = cluster_size();
+  const dim3 grid(tiles, a.cout / NT);
+  if (cs == 4 && tiles % 4 == 0)
+    return launch_kernel(conv3x3_wgmma_mc_kernel<T, CIN, NT, 4>, mc_smem_bytes<CIN, NT>(), grid, a, dev, stream);
+  if (cs >= 2 && tiles % 2 == 0)
+    return launch_kernel(conv3x3_wgmma_mc_kernel<T, CIN, NT, 2>, mc_smem_bytes<CIN, NT>(), grid, a, dev, stream);
+  launch_kernel(conv3x3_wgmma_kernel<T, CIN, NT, kStages>, smem_bytes<CIN, NT, kStages>(), grid, a, dev, stream);
 }
 
 // The table: false where (cin, NT) has no kernel.
