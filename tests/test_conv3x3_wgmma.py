@@ -69,7 +69,7 @@ def cluster(request, monkeypatch):
     return int(request.param)
 
 
-@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["fp16", "bf16"])
 @pytest.mark.parametrize("cin,cout", SHAPES)
 def test_matches_float64(cin, cout, dtype, cluster):
     x, wt, bias, add = _case(1, cin, cout, 64, 64, dtype, seed=cin + cout, add=cin == cout)
