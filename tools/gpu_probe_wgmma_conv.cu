@@ -15,6 +15,7 @@
 #include <vector>
 
 #include "engine/conv3x3_wgmma_kernel.cuh"
+#include "engine/conv3x3_wgmma_sw128_kernel.cuh"
 
 using namespace priormotion;
 
@@ -49,8 +50,9 @@ __global__ void reference_conv(const __half* x, const __half* w, const float* bi
   out[i] = s;
 }
 
-// STAGES 3 or 4: the single-CTA kernel; CS (2 or 4, STAGES ignored): the cluster-multicast one.
-template <int CIN, int NT, int STAGES, int CS = 0>
+// STAGES 3 or 4: the single-CTA kernel; CS (2 or 4, STAGES ignored): the cluster-multicast one;
+// SW = 1 or 2: the 128-byte-swizzled kernel (CS 1, 2 or 4) with base offset 0 (SW 1) or dx (SW 2).
+template <int CIN, int NT, int STAGES, int CS = 0, int SW = 0>
 void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   using namespace conv3x3_wgmma;
   std::mt19937 rng(1234 + CIN + NT);
@@ -71,27 +73,45 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
           for (int e = 0; e < 8; ++e)
             hwp[((((int64_t(s) * 9 + t) * (CIN / 8) + c8) * NT + n) * 8) + e] =
                 hw[(int64_t(s * NT + n) * 9 + t) * CIN + c8 * 8 + e];
+  // The swizzled packing: (cout / NT, 9, CIN / 64 blocks, NT, 8 chunks at c ^ (n % 8), 8), zero past CIN.
+  constexpr int CB = (CIN + 63) / 64;
+  if (SW) {
+    hwp.assign(int64_t(cout / NT) * 9 * CB * NT * 64, __float2half(0.0f));
+    for (int s = 0; s < cout / NT; ++s)
+      for (int t = 0; t < 9; ++t)
+        for (int b = 0; b < CB; ++b)
+          for (int n = 0; n < NT; ++n)
+            for (int c = 0; c < 8; ++c)
+              for (int e = 0; e < 8; ++e) {
+                const int ch = b * 64 + c * 8 + e;
+                if (ch < CIN)
+                  hwp[((((int64_t(s) * 9 + t) * CB + b) * NT + n) * 8 + (c ^ (n & 7))) * 8 + e] =
+                      hw[(int64_t(s * NT + n) * 9 + t) * CIN + ch];
+              }
+  }
+  const int64_t nwp = int64_t(hwp.size());
   __half *dx, *dw, *dwp, *dadd, *dout;
   float *db, *dref;
   CK(cudaMalloc(&dx, nx * 2));
   CK(cudaMalloc(&dw, nw * 2));
-  CK(cudaMalloc(&dwp, nw * 2));
+  CK(cudaMalloc(&dwp, nwp * 2));
   CK(cudaMalloc(&dadd, no * 2));
   CK(cudaMalloc(&dout, no * 2));
   CK(cudaMalloc(&db, cout * 4));
   CK(cudaMalloc(&dref, no * 4));
   CK(cudaMemcpy(dx, hx.data(), nx * 2, cudaMemcpyHostToDevice));
   CK(cudaMemcpy(dw, hw.data(), nw * 2, cudaMemcpyHostToDevice));
-  CK(cudaMemcpy(dwp, hwp.data(), nw * 2, cudaMemcpyHostToDevice));
+  CK(cudaMemcpy(dwp, hwp.data(), nwp * 2, cudaMemcpyHostToDevice));
   CK(cudaMemcpy(dadd, hadd.data(), no * 2, cudaMemcpyHostToDevice));
   CK(cudaMemcpy(db, hb.data(), cout * 4, cudaMemcpyHostToDevice));
   CK(cudaMemset(dout, 0xff, no * 2));  // NaN pattern: unwritten outputs show
   reference_conv<<<(no + 255) / 256, 256>>>(dx, dw, db, with_add ? dadd : nullptr, dref, B, H, W, CIN, cout, 1);
   CK(cudaGetLastError());
   Args a{dx, dwp, db, with_add ? dadd : nullptr, dout, B, H, W, cout, 1};
-  const auto kernel = CS ? conv3x3_wgmma_mc_kernel<__half, CIN, NT, (CS ? CS : 2)>
-                         : conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
-  constexpr int smem = CS ? mc_smem_bytes<CIN, NT>() : smem_bytes<CIN, NT, STAGES>();
+  const auto kernel = SW ? conv3x3_wgmma_sw128_kernel<__half, CIN, NT, (CS ? CS : 1), (SW == 2)>
+                     : CS ? conv3x3_wgmma_mc_kernel<__half, CIN, NT, (CS ? CS : 2)>
+                          : conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
+  constexpr int smem = SW ? sw_smem_bytes<CIN, NT>() : CS ? mc_smem_bytes<CIN, NT>() : smem_bytes<CIN, NT, STAGES>();
   CK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
   const dim3 grid(B * (H / 8) * (W / 8), cout / NT);
   kernel<<<grid, kThreads, smem>>>(a);
@@ -133,9 +153,9 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   float ms = 0;
   CK(cudaEventElapsedTime(&ms, e0, e1));
   const double us = ms * 1e3 / (50 * 20), flop = 2.0 * B * H * W * cout * 9.0 * CIN;
-  std::printf("cin %3d cout %3d NT %3d st %d cs %d add %d  grid %4d x %d  smem %6d  max|err| %.3e (max|ref| %.2f, %lld bad%s%lld)  "
+  std::printf("cin %3d cout %3d NT %3d st %d cs %d sw %d add %d  grid %4d x %d  smem %6d  max|err| %.3e (max|ref| %.2f, %lld bad%s%lld)  "
               "%7.2f us  %6.1f TFLOP/s\n",
-              CIN, cout, NT, STAGES, CS, int(with_add), grid.x, grid.y, smem, err, mref, static_cast<long long>(bad),
+              CIN, cout, NT, STAGES, CS, SW, int(with_add), grid.x, grid.y, smem, err, mref, static_cast<long long>(bad),
               bad ? ", first at " : "", static_cast<long long>(bad ? first_bad : 0), us, flop / us * 1e-6);
   if (bad) {
     const int64_t i = first_bad;
@@ -151,19 +171,27 @@ int main() {
   CK(cudaGetDeviceProperties(&p, 0));
   std::printf("%s, %d SMs, %zu KB shared memory a block (opt-in)\n", p.name, p.multiProcessorCount,
               p.sharedMemPerBlockOptin / 1024);
-  run<192, 96, 4>(192, true);          // DSpG dynamic body, residual conv (conv2 + x, ReLU)
+  run<192, 96, 4, 1, 1>(192, false);   // swizzled, base offset 0 / dx: which does the hardware want
+  run<192, 96, 4, 1, 2>(192, false);
+  run<96, 48, 4, 1, 1>(96, false);
+  run<96, 48, 4, 1, 2>(96, false);
+  run<192, 96, 4, 2, 1>(192, true);     // swizzled + 2- and 4-CTA multicast
+  run<192, 96, 4, 2, 2>(192, true);
+  run<192, 96, 4, 4, 2>(192, true);
+  run<192, 96, 4, 4, 1>(192, true);
+  run<128, 96, 4, 2, 2>(192, false);
+  run<128, 96, 4, 2, 1>(192, false);
+  run<96, 48, 4, 2, 2>(96, false);
+  run<96, 48, 4, 2, 1>(96, false);
+  run<32, 96, 4, 2, 2>(192, false);
+  run<32, 96, 4, 2, 1>(192, false);
+  run<192, 96, 4, 2, 2>(192, false, 2, 32, 48);
+  run<192, 96, 4>(192, true);          // no swizzle: the single-CTA kernel and the multicast one
   run<192, 96, 4, 2>(192, true);
   run<192, 96, 4, 4>(192, true);
-  run<192, 96, 4>(192, false);         // DSpG dynamic body, conv1
-  run<192, 96, 4, 2>(192, false);
-  run<192, 96, 4, 4>(192, false);
-  run<128, 96, 4, 2>(192, false);      // the dynamic stem 128 -> 192
-  run<128, 96, 4, 4>(192, false);
-  run<96, 48, 4, 2>(96, false);        // the static body 96 -> 96
-  run<96, 48, 4, 4>(96, false);
-  run<32, 96, 4, 2>(192, false);       // the SGRU z terms 32 -> 192
-  run<128, 32, 4, 2>(64, false);       // h0 128 -> 64
-  run<192, 96, 4, 2>(192, false, 2, 32, 48);  // two images, a non-square grid
-  run<192, 96, 4, 4>(192, false, 2, 32, 64);
+  run<96, 48, 4, 2>(96, false);
+  run<128, 96, 4, 2>(192, false);
+  run<32, 96, 4, 2>(192, false);
+  run<128, 32, 4, 2>(64, false);
   return 0;
 }

@@ -35,6 +35,16 @@ __device__ __forceinline__ uint64_t smem_desc(const void* start, uint32_t lbo, u
   return static_cast<uint64_t>((addr >> 4) & 0x3FFF) | (static_cast<uint64_t>((lbo >> 4) & 0x3FFF) << 16) |
          (static_cast<uint64_t>((sbo >> 4) & 0x3FFF) << 32);
 }
+// A 128-byte-swizzle K-major descriptor: rows of 64 elements (128 bytes), 8-row atoms of 1024 bytes
+// whose 16-byte chunk c of row r lies at chunk c ^ r; SBO = the byte distance between 8-row groups
+// (a multiple of 1024), LBO unused (1); base_offset = the pattern's phase at `start` ((start >> 7) &
+// 7 where start is not 1024-byte aligned: a start moved by whole rows).
+__device__ __forceinline__ uint64_t smem_desc_sw128(const void* start, uint32_t sbo, uint32_t base_offset) {
+  const auto addr = static_cast<uint32_t>(__cvta_generic_to_shared(start));
+  return static_cast<uint64_t>((addr >> 4) & 0x3FFF) | (static_cast<uint64_t>(1) << 16) |
+         (static_cast<uint64_t>((sbo >> 4) & 0x3FFF) << 32) | (static_cast<uint64_t>(base_offset & 7) << 49) |
+         (static_cast<uint64_t>(1) << 62);
+}
 // The same descriptor moved `bytes` (a multiple of 16) further: a k-step or a tap.
 __device__ __forceinline__ uint64_t desc_advance(uint64_t desc, uint32_t bytes) { return desc + (bytes >> 4); }
 

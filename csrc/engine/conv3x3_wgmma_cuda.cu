@@ -3,16 +3,23 @@
 // the weight packing and the launch.
 #include "engine/conv3x3_wgmma.h"
 
+#include <ATen/ops/arange.h>
+#include <ATen/ops/bitwise_and.h>
+#include <ATen/ops/bitwise_xor.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
 #include <c10/cuda/CUDAException.h>
 #include <c10/cuda/CUDAGuard.h>
 #include <c10/cuda/CUDAStream.h>
 #include <cuda_runtime_api.h>
 
 #include <cstdlib>
+#include <cstring>
+#include <type_traits>
 
 #include "common/cuda_launch.cuh"
 #include "engine/conv3x3_wgmma_kernel.cuh"
+#include "engine/conv3x3_wgmma_sw128_kernel.cuh"
 
 namespace priormotion::engine::conv3x3_wgmma_route {
 namespace {
@@ -32,6 +39,17 @@ int cluster_size() {
   return n == 1 || n == 4 ? n : 2;
 }
 
+// $PRIORMOTION_CONV_WGMMA_LAYOUT (read at construction by PackedConv, which packs for it, and at each
+// call here): unset = no swizzle; "sw128" = 128-byte swizzle, descriptor base offset 0; "sw128b" =
+// base offset dx (which of the two the hardware wants is what the probe measures). fp16 only.
+enum class Layout { kInterleave, kSw128, kSw128Base };
+Layout layout() {
+  const char* v = std::getenv("PRIORMOTION_CONV_WGMMA_LAYOUT");
+  if (v && std::strcmp(v, "sw128") == 0) return Layout::kSw128;
+  if (v && std::strcmp(v, "sw128b") == 0) return Layout::kSw128Base;
+  return Layout::kInterleave;
+}
+
 template <typename Kernel>
 void launch_kernel(Kernel kernel, int smem, const dim3& grid, const Args& a, int dev, cudaStream_t stream) {
   cuda_launch::allow_dynamic_shared_memory(reinterpret_cast<const void*>(kernel), smem, dev);
@@ -44,6 +62,17 @@ void launch(const Args& a, int dev, cudaStream_t stream) {
   using namespace conv3x3_wgmma;
   const int tiles = a.B * (a.H / 8) * (a.W / 8), cs = cluster_size();
   const dim3 grid(tiles, a.cout / NT);
+  if constexpr (std::is_same_v<T, __half>) {  // the swizzled layout (fp16 only, a measurement route)
+    const Layout l = layout();
+    if (l != Layout::kInterleave) {
+      const bool two = cs >= 2 && tiles % 2 == 0, base = l == Layout::kSw128Base;
+      const int smem = sw_smem_bytes<CIN, NT>();
+      if (two && base) return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 2, 1>, smem, grid, a, dev, stream);
+      if (two) return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 2, 0>, smem, grid, a, dev, stream);
+      if (base) return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 1, 1>, smem, grid, a, dev, stream);
+      return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 1, 0>, smem, grid, a, dev, stream);
+    }
+  }
   if (cs == 4 && tiles % 4 == 0)
     return launch_kernel(conv3x3_wgmma_mc_kernel<T, CIN, NT, 4>, mc_smem_bytes<CIN, NT>(), grid, a, dev, stream);
   if (cs >= 2 && tiles % 2 == 0)
@@ -93,6 +122,17 @@ at::Tensor pack_weight(const at::Tensor& weight) {
   const int64_t cout = weight.size(0), cin = weight.size(1), nt = slice_of(cout);
   TORCH_CHECK(nt > 0 && weight.dim() == 4 && weight.size(2) == 3 && weight.size(3) == 3 && cin % 8 == 0,
               "conv3x3_wgmma: no kernel for weight ", weight.sizes());
+  if (weight.scalar_type() == at::kHalf && layout() != Layout::kInterleave) {
+    // (cout/nt, 9, cin/64 blocks, nt, 8 chunks, 8): chunk c of row n at c ^ (n % 8), zero past cin.
+    const int64_t cb = (cin + 63) / 64;
+    at::Tensor w = at::zeros({cout, 9, cb * 64}, weight.options());
+    w.narrow(2, 0, cin).copy_(weight.permute({0, 2, 3, 1}).reshape({cout, 9, cin}));
+    w = w.view({cout / nt, nt, 9, cb, 8, 8}).permute({0, 2, 3, 1, 4, 5});  // (s, 9, cb, n, c, 8)
+    at::Tensor n = at::arange(nt, weight.options().dtype(at::kLong)).view({nt, 1});
+    at::Tensor c = at::arange(8, weight.options().dtype(at::kLong)).view({1, 8});
+    at::Tensor logical = at::bitwise_xor(c, at::bitwise_and(n, 7));  // physical chunk p holds c = p ^ (n % 8)
+    return w.gather(4, logical.view({1, 1, 1, nt, 8, 1}).expand(w.sizes())).contiguous();
+  }
   // (cout, cin, 3, 3) -> (cout/nt, nt, 9, cin/8, 8) -> (cout/nt, 9, cin/8, nt, 8)
   return weight.permute({0, 2, 3, 1})
       .reshape({cout / nt, nt, 9, cin / 8, 8})
@@ -108,7 +148,7 @@ std::optional<at::Tensor> run(const at::Tensor& x, const at::Tensor& packed, int
   const int nt = slice_of(cout);
   if (!instantiated(cin, nt) || H % 8 || W % 8 || B * (H / 8) * (W / 8) > INT32_MAX || B == 0 ||
       !x.is_contiguous(at::MemoryFormat::ChannelsLast) || x.scalar_type() != packed.scalar_type() ||
-      packed.numel() != cout * cin * 9 || !cuda_launch::is_aligned16(x) || !cuda_launch::is_aligned16(packed))
+      (packed.numel() != cout * cin * 9 && packed.numel() != cout * ((cin + 63) / 64) * 64 * 9) || !cuda_launch::is_aligned16(x) || !cuda_launch::is_aligned16(packed))
     return std::nullopt;
   if (add && (add->sizes() != at::IntArrayRef({B, cout, H, W}) || add->scalar_type() != x.scalar_type() ||
               add->device() != x.device() || !add->is_contiguous(at::MemoryFormat::ChannelsLast)))
