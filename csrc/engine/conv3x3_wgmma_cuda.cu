@@ -31,12 +31,12 @@ constexpr int kStages = 4;
 int slice_of(int64_t cout) { return cout == 192 ? 96 : cout == 96 ? 48 : cout == 64 ? 32 : 0; }
 
 // $PRIORMOTION_CONV_WGMMA_CLUSTER (read at each call; graphs keep what their capture read): the CTAs that share each weight tap by multicast,
-// 1 (none: the single-CTA kernel), 2 or 4; default 2. Grids whose pixel tiles are not a multiple
-// of it take the single-CTA kernel.
+// 1 (none: the single-CTA kernel, the default: the one run on a GPU so far, session 35), 2 or 4.
+// Grids whose pixel tiles are not a multiple of it take the single-CTA kernel.
 int cluster_size() {
   const char* v = std::getenv("PRIORMOTION_CONV_WGMMA_CLUSTER");
-  const int n = v ? std::atoi(v) : 2;
-  return n == 1 || n == 4 ? n : 2;
+  const int n = v ? std::atoi(v) : 1;
+  return n == 2 || n == 4 ? n : 1;
 }
 
 // $PRIORMOTION_CONV_WGMMA_LAYOUT (read at construction by PackedConv, which packs for it, and at each
