@@ -15,7 +15,7 @@
 #include <vector>
 
 #include "engine/conv3x3_wgmma_kernel.cuh"
-#include "engine/conv3x3_wgmma_sw128_kernel.cuh"
+#include "engine/conv3x3_wgmma_bulk_kernel.cuh"
 
 using namespace priormotion;
 
@@ -108,10 +108,10 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   reference_conv<<<(no + 255) / 256, 256>>>(dx, dw, db, with_add ? dadd : nullptr, dref, B, H, W, CIN, cout, 1);
   CK(cudaGetLastError());
   Args a{dx, dwp, db, with_add ? dadd : nullptr, dout, B, H, W, cout, 1};
-  const auto kernel = SW ? conv3x3_wgmma_sw128_kernel<__half, CIN, NT, (CS ? CS : 1), (SW == 2)>
-                     : CS ? conv3x3_wgmma_mc_kernel<__half, CIN, NT, (CS ? CS : 2)>
-                          : conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
-  constexpr int smem = SW ? sw_smem_bytes<CIN, NT>() : CS ? mc_smem_bytes<CIN, NT>() : smem_bytes<CIN, NT, STAGES>();
+  // (SW 1 / 2 = the bulk kernel's kSw128 / kSw128Base layouts.)
+  const auto kernel = (SW || CS) ? conv3x3_wgmma_bulk_kernel<__half, CIN, NT, (CS ? CS : 1), SW>
+                                 : conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
+  constexpr int smem = (SW || CS) ? bulk_smem_bytes<CIN, NT, SW>() : smem_bytes<CIN, NT, STAGES>();
   CK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
   const dim3 grid(B * (H / 8) * (W / 8), cout / NT);
   kernel<<<grid, kThreads, smem>>>(a);
@@ -186,7 +186,8 @@ int main() {
   run<32, 96, 4, 2, 2>(192, false);
   run<32, 96, 4, 2, 1>(192, false);
   run<192, 96, 4, 2, 2>(192, false, 2, 32, 48);
-  run<192, 96, 4>(192, true);          // no swizzle: the single-CTA kernel and the multicast one
+  run<192, 96, 4>(192, true);          // no swizzle: the cp.async kernel, the bulk one, multicast
+  run<192, 96, 4, 1, 0>(192, true);
   run<192, 96, 4, 2>(192, true);
   run<192, 96, 4, 4>(192, true);
   run<96, 48, 4, 2>(96, false);

@@ -19,7 +19,7 @@
 
 #include "common/cuda_launch.cuh"
 #include "engine/conv3x3_wgmma_kernel.cuh"
-#include "engine/conv3x3_wgmma_sw128_kernel.cuh"
+#include "engine/conv3x3_wgmma_bulk_kernel.cuh"
 
 namespace priormotion::engine::conv3x3_wgmma_route {
 namespace {
@@ -42,12 +42,11 @@ int cluster_size() {
 // $PRIORMOTION_CONV_WGMMA_LAYOUT (read at construction by PackedConv, which packs for it, and at each
 // call here): unset = no swizzle; "sw128" = 128-byte swizzle, descriptor base offset 0; "sw128b" =
 // base offset dx (which of the two the hardware wants is what the probe measures). fp16 only.
-enum class Layout { kInterleave, kSw128, kSw128Base };
-Layout layout() {
+int layout() {
   const char* v = std::getenv("PRIORMOTION_CONV_WGMMA_LAYOUT");
-  if (v && std::strcmp(v, "sw128") == 0) return Layout::kSw128;
-  if (v && std::strcmp(v, "sw128b") == 0) return Layout::kSw128Base;
-  return Layout::kInterleave;
+  if (v && std::strcmp(v, "sw128") == 0) return conv3x3_wgmma::kSw128;
+  if (v && std::strcmp(v, "sw128b") == 0) return conv3x3_wgmma::kSw128Base;
+  return conv3x3_wgmma::kInterleave;
 }
 
 template <typename Kernel>
@@ -57,26 +56,31 @@ void launch_kernel(Kernel kernel, int smem, const dim3& grid, const Args& a, int
   C10_CUDA_KERNEL_LAUNCH_CHECK();
 }
 
+template <typename T, int CIN, int NT, int CS, int L>
+void launch_bulk(const dim3& grid, const Args& a, int dev, cudaStream_t stream) {
+  using namespace conv3x3_wgmma;
+  launch_kernel(conv3x3_wgmma_bulk_kernel<T, CIN, NT, CS, L>, bulk_smem_bytes<CIN, NT, L>(), grid, a, dev, stream);
+}
+
+// The cp.async kernel unless a cluster or the swizzled layout is asked for (the swizzled one in
+// fp16 only: a measurement route, 2-CTA clusters at most).
 template <typename T, int CIN, int NT>
 void launch(const Args& a, int dev, cudaStream_t stream) {
   using namespace conv3x3_wgmma;
-  const int tiles = a.B * (a.H / 8) * (a.W / 8), cs = cluster_size();
+  const int tiles = a.B * (a.H / 8) * (a.W / 8), cs = cluster_size(), l = layout();
   const dim3 grid(tiles, a.cout / NT);
-  if constexpr (std::is_same_v<T, __half>) {  // the swizzled layout (fp16 only, a measurement route)
-    const Layout l = layout();
-    if (l != Layout::kInterleave) {
-      const bool two = cs >= 2 && tiles % 2 == 0, base = l == Layout::kSw128Base;
-      const int smem = sw_smem_bytes<CIN, NT>();
-      if (two && base) return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 2, 1>, smem, grid, a, dev, stream);
-      if (two) return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 2, 0>, smem, grid, a, dev, stream);
-      if (base) return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 1, 1>, smem, grid, a, dev, stream);
-      return launch_kernel(conv3x3_wgmma_sw128_kernel<T, CIN, NT, 1, 0>, smem, grid, a, dev, stream);
+  if constexpr (std::is_same_v<T, __half>) {
+    if (l != kInterleave) {
+      const bool two = cs >= 2 && tiles % 2 == 0;
+      if (l == kSw128Base)
+        return two ? launch_bulk<T, CIN, NT, 2, kSw128Base>(grid, a, dev, stream)
+                   : launch_bulk<T, CIN, NT, 1, kSw128Base>(grid, a, dev, stream);
+      return two ? launch_bulk<T, CIN, NT, 2, kSw128>(grid, a, dev, stream)
+                 : launch_bulk<T, CIN, NT, 1, kSw128>(grid, a, dev, stream);
     }
   }
-  if (cs == 4 && tiles % 4 == 0)
-    return launch_kernel(conv3x3_wgmma_mc_kernel<T, CIN, NT, 4>, mc_smem_bytes<CIN, NT>(), grid, a, dev, stream);
-  if (cs >= 2 && tiles % 2 == 0)
-    return launch_kernel(conv3x3_wgmma_mc_kernel<T, CIN, NT, 2>, mc_smem_bytes<CIN, NT>(), grid, a, dev, stream);
+  if (cs == 4 && tiles % 4 == 0) return launch_bulk<T, CIN, NT, 4, kInterleave>(grid, a, dev, stream);
+  if (cs >= 2 && tiles % 2 == 0) return launch_bulk<T, CIN, NT, 2, kInterleave>(grid, a, dev, stream);
   launch_kernel(conv3x3_wgmma_kernel<T, CIN, NT, kStages>, smem_bytes<CIN, NT, kStages>(), grid, a, dev, stream);
 }
 
@@ -122,7 +126,7 @@ at::Tensor pack_weight(const at::Tensor& weight) {
   const int64_t cout = weight.size(0), cin = weight.size(1), nt = slice_of(cout);
   TORCH_CHECK(nt > 0 && weight.dim() == 4 && weight.size(2) == 3 && weight.size(3) == 3 && cin % 8 == 0,
               "conv3x3_wgmma: no kernel for weight ", weight.sizes());
-  if (weight.scalar_type() == at::kHalf && layout() != Layout::kInterleave) {
+  if (weight.scalar_type() == at::kHalf && layout() != conv3x3_wgmma::kInterleave) {
     // (cout/nt, 9, cin/64 blocks, nt, 8 chunks, 8): chunk c of row n at c ^ (n % 8), zero past cin.
     const int64_t cb = (cin + 63) / 64;
     at::Tensor w = at::zeros({cout, 9, cb * 64}, weight.options());

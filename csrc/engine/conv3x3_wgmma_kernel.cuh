@@ -25,7 +25,6 @@
 
 #include <cstdint>
 
-#include "common/cuda_cluster.cuh"
 #include "common/cuda_mma.cuh"
 #include "common/cuda_wgmma.cuh"
 
@@ -50,12 +49,36 @@ struct Args {
   int relu;
 };
 
+// The CTA's 8 x 8-pixel tile: image, top row, left column (blockIdx.x runs over every image's tiles).
+struct Tile {
+  int img, y0, x0;
+};
+__device__ __forceinline__ Tile tile_of(const Args& a) {
+  const int bx = a.W / kBlock, by = a.H / kBlock;
+  const int rem = blockIdx.x % (bx * by);
+  return {static_cast<int>(blockIdx.x) / (bx * by), (rem / bx) * kBlock, (rem % bx) * kBlock};
+}
+
+// The tile's 10 x 10 input halo by cp.async (one group, not committed), zero outside the image;
+// chunk(hy, hx, c8) = the byte offset in s_halo of pixel (hy, hx)'s channels 8 c8 .. 8 c8 + 7.
+template <typename T, int CIN, class Chunk>
+__device__ __forceinline__ void load_halo(const Args& a, const Tile& tl, unsigned char* s_halo, Chunk chunk) {
+  constexpr int C8 = CIN / 8;
+  const T* x = static_cast<const T*>(a.x);
+  for (int i = threadIdx.x; i < kHalo * kHalo * C8; i += kThreads) {
+    const int c8 = i % C8, p = i / C8, hx = p % kHalo, hy = p / kHalo;
+    const int yy = tl.y0 - 1 + hy, xx = tl.x0 - 1 + hx;
+    const bool in = yy >= 0 && yy < a.H && xx >= 0 && xx < a.W;
+    const T* src = in ? x + ((static_cast<int64_t>(tl.img) * a.H + yy) * a.W + xx) * CIN + c8 * 8 : x;
+    cuda_mma::cp_async_16_or_zero(s_halo + chunk(hy, hx, c8), src, in);
+  }
+}
+
 // act(d + bias (+ add)) rounded to T, stored: this thread's rows 16w + g (pixel row 2w of the
 // block) and + 8 (row 2w + 1), column g, channels 8j + 2q, +1 of the slice.
 template <typename T, int NT>
-__device__ __forceinline__ void epilogue(const Args& a, const float (&d)[NT / 2], int img, int y0, int x0,
-                                         int slice) {
-  const int tid = threadIdx.x;
+__device__ __forceinline__ void epilogue(const Args& a, const float (&d)[NT / 2], const Tile& tl, int slice) {
+  const int tid = threadIdx.x, img = tl.img, y0 = tl.y0, x0 = tl.x0;
   const int warp = tid >> 5, lane = tid & 31, g = lane >> 2, q = lane & 3;
   const T* add = static_cast<const T*>(a.add);
   T* out = static_cast<T*>(a.out);
@@ -95,22 +118,13 @@ __global__ void __launch_bounds__(kThreads, 1) conv3x3_wgmma_kernel(const Args a
   unsigned char* s_halo = smem;
   unsigned char* s_w = smem + halo_bytes<CIN>();
   const int tid = threadIdx.x;
-  const int bx = a.W / kBlock, by = a.H / kBlock;
-  const int img = blockIdx.x / (bx * by), rem = blockIdx.x % (bx * by);
-  const int y0 = (rem / bx) * kBlock, x0 = (rem % bx) * kBlock;
+  const Tile tl = tile_of(a);
   const int slice = blockIdx.y;
-  const T* x = static_cast<const T*>(a.x);
   const unsigned char* wsl =
       static_cast<const unsigned char*>(a.w) + static_cast<int64_t>(slice) * kTaps * tap_bytes<CIN, NT>();
 
   // The halo, then taps 0 and 1 (cp.async groups: halo + tap 0, tap 1, then one a tap).
-  for (int i = tid; i < kHalo * kHalo * C8; i += kThreads) {
-    const int c8 = i % C8, p = i / C8, hx = p % kHalo, hy = p / kHalo;
-    const int yy = y0 - 1 + hy, xx = x0 - 1 + hx;
-    const bool in = yy >= 0 && yy < a.H && xx >= 0 && xx < a.W;
-    const T* src = in ? x + ((static_cast<int64_t>(img) * a.H + yy) * a.W + xx) * CIN + c8 * 8 : x;
-    cuda_mma::cp_async_16_or_zero(s_halo + ((hy * C8 + c8) * kHalo + hx) * 16, src, in);
-  }
+  load_halo<T, CIN>(a, tl, s_halo, [](int hy, int hx, int c8) { return ((hy * C8 + c8) * kHalo + hx) * 16; });
   const auto load_tap = [&](int t) {
     const unsigned char* src = wsl + t * tap_bytes<CIN, NT>();
     unsigned char* dst = s_w + (t % STAGES) * tap_bytes<CIN, NT>();
@@ -165,99 +179,8 @@ __global__ void __launch_bounds__(kThreads, 1) conv3x3_wgmma_kernel(const Args a
     cuda_wgmma::fence_operands(d);
   }
 
-  epilogue<T, NT>(a, d, img, y0, x0, slice);
+  epilogue<T, NT>(a, d, tl, slice);
 }
 
-
-// The same convolution with the weight taps shared by a cluster of CS CTAs (CS consecutive pixel
-// tiles of one channel slice): each CTA bulk-copies 1/CS of every tap and multicasts it to all CS,
-// so L2 serves each tap once a cluster instead of once a CTA (the single-CTA kernel above moves
-// 42 MB of weights a 192 -> 192 conv at 64 x 64 and runs at ~230 TFLOP/s, H200, session 35).
-// Pipeline: 4 stages, taps 3 ahead; a stage's `full` barrier counts the tap's bytes from all CS
-// copies, its `empty` barrier the CS CTAs that finished reading it (their wgmmas done) before
-// any of them copies the next tap into it. The grid's pixel tiles are a multiple of CS.
-template <typename T, int CIN, int NT, int CS>
-__global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads, 1) conv3x3_wgmma_mc_kernel(const Args a) {
-  constexpr int S = 4, D = 3, C8 = CIN / 8, R = NT / 2, TAP = tap_bytes<CIN, NT>(), PART = TAP / CS;
-  static_assert(TAP % (16 * CS) == 0 && CIN % 16 == 0 && NT % 16 == 0, "shape");
-  constexpr int kHaloRow = C8 * kHalo * 16;
-  extern __shared__ __align__(128) unsigned char smem[];
-  unsigned char* s_halo = smem;
-  unsigned char* s_w = smem + halo_bytes<CIN>();
-  uint64_t* full = reinterpret_cast<uint64_t*>(s_w + S * TAP);
-  uint64_t* empty = full + S;
-  const int tid = threadIdx.x;
-  const uint32_t rank = cuda_cluster::rank();
-  const int bx = a.W / kBlock, by = a.H / kBlock;
-  const int img = blockIdx.x / (bx * by), rem = blockIdx.x % (bx * by);
-  const int y0 = (rem / bx) * kBlock, x0 = (rem % bx) * kBlock;
-  const int slice = blockIdx.y;
-  const T* x = static_cast<const T*>(a.x);
-  const unsigned char* wsl = static_cast<const unsigned char*>(a.w) + static_cast<int64_t>(slice) * kTaps * TAP;
-  if (tid == 0) {
-#pragma unroll
-    for (int s = 0; s < S; ++s) {
-      cuda_cluster::mbar_init(&full[s], 1);
-      cuda_cluster::mbar_init(&empty[s], CS);
-    }
-    cuda_cluster::fence_mbar_init();
-  }
-  for (int i = tid; i < kHalo * kHalo * C8; i += kThreads) {
-    const int c8 = i % C8, p = i / C8, hx = p % kHalo, hy = p / kHalo;
-    const int yy = y0 - 1 + hy, xx = x0 - 1 + hx;
-    const bool in = yy >= 0 && yy < a.H && xx >= 0 && xx < a.W;
-    const T* src = in ? x + ((static_cast<int64_t>(img) * a.H + yy) * a.W + xx) * CIN + c8 * 8 : x;
-    cuda_mma::cp_async_16_or_zero(s_halo + ((hy * C8 + c8) * kHalo + hx) * 16, src, in);
-  }
-  cuda_mma::cp_async_commit();
-  cuda_cluster::sync();  // every CTA's barriers are initialised before a copy completes on them
-  const auto issue = [&](int t) {  // thread 0: this CTA's part of tap t, to every CTA of the cluster
-    const int s = t % S;
-    cuda_cluster::mbar_arrive_expect_tx(&full[s], TAP);
-    cuda_cluster::bulk_copy_multicast(s_w + s * TAP + rank * PART, wsl + t * TAP + rank * PART, PART, &full[s],
-                                      static_cast<uint16_t>((1u << CS) - 1));
-  };
-  if (tid == 0)
-    for (int t = 0; t < D; ++t) issue(t);
-  cuda_mma::cp_async_wait<0>();
-  cuda_wgmma::fence_async_smem();  // the halo (cp.async) is read by the tensor cores
-  __syncthreads();
-
-  float d[R];
-#pragma unroll
-  for (int i = 0; i < R; ++i) d[i] = 0.0f;
-  for (int t = 0; t < kTaps; ++t) {
-    cuda_cluster::mbar_wait(&full[t % S], (t / S) & 1);
-    const int dy = t / 3, dx = t % 3;
-    const uint64_t da = cuda_wgmma::smem_desc(s_halo + (dy * C8 * kHalo + dx) * 16, kHalo * 16, kHaloRow);
-    const uint64_t db = cuda_wgmma::smem_desc(s_w + (t % S) * TAP, NT * 16, 128);
-    cuda_wgmma::fence_operands(d);
-    cuda_wgmma::fence();
-#pragma unroll
-    for (int kc = 0; kc < CIN / 16; ++kc)
-      cuda_wgmma::wgmma_ss<T, NT>(d, cuda_wgmma::desc_advance(da, 2 * kc * kHalo * 16),
-                                  cuda_wgmma::desc_advance(db, 2 * kc * NT * 16), 1);
-    cuda_wgmma::commit();
-    cuda_wgmma::wait<1>();  // tap t - 1's wgmmas are done
-    cuda_wgmma::fence_operands(d);
-    __syncthreads();        // ... in every warp
-    if (tid == 0) {
-      if (t >= 1)
-        for (int r = 0; r < CS; ++r) cuda_cluster::mbar_arrive_remote(&empty[(t - 1) % S], r);
-      const int u = t + D;  // into tap u - S's stage once every CTA has read it
-      if (u < kTaps) {
-        if (u >= S) cuda_cluster::mbar_wait(&empty[u % S], (u / S - 1) & 1);
-        issue(u);
-      }
-    }
-  }
-  cuda_wgmma::wait<0>();
-  cuda_wgmma::fence_operands(d);
-  epilogue<T, NT>(a, d, img, y0, x0, slice);
-  cuda_cluster::sync();  // no CTA exits while another may still arrive on its barriers
-}
-
-template <int CIN, int NT>
-__host__ __device__ constexpr int mc_smem_bytes() { return halo_bytes<CIN>() + 4 * tap_bytes<CIN, NT>() + 8 * 8; }
 
 }  // namespace priormotion::conv3x3_wgmma
