@@ -139,3 +139,17 @@ def test_cluster_sizes_give_the_same_bits(monkeypatch):
         monkeypatch.setenv("PRIORMOTION_CONV_WGMMA_CLUSTER", cs)
         outs.append(_hook()(x, wt, bias, add, True))
     assert torch.equal(outs[0], outs[1]) and torch.equal(outs[0], outs[2])
+
+
+@pytest.mark.parametrize("cs", ["1", "2"])
+@pytest.mark.parametrize("layout", ["sw128", "sw128b"])
+@pytest.mark.parametrize("cin,cout", [(192, 192), (96, 96), (32, 192)])
+def test_swizzled_layouts_match_float64(cin, cout, layout, cs, monkeypatch):
+    """$PRIORMOTION_CONV_WGMMA_LAYOUT=sw128 / sw128b (fp16): the operands 128-byte swizzled, the
+    halo descriptor's base offset 0 or dx (the two readings of PTX's base-offset field; the
+    session that first runs this keeps the one that passes), one CTA or a 2-CTA cluster; C_in 96
+    and 32 leave the last 64-channel block half used."""
+    monkeypatch.setenv("PRIORMOTION_CONV_WGMMA_LAYOUT", layout)
+    monkeypatch.setenv("PRIORMOTION_CONV_WGMMA_CLUSTER", cs)
+    x, wt, bias, add = _case(1, cin, cout, 32, 32, torch.float16, seed=cin + 5, add=cin == cout)
+    _check(_hook()(x, wt, bias, add, True), x, wt, bias, add, True)
