@@ -51,10 +51,21 @@ __global__ void reference_conv(const __half* x, const __half* w, const float* bi
 }
 
 // STAGES 3 or 4: the single-CTA kernel; CS (2 or 4, STAGES ignored): the cluster-multicast one;
-// SW = 1 or 2: the 128-byte-swizzled kernel (CS 1, 2 or 4) with base offset 0 (SW 1) or dx (SW 2).
-template <int CIN, int NT, int STAGES, int CS = 0, int SW = 0>
+// SW = 1 or 2: the 128-byte-swizzled kernel (CS 1, 2 or 4) with base offset 0 (SW 1) or dx (SW 2);
+// WG = 2: the bulk kernel with two warpgroups a CTA (8 x 16-pixel tiles).
+template <int CIN, int NT, int STAGES, int CS = 0, int SW = 0, int WG = 1>
 void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   using namespace conv3x3_wgmma;
+  {  // a variant that does not fit this GPU's shared memory is reported, not run
+    constexpr int need = (SW || CS) ? bulk_smem_bytes<CIN, NT, SW, WG>() : smem_bytes<CIN, NT, STAGES>();
+    int optin = 0;
+    CK(cudaDeviceGetAttribute(&optin, cudaDevAttrMaxSharedMemoryPerBlockOptin, 0));
+    if (need > optin) {
+      std::printf("cin %3d cout %3d NT %3d cs %d sw %d wg %d: needs %d bytes of shared memory, %d here: not run\n",
+                  CIN, cout, NT, CS, SW, WG, need, optin);
+      return;
+    }
+  }
   std::mt19937 rng(1234 + CIN + NT);
   std::uniform_real_distribution<float> U(-1.0f, 1.0f);
   const int64_t nx = int64_t(B) * H * W * CIN, nw = int64_t(cout) * 9 * CIN, no = int64_t(B) * H * W * cout;
@@ -109,12 +120,13 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   CK(cudaGetLastError());
   Args a{dx, dwp, db, with_add ? dadd : nullptr, dout, B, H, W, cout, 1};
   // (SW 1 / 2 = the bulk kernel's kSw128 / kSw128Base layouts.)
-  const auto kernel = (SW || CS) ? conv3x3_wgmma_bulk_kernel<__half, CIN, NT, (CS ? CS : 1), SW>
+  const auto kernel = (SW || CS) ? conv3x3_wgmma_bulk_kernel<__half, CIN, NT, (CS ? CS : 1), SW, WG>
                                  : conv3x3_wgmma_kernel<__half, CIN, NT, STAGES>;
-  constexpr int smem = (SW || CS) ? bulk_smem_bytes<CIN, NT, SW>() : smem_bytes<CIN, NT, STAGES>();
+  constexpr int smem = (SW || CS) ? bulk_smem_bytes<CIN, NT, SW, WG>() : smem_bytes<CIN, NT, STAGES>();
+  constexpr int threads = kThreads * WG;
   CK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
-  const dim3 grid(B * (H / 8) * (W / 8), cout / NT);
-  kernel<<<grid, kThreads, smem>>>(a);
+  const dim3 grid(B * (H / 8) * (W / (8 * WG)), cout / NT);
+  kernel<<<grid, threads, smem>>>(a);
   CK(cudaGetLastError());
   CK(cudaDeviceSynchronize());
   std::vector<__half> ho(no);
@@ -139,7 +151,7 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   cudaGraph_t graph;
   cudaGraphExec_t exec;
   CK(cudaStreamBeginCapture(st, cudaStreamCaptureModeGlobal));
-  for (int i = 0; i < 20; ++i) kernel<<<grid, kThreads, smem, st>>>(a);
+  for (int i = 0; i < 20; ++i) kernel<<<grid, threads, smem, st>>>(a);
   CK(cudaStreamEndCapture(st, &graph));
   CK(cudaGraphInstantiate(&exec, graph, 0));
   for (int i = 0; i < 5; ++i) CK(cudaGraphLaunch(exec, st));
@@ -153,9 +165,9 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   float ms = 0;
   CK(cudaEventElapsedTime(&ms, e0, e1));
   const double us = ms * 1e3 / (50 * 20), flop = 2.0 * B * H * W * cout * 9.0 * CIN;
-  std::printf("cin %3d cout %3d NT %3d st %d cs %d sw %d add %d  grid %4d x %d  smem %6d  max|err| %.3e (max|ref| %.2f, %lld bad%s%lld)  "
+  std::printf("cin %3d cout %3d NT %3d st %d cs %d sw %d wg %d add %d  grid %4d x %d  smem %6d  max|err| %.3e (max|ref| %.2f, %lld bad%s%lld)  "
               "%7.2f us  %6.1f TFLOP/s\n",
-              CIN, cout, NT, STAGES, CS, SW, int(with_add), grid.x, grid.y, smem, err, mref, static_cast<long long>(bad),
+              CIN, cout, NT, STAGES, CS, SW, WG, int(with_add), grid.x, grid.y, smem, err, mref, static_cast<long long>(bad),
               bad ? ", first at " : "", static_cast<long long>(bad ? first_bad : 0), us, flop / us * 1e-6);
   if (bad) {
     const int64_t i = first_bad;
@@ -186,6 +198,11 @@ int main() {
   run<32, 96, 4, 2, 2>(192, false);
   run<32, 96, 4, 2, 1>(192, false);
   run<192, 96, 4, 2, 2>(192, false, 2, 32, 48);
+  run<128, 96, 4, 1, 2, 2>(192, false);  // two warpgroups a CTA (64 CTAs): swizzled, no swizzle
+  run<128, 96, 4, 2, 2, 2>(192, false);
+  run<192, 96, 4, 1, 0, 2>(192, true);
+  run<192, 96, 4, 2, 0, 2>(192, true);
+  run<96, 48, 4, 1, 2, 2>(96, false);
   run<192, 96, 4>(192, true);          // no swizzle: the cp.async kernel, the bulk one, multicast
   run<192, 96, 4, 1, 0>(192, true);
   run<192, 96, 4, 2>(192, true);

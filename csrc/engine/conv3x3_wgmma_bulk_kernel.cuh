@@ -3,7 +3,8 @@
 // copies on an mbarrier pipeline (4 stages, taps 3 ahead), optionally shared by a cluster of CS
 // CTAs (CS consecutive pixel tiles of one channel slice: each CTA copies 1/CS of a tap and
 // multicasts it to all CS, so L2 serves a tap once a cluster), and optionally with both operands
-// in 128-byte-swizzled shared memory.
+// in 128-byte-swizzled shared memory, and optionally two warpgroups a CTA (WG = 2: a tile of two
+// 8 x 8 blocks side by side, which the same weight taps serve).
 //
 // Why: the cp.async kernel spent ~220-240 cycles a wgmma whatever its N (48 or 96), where the
 // tensor cores need ~48 at N 96 (H200, session 35). Two suspects: L2 serving every tap to every
@@ -31,22 +32,33 @@ namespace priormotion::conv3x3_wgmma {
 
 enum Layout : int { kInterleave = 0, kSw128 = 1, kSw128Base = 2 };
 
-template <int CIN, int L>
+// Halo columns (8 * WG + 2) and, swizzled, the pixel slots of a row block (whole 8-row atoms).
+template <int WG>
+__host__ __device__ constexpr int halo_cols() { return 8 * WG + 2; }
+template <int WG>
+__host__ __device__ constexpr int halo_slots() { return (halo_cols<WG>() + 7) / 8 * 8; }
+template <int CIN, int L, int WG = 1>
 __host__ __device__ constexpr int bulk_halo_bytes() {
-  return L == kInterleave ? halo_bytes<CIN>() : kHalo * ((CIN + 63) / 64) * 16 * 128;
+  return L == kInterleave ? kHalo * (CIN / 8) * halo_cols<WG>() * 16
+                          : kHalo * ((CIN + 63) / 64) * halo_slots<WG>() * 128;
 }
 template <int CIN, int NT, int L>
 __host__ __device__ constexpr int bulk_tap_bytes() {
   return L == kInterleave ? tap_bytes<CIN, NT>() : ((CIN + 63) / 64) * NT * 128;
 }
-template <int CIN, int NT, int L>
+template <int CIN, int NT, int L, int WG = 1>
 __host__ __device__ constexpr int bulk_smem_bytes() {  // + alignment slack, 8 barriers
-  return 1024 + bulk_halo_bytes<CIN, L>() + 4 * bulk_tap_bytes<CIN, NT, L>() + 8 * 8;
+  return 1024 + bulk_halo_bytes<CIN, L, WG>() + 4 * bulk_tap_bytes<CIN, NT, L>() + 8 * 8;
 }
 
-template <typename T, int CIN, int NT, int CS, int L>
-__global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads, 1) conv3x3_wgmma_bulk_kernel(const Args a) {
+// WG warpgroups a CTA (1 or 2), each an 8 x 8-pixel block of the tile: the same weight taps serve
+// WG blocks (half the L2 traffic a pixel at WG 2) and the SM has 4 * WG warps.
+template <typename T, int CIN, int NT, int CS, int L, int WG = 1>
+__global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads * WG, 1)
+    conv3x3_wgmma_bulk_kernel(const Args a) {
+  static_assert(WG == 1 || WG == 2, "warpgroups a CTA");
   constexpr int S = 4, D = 3, C8 = CIN / 8, R = NT / 2, CB = (CIN + 63) / 64;
+  constexpr int HX = halo_cols<WG>(), SL = halo_slots<WG>();
   constexpr int TAP = bulk_tap_bytes<CIN, NT, L>(), PART = TAP / CS;
   static_assert(TAP % (16 * CS) == 0 && CIN % 16 == 0 && NT % 16 == 0, "shape");
   extern __shared__ unsigned char smem_raw[];
@@ -54,12 +66,13 @@ __global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads, 1) conv3x
   unsigned char* smem = reinterpret_cast<unsigned char*>(
       (reinterpret_cast<uintptr_t>(smem_raw) + 1023) & ~static_cast<uintptr_t>(1023));
   unsigned char* s_halo = smem;
-  unsigned char* s_w = smem + bulk_halo_bytes<CIN, L>();
+  unsigned char* s_w = smem + bulk_halo_bytes<CIN, L, WG>();
   uint64_t* full = reinterpret_cast<uint64_t*>(s_w + S * TAP);
   uint64_t* empty = full + S;
   const int tid = threadIdx.x;
   const uint32_t rank = CS > 1 ? cuda_cluster::rank() : 0;
-  const Tile tl = tile_of(a);
+  const Tile tl = tile_of<WG>(a);
+  const int col = 8 * (tid / kThreads);  // this warpgroup's block, in halo columns
   const int slice = blockIdx.y;
   const unsigned char* wsl = static_cast<const unsigned char*>(a.w) + static_cast<int64_t>(slice) * kTaps * TAP;
   if (tid == 0) {
@@ -71,10 +84,10 @@ __global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads, 1) conv3x
     cuda_cluster::fence_mbar_init();
   }
   if constexpr (L == kInterleave)
-    load_halo<T, CIN>(a, tl, s_halo, [](int hy, int hx, int c8) { return ((hy * C8 + c8) * kHalo + hx) * 16; });
+    load_halo<T, CIN, HX>(a, tl, s_halo, [](int hy, int hx, int c8) { return ((hy * C8 + c8) * HX + hx) * 16; });
   else
-    load_halo<T, CIN>(a, tl, s_halo, [](int hy, int hx, int c8) {
-      return ((hy * CB + (c8 >> 3)) * 16 + hx) * 128 + 16 * ((c8 & 7) ^ (hx & 7));
+    load_halo<T, CIN, HX>(a, tl, s_halo, [](int hy, int hx, int c8) {
+      return ((hy * CB + (c8 >> 3)) * SL + hx) * 128 + 16 * ((c8 & 7) ^ (hx & 7));
     });
   cuda_mma::cp_async_commit();
   if constexpr (CS > 1)
@@ -106,19 +119,19 @@ __global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads, 1) conv3x
     cuda_wgmma::fence_operands(d);
     cuda_wgmma::fence();
     if constexpr (L == kInterleave) {
-      const uint64_t da = cuda_wgmma::smem_desc(s_halo + (dy * C8 * kHalo + dx) * 16, kHalo * 16, C8 * kHalo * 16);
+      const uint64_t da = cuda_wgmma::smem_desc(s_halo + (dy * C8 * HX + col + dx) * 16, HX * 16, C8 * HX * 16);
       const uint64_t db = cuda_wgmma::smem_desc(b0, NT * 16, 128);
 #pragma unroll
       for (int kc = 0; kc < CIN / 16; ++kc)  // 16 channels: two core matrices of A and of B
-        cuda_wgmma::wgmma_ss<T, NT>(d, cuda_wgmma::desc_advance(da, 2 * kc * kHalo * 16),
+        cuda_wgmma::wgmma_ss<T, NT>(d, cuda_wgmma::desc_advance(da, 2 * kc * HX * 16),
                                     cuda_wgmma::desc_advance(db, 2 * kc * NT * 16), 1);
     } else {
-      const unsigned char* a0 = s_halo + (dy * CB * 16 + dx) * 128;
+      const unsigned char* a0 = s_halo + (dy * CB * SL + col + dx) * 128;  // phase dx: col is whole atoms
 #pragma unroll
       for (int kc = 0; kc < CIN / 16; ++kc) {  // block kc / 4, 32 bytes (16 channels) kc % 4 into its rows
         const int blk = kc >> 2, kb = 32 * (kc & 3);
         const uint64_t da =
-            cuda_wgmma::smem_desc_sw128(a0 + blk * 16 * 128 + kb, CB * 16 * 128, L == kSw128Base ? dx : 0);
+            cuda_wgmma::smem_desc_sw128(a0 + blk * SL * 128 + kb, CB * SL * 128, L == kSw128Base ? dx : 0);
         const uint64_t db = cuda_wgmma::smem_desc_sw128(b0 + blk * NT * 128 + kb, 1024, 0);
         cuda_wgmma::wgmma_ss<T, NT>(d, da, db, 1);
       }
@@ -126,7 +139,7 @@ __global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads, 1) conv3x
     cuda_wgmma::commit();
     cuda_wgmma::wait<1>();  // tap t - 1's wgmmas are done
     cuda_wgmma::fence_operands(d);
-    __syncthreads();        // ... in every warp
+    __syncthreads();        // ... in every warp of every warpgroup
     if (tid == 0) {
       if (t >= 1) {
         if constexpr (CS > 1) {

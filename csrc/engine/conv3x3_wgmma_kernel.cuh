@@ -49,24 +49,27 @@ struct Args {
   int relu;
 };
 
-// The CTA's 8 x 8-pixel tile: image, top row, left column (blockIdx.x runs over every image's tiles).
+// The CTA's tile of 8 rows x 8 * WG columns (WG warpgroups, an 8 x 8 block each, side by side):
+// image, top row, left column (blockIdx.x runs over every image's tiles).
 struct Tile {
   int img, y0, x0;
 };
+template <int WG = 1>
 __device__ __forceinline__ Tile tile_of(const Args& a) {
-  const int bx = a.W / kBlock, by = a.H / kBlock;
+  const int bx = a.W / (kBlock * WG), by = a.H / kBlock;
   const int rem = blockIdx.x % (bx * by);
-  return {static_cast<int>(blockIdx.x) / (bx * by), (rem / bx) * kBlock, (rem % bx) * kBlock};
+  return {static_cast<int>(blockIdx.x) / (bx * by), (rem / bx) * kBlock, (rem % bx) * kBlock * WG};
 }
 
-// The tile's 10 x 10 input halo by cp.async (one group, not committed), zero outside the image;
-// chunk(hy, hx, c8) = the byte offset in s_halo of pixel (hy, hx)'s channels 8 c8 .. 8 c8 + 7.
-template <typename T, int CIN, class Chunk>
+// The tile's input halo, 10 rows x HX = 8 * WG + 2 columns, by cp.async (one group, not
+// committed), zero outside the image; chunk(hy, hx, c8) = the byte offset in s_halo of pixel
+// (hy, hx)'s channels 8 c8 .. 8 c8 + 7.
+template <typename T, int CIN, int HX = kHalo, class Chunk>
 __device__ __forceinline__ void load_halo(const Args& a, const Tile& tl, unsigned char* s_halo, Chunk chunk) {
   constexpr int C8 = CIN / 8;
   const T* x = static_cast<const T*>(a.x);
-  for (int i = threadIdx.x; i < kHalo * kHalo * C8; i += kThreads) {
-    const int c8 = i % C8, p = i / C8, hx = p % kHalo, hy = p / kHalo;
+  for (int i = threadIdx.x; i < kHalo * HX * C8; i += blockDim.x) {
+    const int c8 = i % C8, p = i / C8, hx = p % HX, hy = p / HX;
     const int yy = tl.y0 - 1 + hy, xx = tl.x0 - 1 + hx;
     const bool in = yy >= 0 && yy < a.H && xx >= 0 && xx < a.W;
     const T* src = in ? x + ((static_cast<int64_t>(tl.img) * a.H + yy) * a.W + xx) * CIN + c8 * 8 : x;
@@ -74,12 +77,13 @@ __device__ __forceinline__ void load_halo(const Args& a, const Tile& tl, unsigne
   }
 }
 
-// act(d + bias (+ add)) rounded to T, stored: this thread's rows 16w + g (pixel row 2w of the
-// block) and + 8 (row 2w + 1), column g, channels 8j + 2q, +1 of the slice.
+// act(d + bias (+ add)) rounded to T, stored: this thread's rows 16w + g (pixel row 2w of its
+// warpgroup's block) and + 8 (row 2w + 1), column g, channels 8j + 2q, +1 of the slice; warpgroup
+// k's block starts 8k columns into the tile.
 template <typename T, int NT>
 __device__ __forceinline__ void epilogue(const Args& a, const float (&d)[NT / 2], const Tile& tl, int slice) {
-  const int tid = threadIdx.x, img = tl.img, y0 = tl.y0, x0 = tl.x0;
-  const int warp = tid >> 5, lane = tid & 31, g = lane >> 2, q = lane & 3;
+  const int tid = threadIdx.x, img = tl.img, y0 = tl.y0, x0 = tl.x0 + 8 * (tid / kThreads);
+  const int warp = (tid >> 5) & 3, lane = tid & 31, g = lane >> 2, q = lane & 3;
   const T* add = static_cast<const T*>(a.add);
   T* out = static_cast<T*>(a.out);
 #pragma unroll
