@@ -126,7 +126,22 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   constexpr int threads = kThreads * WG;
   CK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, smem));
   const dim3 grid(B * (H / 8) * (W / (8 * WG)), cout / NT);
-  kernel<<<grid, threads, smem>>>(a);
+  // In clusters of CS along x where CS > 1 (the bulk kernel has no __cluster_dims__).
+  cudaLaunchAttribute attr[1];
+  attr[0].id = cudaLaunchAttributeClusterDimension;
+  attr[0].val.clusterDim.x = CS > 1 ? CS : 1;
+  attr[0].val.clusterDim.y = attr[0].val.clusterDim.z = 1;
+  const auto launch = [&](cudaStream_t stream) {
+    cudaLaunchConfig_t cfg = {};
+    cfg.gridDim = grid;
+    cfg.blockDim = dim3(threads);
+    cfg.dynamicSmemBytes = smem;
+    cfg.stream = stream;
+    cfg.attrs = attr;
+    cfg.numAttrs = CS > 1 ? 1 : 0;
+    CK(cudaLaunchKernelEx(&cfg, kernel, a));
+  };
+  launch(0);
   CK(cudaGetLastError());
   CK(cudaDeviceSynchronize());
   std::vector<__half> ho(no);
@@ -151,7 +166,7 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
   cudaGraph_t graph;
   cudaGraphExec_t exec;
   CK(cudaStreamBeginCapture(st, cudaStreamCaptureModeGlobal));
-  for (int i = 0; i < 20; ++i) kernel<<<grid, threads, smem, st>>>(a);
+  for (int i = 0; i < 20; ++i) launch(st);
   CK(cudaStreamEndCapture(st, &graph));
   CK(cudaGraphInstantiate(&exec, graph, 0));
   for (int i = 0; i < 5; ++i) CK(cudaGraphLaunch(exec, st));

@@ -69,7 +69,9 @@ __device__ __forceinline__ void wait() {
 // Shared memory written by ordinary stores or cp.async, read next by wgmma: each writing thread
 // fences the generic proxy against the async one before the barrier that publishes the writes.
 __device__ __forceinline__ void fence_async_smem() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
   asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
+#endif
 }
 // Keeps the compiler from moving accesses of accumulator registers across the async region.
 template <int R>

@@ -53,10 +53,14 @@ __host__ __device__ constexpr int bulk_smem_bytes() {  // + alignment slack, 8 b
 
 // WG warpgroups a CTA (1 or 2), each an 8 x 8-pixel block of the tile: the same weight taps serve
 // WG blocks (half the L2 traffic a pixel at WG 2) and the SM has 4 * WG warps.
+// Launched in clusters of CS along x (cudaLaunchKernelEx's cluster attribute: no __cluster_dims__,
+// which the sm_80 pass of a build rejects); the body is sm_90 code (elsewhere it traps).
 template <typename T, int CIN, int NT, int CS, int L, int WG = 1>
-__global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads * WG, 1)
-    conv3x3_wgmma_bulk_kernel(const Args a) {
+__global__ void __launch_bounds__(kThreads * WG, 1) conv3x3_wgmma_bulk_kernel(const Args a) {
   static_assert(WG == 1 || WG == 2, "warpgroups a CTA");
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ < 900
+  __trap();
+#else
   constexpr int S = 4, D = 3, C8 = CIN / 8, R = NT / 2, CB = (CIN + 63) / 64;
   constexpr int HX = halo_cols<WG>(), SL = halo_slots<WG>();
   constexpr int TAP = bulk_tap_bytes<CIN, NT, L>(), PART = TAP / CS;
@@ -159,6 +163,7 @@ __global__ void __cluster_dims__(CS, 1, 1) __launch_bounds__(kThreads * WG, 1)
   cuda_wgmma::fence_operands(d);
   epilogue<T, NT>(a, d, tl, slice);
   if constexpr (CS > 1) cuda_cluster::sync();  // no CTA exits while another may still arrive on its barriers
+#endif
 }
 
 }  // namespace priormotion::conv3x3_wgmma

@@ -49,17 +49,30 @@ int layout() {
   return conv3x3_wgmma::kInterleave;
 }
 
+// A launch of `kernel` (128 * wg threads a CTA) in clusters of `cs` CTAs along x (1: none).
 template <typename Kernel>
-void launch_kernel(Kernel kernel, int smem, const dim3& grid, const Args& a, int dev, cudaStream_t stream) {
+void launch_kernel(Kernel kernel, int smem, const dim3& grid, const Args& a, int dev, cudaStream_t stream,
+                   int cs = 1, int wg = 1) {
   cuda_launch::allow_dynamic_shared_memory(reinterpret_cast<const void*>(kernel), smem, dev);
-  kernel<<<grid, conv3x3_wgmma::kThreads, smem, stream>>>(a);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  cudaLaunchConfig_t cfg = {};
+  cfg.gridDim = grid;
+  cfg.blockDim = dim3(conv3x3_wgmma::kThreads * wg);
+  cfg.dynamicSmemBytes = static_cast<size_t>(smem);
+  cfg.stream = stream;
+  cudaLaunchAttribute attr[1];
+  attr[0].id = cudaLaunchAttributeClusterDimension;
+  attr[0].val.clusterDim.x = static_cast<unsigned>(cs);
+  attr[0].val.clusterDim.y = 1;
+  attr[0].val.clusterDim.z = 1;
+  cfg.attrs = attr;
+  cfg.numAttrs = cs > 1 ? 1 : 0;
+  C10_CUDA_CHECK(cudaLaunchKernelEx(&cfg, kernel, a));
 }
 
 template <typename T, int CIN, int NT, int CS, int L>
 void launch_bulk(const dim3& grid, const Args& a, int dev, cudaStream_t stream) {
   using namespace conv3x3_wgmma;
-  launch_kernel(conv3x3_wgmma_bulk_kernel<T, CIN, NT, CS, L>, bulk_smem_bytes<CIN, NT, L>(), grid, a, dev, stream);
+  launch_kernel(conv3x3_wgmma_bulk_kernel<T, CIN, NT, CS, L>, bulk_smem_bytes<CIN, NT, L>(), grid, a, dev, stream, CS);
 }
 
 // The cp.async kernel unless a cluster or the swizzled layout is asked for (the swizzled one in
