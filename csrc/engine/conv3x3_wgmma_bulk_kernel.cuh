@@ -118,6 +118,7 @@ __global__ void __launch_bounds__(kThreads * WG, 1) conv3x3_wgmma_bulk_kernel(co
   for (int i = 0; i < R; ++i) d[i] = 0.0f;
   for (int t = 0; t < kTaps; ++t) {
     cuda_cluster::mbar_wait(&full[t % S], (t / S) & 1);
+    __syncwarp();  // the wgmma instructions below are .aligned: every lane of the warp together
     const int dy = t / 3, dx = t % 3;
     const unsigned char* b0 = s_w + (t % S) * TAP;
     cuda_wgmma::fence_operands(d);
@@ -158,6 +159,7 @@ __global__ void __launch_bounds__(kThreads * WG, 1) conv3x3_wgmma_bulk_kernel(co
         issue(u);
       }
     }
+    __syncwarp();  // warp 0 reconverges after thread 0's producer step
   }
   cuda_wgmma::wait<0>();
   cuda_wgmma::fence_operands(d);
