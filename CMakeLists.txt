@@ -36,6 +36,11 @@ set_target_properties(priormotion_ops PROPERTIES EXPORT_NAME ops)
 target_include_directories(priormotion_ops PUBLIC
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/csrc> $<INSTALL_INTERFACE:include/priormotion_rt>)
 target_compile_definitions(priormotion_ops PRIVATE PRIORMOTION_WITH_CUDA=$<BOOL:${PRIORMOTION_CUDA}>)
+# Hopper's wgmma kernels (engine/conv3x3_wgmma.h) only where the build targets sm_90a, which torch's
+# CMake takes from TORCH_CUDA_ARCH_LIST (e.g. "8.0;9.0a"); without it their route stays off.
+if(PRIORMOTION_CUDA AND ("${TORCH_CUDA_ARCH_LIST}" MATCHES "9\\.0a" OR "$ENV{TORCH_CUDA_ARCH_LIST}" MATCHES "9\\.0a"))
+  target_compile_definitions(priormotion_ops PRIVATE PRIORMOTION_SM90A=1)
+endif()
 # NB: OpenMP at compile time only: at::parallel_for's pragma must be compiled in, and its symbols
 # resolve against the libgomp libtorch already links (two OpenMP runtimes would fight over threads).
 target_compile_options(priormotion_ops PRIVATE $<$<COMPILE_LANGUAGE:CXX>:${OpenMP_CXX_FLAGS} -O3 -Wall>)
