@@ -4,7 +4,8 @@
 // CUDA graph (20 launches a replay). No torch needed:
 //   nvcc -std=c++17 -O3 -gencode=arch=compute_90a,code=sm_90a -I csrc -o /tmp/wconv \
 //        tools/gpu_probe_wgmma_conv.cu && /tmp/wconv
-// Prints, per shape: max |out - ref|, max |ref|, the mean time a launch and TFLOP/s.
+// Prints, per shape: max |out - ref|, max |ref|, the mean time a launch and TFLOP/s. Under Nsight
+// Compute: PROBE_NO_TIMING=1 ncu --section SpeedOfLight --section WarpStateStats -c 5 /tmp/wconv
 #include <cuda_fp16.h>
 #include <cuda_runtime.h>
 
@@ -160,7 +161,14 @@ void run(int cout, bool with_add, int B = 1, int H = 64, int W = 64) {
     if (e > err || std::isnan(e)) err = std::isnan(e) ? INFINITY : e;
     mref = std::fmax(mref, std::fabs(r));
   }
-  // Timing: 20 launches a graph, 50 replays after 5.
+  // Timing: 20 launches a graph, 50 replays after 5 (PROBE_NO_TIMING=1: none, so that a profiler's
+  // launch count names the cases in order: `ncu -c 5` = the first five variants, one launch each).
+  if (const char* v = std::getenv("PROBE_NO_TIMING"); v && v[0] == '1') {
+    std::printf("cin %3d cout %3d NT %3d cs %d sw %d wg %d: max|err| %.3e (%lld bad)\n", CIN, cout, NT, CS, SW, WG,
+                err, static_cast<long long>(bad));
+    cudaFree(dx); cudaFree(dw); cudaFree(dwp); cudaFree(dadd); cudaFree(dout); cudaFree(db); cudaFree(dref);
+    return;
+  }
   cudaStream_t st;
   CK(cudaStreamCreate(&st));
   cudaGraph_t graph;
