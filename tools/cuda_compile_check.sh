@@ -33,7 +33,9 @@ for f in "${files[@]}"; do
       | grep -E "error|warning" || true
     continue
   fi
-  nvcc -c -std=c++17 -O3 -gencode=arch=compute_${CHECK_ARCH:-90},code=sm_${CHECK_ARCH:-90} "${TORCH_NVCC[@]}" --resource-usage -Icsrc -I"$shim" \
+  # (CHECK_ARCH=90a also defines PRIORMOTION_SM90A, as setup.py does for that target.)
+  nvcc -c -std=c++17 -O3 -gencode=arch=compute_${CHECK_ARCH:-90},code=sm_${CHECK_ARCH:-90} "${TORCH_NVCC[@]}" \
+    $([ "${CHECK_ARCH:-90}" = 90a ] && echo -DPRIORMOTION_SM90A=1) --resource-usage -Icsrc -I"$shim" \
     -I"$T/include" -I"$T/include/torch/csrc/api/include" -I"$PY" -o /dev/null "$f" 2>&1 \
     | grep -v "^$" | grep -E "error|ptxas info|Used|spill|warning" || true
 done

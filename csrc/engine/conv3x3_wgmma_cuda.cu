@@ -3,6 +3,7 @@
 // the weight packing and the launch.
 #include "engine/conv3x3_wgmma.h"
 
+#include <ATen/cuda/CUDAContext.h>
 #include <ATen/ops/arange.h>
 #include <ATen/ops/bitwise_and.h>
 #include <ATen/ops/bitwise_xor.h>
@@ -97,37 +98,26 @@ void launch(const Args& a, int dev, cudaStream_t stream) {
   launch_kernel(conv3x3_wgmma_kernel<T, CIN, NT, kStages>, smem_bytes<CIN, NT, kStages>(), grid, a, dev, stream);
 }
 
-// The table: false where (cin, NT) has no kernel.
+// The table of instantiated (C_in, NT): with `a` null it only says whether (cin, nt) is one of
+// them (applies() and run() ask so); otherwise it launches. Built only with an sm_90a target
+// (setup.py's PRIORMOTION_SM90A): elsewhere the kernels trap, and the table is empty.
 template <typename T>
-bool dispatch(int64_t cin, int nt, const Args& a, int dev, cudaStream_t s) {
-  if (cin == 192 && nt == 96) return launch<T, 192, 96>(a, dev, s), true;
-  if (cin == 128 && nt == 96) return launch<T, 128, 96>(a, dev, s), true;
-  if (cin == 32 && nt == 96) return launch<T, 32, 96>(a, dev, s), true;
-  if (cin == 96 && nt == 48) return launch<T, 96, 48>(a, dev, s), true;
-  if (cin == 128 && nt == 48) return launch<T, 128, 48>(a, dev, s), true;
-  if (cin == 128 && nt == 32) return launch<T, 128, 32>(a, dev, s), true;
+bool dispatch(int64_t cin, int nt, const Args* a, int dev = 0, cudaStream_t s = nullptr) {
+#ifdef PRIORMOTION_SM90A
+  const auto go = [&](auto launcher) { return a ? (launcher(*a, dev, s), true) : true; };
+  if (cin == 192 && nt == 96) return go(launch<T, 192, 96>);
+  if (cin == 128 && nt == 96) return go(launch<T, 128, 96>);
+  if (cin == 32 && nt == 96) return go(launch<T, 32, 96>);
+  if (cin == 96 && nt == 48) return go(launch<T, 96, 48>);
+  if (cin == 128 && nt == 48) return go(launch<T, 128, 48>);
+  if (cin == 128 && nt == 32) return go(launch<T, 128, 32>);
+#else
+  (void)cin, (void)nt, (void)a, (void)dev, (void)s;
+#endif
   return false;
 }
 
-// (Built only with an sm_90a target, setup.py's PRIORMOTION_SM90A: elsewhere the kernels trap.)
-bool instantiated(int64_t cin, int nt) {
-#ifndef PRIORMOTION_SM90A
-  if (cin >= 0) return false;
-#endif
-  return (nt == 96 && (cin == 192 || cin == 128 || cin == 32)) || (nt == 48 && (cin == 96 || cin == 128)) ||
-         (nt == 32 && cin == 128);
-}
-
-bool sm90(int dev) {
-  static int major[64] = {};
-  if (dev < 0 || dev >= 64) return false;
-  if (major[dev] == 0) {
-    int m = 0;
-    C10_CUDA_CHECK(cudaDeviceGetAttribute(&m, cudaDevAttrComputeCapabilityMajor, dev));
-    major[dev] = m;
-  }
-  return major[dev] == 9;
-}
+bool instantiated(int64_t cin, int nt) { return dispatch<__half>(cin, nt, nullptr); }
 
 }  // namespace
 
@@ -165,15 +155,17 @@ std::optional<at::Tensor> run(const at::Tensor& x, const at::Tensor& packed, int
   const int nt = slice_of(cout);
   if (!instantiated(cin, nt) || H % 8 || W % 8 || B * (H / 8) * (W / 8) > INT32_MAX || B == 0 ||
       !x.is_contiguous(at::MemoryFormat::ChannelsLast) || x.scalar_type() != packed.scalar_type() ||
-      (packed.numel() != cout * cin * 9 && packed.numel() != cout * ((cin + 63) / 64) * 64 * 9) || !cuda_launch::is_aligned16(x) || !cuda_launch::is_aligned16(packed))
+      (packed.numel() != cout * cin * 9 && packed.numel() != cout * ((cin + 63) / 64) * 64 * 9) ||
+      !cuda_launch::is_aligned16(x) || !cuda_launch::is_aligned16(packed))
     return std::nullopt;
   if (add && (add->sizes() != at::IntArrayRef({B, cout, H, W}) || add->scalar_type() != x.scalar_type() ||
-              add->device() != x.device() || !add->is_contiguous(at::MemoryFormat::ChannelsLast)))
+              add->device() != x.device() || !add->is_contiguous(at::MemoryFormat::ChannelsLast) ||
+              !cuda_launch::is_aligned16(*add)))
     return std::nullopt;
   if (bias_f32 && (bias_f32->scalar_type() != at::kFloat || bias_f32->numel() != cout || !bias_f32->is_contiguous()))
     return std::nullopt;
   const int dev = x.device().index();
-  if (!sm90(dev)) return std::nullopt;
+  if (at::cuda::getDeviceProperties(dev)->major != 9) return std::nullopt;  // ATen caches the properties
   c10::cuda::CUDAGuard guard(x.device());
   at::Tensor out = at::empty({B, cout, H, W}, x.options().memory_format(at::MemoryFormat::ChannelsLast));
   Args a{x.const_data_ptr(), packed.const_data_ptr(),
@@ -181,8 +173,8 @@ std::optional<at::Tensor> run(const at::Tensor& x, const at::Tensor& packed, int
          out.mutable_data_ptr(), static_cast<int>(B), static_cast<int>(H), static_cast<int>(W),
          static_cast<int>(cout), relu ? 1 : 0};
   const cudaStream_t s = c10::cuda::getCurrentCUDAStream();
-  const bool ran = x.scalar_type() == at::kHalf ? dispatch<__half>(cin, nt, a, dev, s)
-                                                : dispatch<__nv_bfloat16>(cin, nt, a, dev, s);
+  const bool ran = x.scalar_type() == at::kHalf ? dispatch<__half>(cin, nt, &a, dev, s)
+                                                : dispatch<__nv_bfloat16>(cin, nt, &a, dev, s);
   if (!ran) return std::nullopt;
   return out;
 }
